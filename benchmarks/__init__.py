@@ -1,0 +1,1 @@
+"""capo_rl.benchmarks: sweeps, tables, figures and speed benchmarks (installed as ``capo_rl.benchmarks``)."""

@@ -1,0 +1,27 @@
+"""A plain wheel install (not only the editable one) imports every public module."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PUBLIC_MODULES = ["capo_rl", "capo_rl.optim", "capo_rl.envs", "capo_rl.algos", "capo_rl.benchmarks",
+                  "capo_rl.benchmarks.optimizer_bench"]
+
+
+def test_wheel_install_imports_every_public_module(tmp_path):
+    wheel_dir, site = tmp_path / "wheel", tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps", "-q", "-w", str(wheel_dir)],
+                   check=True, cwd=tmp_path)
+    (wheel,) = wheel_dir.glob("capo_rl-*.whl")
+    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(site), str(wheel)],
+                   check=True, cwd=tmp_path)
+    code = ("import importlib, capo_rl; "
+            f"[importlib.import_module(m) for m in {PUBLIC_MODULES!r}]; "
+            f"assert capo_rl.__file__.startswith({str(site)!r}), capo_rl.__file__; print('ok')")
+    # -I: isolated mode, so neither the checkout nor the editable install is on sys.path
+    env_path = [sys.executable, "-I", "-c", f"import sys; sys.path.insert(0, {str(site)!r}); exec({code!r})"]
+    out = subprocess.run(env_path, check=True, cwd=tmp_path, capture_output=True, text=True)
+    assert out.stdout.strip() == "ok"
