@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import hashlib
 import json
 import math
 import os
@@ -71,7 +72,8 @@ from capo_rl.optim import InteriorPointSolver
 
 # ----------------------------------------------------------------------------- constants
 DEFAULT_OUT = "runs/optimizer_bench"  # output directory of the CLI
-DEFAULT_DIMS = (1_000, 10_000, 100_000)  # d: number of policy parameters
+DEFAULT_DIMS = (1_000, 10_000, 100_000, 1_000_000)  # d: number of policy parameters
+LARGE_DIM = 10_000  # the exponent over d >= LARGE_DIM shows the asymptotic order (fixed costs fade)
 DEFAULT_CONSTRAINTS = (1, 4, 16)  # m: number of constraints (rows of P)
 QUICK_DIMS = (100, 1_000)  # --quick grid (smoke runs, seconds)
 QUICK_CONSTRAINTS = (1, 4)
@@ -79,6 +81,8 @@ DEFAULT_REPEATS = 5  # problems (= timed solves) per cell for our solver and the
 SLOW_SOLVER_REPEATS = {"slsqp": 3, "trust-constr": 3}  # default repeat caps of the slow solvers
 DEFAULT_SLSQP_MAX_DIM = 10_000  # SLSQP stores a dense d x d matrix: 0.8 GB at d=1e4, 80 GB at d=1e5
 DEFAULT_SOLVE_BUDGET_S = 300.0  # skip a solver whose one solve is predicted to exceed this (seconds)
+BEST_OF = 5  # each problem is timed up to this many times; the minimum counts (timeit practice)
+BEST_OF_BUDGET_S = 1.0  # no further timing runs of a problem once this much was spent on it
 DEFAULT_CELL_BUDGET_S = 60.0  # stop a solver's repeats in a cell once it spent this long (>= 1 solve)
 
 ETA = 0.1  # eta_n, the step size multiplying the objective gradient g in c = eta g
@@ -105,6 +109,7 @@ GAP_TOL = 1e-6  # "same optimum": relative objective gap |f - f_ref| / max(1, |f
 TARGET_DIM, TARGET_M = 10_000, 4  # the cell the speed targets are judged on
 TARGET_SPEEDUP_SLSQP = 50.0  # ours must be at least this many times faster than SLSQP there ...
 TARGET_SPEEDUP_CVXPY = 10.0  # ... and than cvxpy + Clarabel (full prob.solve() time)
+CONTENDED_SHARE = 0.05  # other processes took more than this share of the CPUs: timings flagged as suspect
 WARMUP_DIM, WARMUP_M = 50, 2  # size of the untimed warm-up solve of every solver (imports, JIT, caches)
 
 OURS = "ours"
@@ -370,16 +375,22 @@ class TimedSolve:
 def time_solve(prepare: Callable[[CapoQP], Prepared], qp: CapoQP) -> TimedSolve:
     """Build a solve (untimed), run it under ``time.perf_counter`` and score its ``x``.
 
-    This is the one timing helper every solver goes through. A raised exception is
-    recorded as a failed solve, not propagated.
+    This is the one timing helper every solver goes through: each problem is solved up to
+    ``BEST_OF`` times (fewer once ``BEST_OF_BUDGET_S`` is spent) and the fastest run counts.
+    A raised exception is recorded as a failed solve, not propagated.
     """
-    run = prepare(qp)
-    start = time.perf_counter()
-    try:
-        out = run()
-    except Exception as err:  # a crashing solver is a result, not a benchmark failure
-        out = SolveOutcome(None, False, f"raised {type(err).__name__}: {err}")
-    seconds = time.perf_counter() - start
+    seconds, spent = math.inf, 0.0
+    for _ in range(BEST_OF):  # timeit practice: the minimum is the least noisy estimate
+        run = prepare(qp)  # untimed, and fresh per run: no solver may reuse a cached setup
+        start = time.perf_counter()
+        try:
+            out = run()
+        except Exception as err:  # a crashing solver is a result, not a benchmark failure
+            out = SolveOutcome(None, False, f"raised {type(err).__name__}: {err}")
+        elapsed = time.perf_counter() - start
+        seconds, spent = min(seconds, elapsed), spent + elapsed
+        if spent > BEST_OF_BUDGET_S or out.x is None:
+            break
     finite = out.x is not None and bool(np.isfinite(out.x).all())
     fun = qp.objective(out.x) if finite else float("nan")
     viol = qp.max_violation(out.x) if finite else float("nan")
@@ -497,13 +508,18 @@ def summarize_cell(d: int, m: int, problems: Sequence[CapoQP], cells: dict[str, 
     }
 
 
-def scaling_exponents(cells: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
-    """Per solver and ``m``: the fitted exponent ``p`` of ``median time ~ d^p``."""
+def scaling_exponents(cells: Sequence[dict[str, Any]], min_dim: int = 0) -> dict[str, dict[str, float]]:
+    """Per solver and ``m``: the fitted exponent ``p`` of ``median time ~ d^p`` over cells with ``d >= min_dim``.
+
+    Over the whole grid a fixed per-iteration cost (Python and small ``m x m`` solves) pulls
+    ``p`` below 1; from ``LARGE_DIM`` on, the ``O(d m)`` work dominates and ``p`` shows the
+    asymptotic order.
+    """
     out: dict[str, dict[str, float]] = {}
     for name in SOLVER_ORDER:
         for m in sorted({c["m"] for c in cells}):
             pts = [(c["d"], c["solvers"][name]["median_s"]) for c in cells
-                   if c["m"] == m and c["solvers"].get(name, {}).get("status") == "ran"]
+                   if c["m"] == m and c["d"] >= min_dim and c["solvers"].get(name, {}).get("status") == "ran"]
             if pts:
                 out.setdefault(name, {})[str(m)] = fit_scaling_exponent(*zip(*pts, strict=True))
     return out
@@ -545,9 +561,29 @@ def judge_targets(cells: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------- running
+def _loadavg() -> list[float] | None:
+    """The 1, 5 and 15 minute load averages (``None`` where the OS has none)."""
+    try:
+        return [round(v, 2) for v in os.getloadavg()]
+    except (AttributeError, OSError):
+        return None
+
+
+def _machine_busy_seconds() -> float | None:
+    """CPU-seconds all processes on the machine spent busy so far (``/proc/stat``; ``None`` off Linux)."""
+    try:
+        with open("/proc/stat") as f:
+            fields = [int(v) for v in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    user, nice, system, _idle, _iowait, irq, softirq, steal = (fields + [0] * 8)[:8]
+    return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
+
+
 def machine_info(threads: int) -> dict[str, Any]:
-    """Versions, thread counts and the date, for the JSON header."""
+    """Versions, thread counts, load and the date, for the JSON header."""
     info: dict[str, Any] = {
+        "loadavg_start": _loadavg(),  # other work on the machine skews timings: check this first
         "date_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
         "python": sys.version.split()[0],
         "platform": platform.platform(),
@@ -562,6 +598,10 @@ def machine_info(threads: int) -> dict[str, Any]:
         "env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
                                                 "OMP_WAIT_POLICY")},
     }
+    from capo_rl.optim import interior_point
+
+    # the solver under test, byte for byte (it changes while the project is developed)
+    info["interior_point_sha256"] = hashlib.sha256(Path(interior_point.__file__).read_bytes()).hexdigest()
     for mod in ("scipy", "cvxpy", "clarabel", "osqp", "matplotlib"):
         try:
             info[mod] = __import__(mod).__version__
@@ -631,7 +671,8 @@ def run_benchmark(
     threads = threads or _available_cpus()
     torch.set_num_threads(threads)
     specs = default_solvers(repeats, solver_repeats, slsqp_max_dim)
-    wall_start = time.perf_counter()
+    wall_start, cpu_start, busy_start = time.perf_counter(), time.process_time(), _machine_busy_seconds()
+    machine = machine_info(threads)
 
     warm = make_cell_problems(WARMUP_DIM, WARMUP_M, 1, seed)[0]
     for spec in specs:
@@ -658,7 +699,7 @@ def run_benchmark(
     report = {
         "benchmark": "capo_rl.benchmarks.optimizer_bench",
         "problem": "min 1/2 ||x||^2 + eta g^T x  s.t.  P x <= -phi  (paper eq. 20), x0 = 0",
-        "machine": machine_info(threads),
+        "machine": machine,
         "config": {
             "dims": sorted(dims), "constraints": sorted(constraints), "repeats": repeats, "seed": seed,
             "solver_repeats": {s.name: s.repeats for s in specs}, "slsqp_max_dim": slsqp_max_dim,
@@ -669,9 +710,18 @@ def run_benchmark(
         },
         "cells": cells,
         "scaling_exponents": scaling_exponents(cells),
+        "scaling_exponents_large_d": scaling_exponents(cells, min_dim=LARGE_DIM),
         "targets": judge_targets(cells),
     }
+    report["machine"]["loadavg_end"] = _loadavg()
     report["wall_seconds"] = time.perf_counter() - wall_start
+    busy_end = _machine_busy_seconds()
+    if busy_start is not None and busy_end is not None:
+        # CPU time other processes took while we ran: anything but ~0 means contended timings
+        foreign = max(0.0, busy_end - busy_start - (time.process_time() - cpu_start))
+        report["machine"]["foreign_cpu_seconds"] = foreign
+        report["machine"]["foreign_cpu_share"] = foreign / (report["wall_seconds"] * _available_cpus())
+        report["machine"]["timings_contended"] = report["machine"]["foreign_cpu_share"] > CONTENDED_SHARE
     write_outputs(report, out)
     return report
 
@@ -686,6 +736,10 @@ def _jsonable(obj: Any) -> Any:
     if isinstance(obj, list | tuple):
         return [_jsonable(v) for v in obj]
     return obj
+
+
+def _fmt_share(share: float | None) -> str:
+    return "an unknown share" if share is None or not math.isfinite(share) else f"{100 * share:.1f}%"
 
 
 def _fmt_ms(seconds: float | None) -> str:
@@ -712,7 +766,10 @@ def markdown_report(report: dict[str, Any]) -> str:
         "",
         f"`{report['problem']}`; {report['config']['repeats']} problems per cell (even: infeasible at x0 = 0).",
         f"{mach['date_utc']}, torch {mach['torch']} with {mach['torch_threads']} threads, "
-        f"{mach['cpus_available']} CPUs available ({mach['cpu_count']} total), {mach['processor']}.",
+        f"{mach['cpus_available']} CPUs available ({mach['cpu_count']} total), {mach['processor']}. "
+        f"Load average (1/5/15 min) at start {mach.get('loadavg_start')}; other processes used "
+        f"{_fmt_share(mach.get('foreign_cpu_share'))} of the CPUs during the run "
+        "(anything above a few percent makes the timings suspect, multi-threaded ones most).",
         "",
         "## Median solve time (ms)",
         "",
@@ -774,11 +831,21 @@ def markdown_report(report: dict[str, Any]) -> str:
         vals = [per_m.get(str(m)) for m in report["config"]["constraints"]]
         lines.append(f"| {SOLVER_LABELS[n]} | " + " | ".join("-" if v is None or not math.isfinite(v)
                                                            else f"{v:.2f}" for v in vals) + " |")
+    lines += ["", f"Over d >= {LARGE_DIM:,} only (where the O(d m) work, not the fixed per-iteration cost, dominates):",
+              "", "| solver | " + " | ".join(f"m={m}" for m in report["config"]["constraints"]) + " |",
+              "|---|" + "---:|" * len(report["config"]["constraints"])]
+    for n, per_m in report["scaling_exponents_large_d"].items():
+        vals = [per_m.get(str(m)) for m in report["config"]["constraints"]]
+        lines.append(f"| {SOLVER_LABELS[n]} | " + " | ".join("-" if v is None or not math.isfinite(v)
+                                                           else f"{v:.2f}" for v in vals) + " |")
     t = report["targets"]
     lines += ["", "## Targets", "",
               f"At d={t['d']:,}, m={t['m']}: >= {t['speedup_slsqp_required']:g}x faster than SLSQP and >= "
               f"{t['speedup_cvxpy_required']:g}x faster than CVXPY + Clarabel (full `prob.solve()`), same optimum "
               f"to {t['gap_tol']:g}.", "", f"**{t['message']}**", ""]
+    if mach.get("timings_contended"):
+        lines += [f"**Warning: other processes used {_fmt_share(mach['foreign_cpu_share'])} of the CPUs during "
+                  "this run; the timings (and so the verdict) are not trustworthy. Re-run on an idle machine.**", ""]
     if skips:
         lines += ["## Skips and shortened cells", "", *skips, ""]
     lines += [f"Total benchmark wall time: {report['wall_seconds']:.0f} s.", ""]

@@ -121,7 +121,10 @@ def test_newton_direction_solves_the_full_kkt_system():
     hrd = xt + problem.z + problem.Y @ lt
     Ahrd = problem.A @ xt + problem.Az + problem.M @ lt
     q = target / st_ - lt
-    dx, dlam, ds = solver._newton_step(problem, st_ / lt, q, Ahrd, hrd, torch.zeros(m, dtype=F64))
+    from capo_rl.optim.interior_point import _SchurSystem
+
+    w = st_ / lt
+    dx, dlam, ds = solver._newton_step(problem, _SchurSystem(problem.M, w), w, q, Ahrd, hrd, torch.zeros(m, dtype=F64))
     np.testing.assert_allclose(dx.numpy(), dense[:d], rtol=1e-9, atol=1e-10)
     np.testing.assert_allclose(dlam.numpy(), dense[d:], rtol=1e-9, atol=1e-10)
     np.testing.assert_allclose(ds.numpy(), -A @ dense[:d], rtol=1e-9, atol=1e-10)
