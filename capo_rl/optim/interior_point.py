@@ -61,6 +61,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from capo_rl.optim.cg import DEFAULT_CG_RTOL
@@ -73,6 +74,7 @@ from capo_rl.optim.hessian import (
     ScaledIdentity,
     as_hessian,
 )
+from capo_rl.optim.iterations import ReducedProblem, iterate
 from capo_rl.optim.result import QPResult, SolverStatus
 
 SCHEDULES = ("converged", "paper")
@@ -83,39 +85,17 @@ PAPER_STEP_LAMBDA = 0.01
 """eta_lambda of eq. 26 (paper Sec. VI-B)."""
 PAPER_ITERATIONS = 10
 """K, interior-point iterations per policy update (paper Sec. VI-B, Algorithm 1)."""
-PAPER_CENTERING = 0.1
-"""sigma for the paper schedule; the paper does not state mu (our choice, a common default)."""
-
-FRACTION_TO_BOUNDARY = 0.995
-"""Keep at least 0.5% of each slack and multiplier per step (Nocedal & Wright, Sec. 16.6)."""
 PHASE1_REGULARIZATION = 1e-6
 """rho in phase I: makes its QP strictly convex; small enough not to bias the margin."""
 PHASE1_MARGIN = 1e-3
 """Target distance (in units of the row-normalized constraints, times 1 + max|b|) of the
 phase-I point from the nearest boundary."""
-NEIGHBORHOOD_GAMMA = 1e-3
-"""Keep every ``s_i lam_i >= gamma * mean(s lam)`` (the wide N_-inf neighbourhood,
-Wright, *Primal-Dual Interior-Point Methods*, ch. 5)."""
-STEP_BACKTRACK = 0.8
-"""Step shrink factor while the neighbourhood test fails."""
-MIN_STEP = 1e-10
-"""Smallest step tried before giving up on a direction."""
-SHORT_STEP = 0.1
-"""A corrector step shorter than this triggers the centred fallback direction."""
-FALLBACK_CENTERING = 0.5
-"""Centering sigma of the fallback direction."""
 PHASE1_TOL = 1e-7
 """Phase-I tolerance: it decides feasibility, not the optimum, so it can be looser."""
 PHASE1_MAX_ITER = 100
 """Phase-I iteration cap; running out is a NUMERICAL_ERROR, not a verdict."""
-PRECISION_SLACK = 100.0
-"""When the Newton system breaks down within this factor of the tolerances, the iterate is
-reported SOLVED (at the limit of precision) rather than NUMERICAL_ERROR."""
-STALL_STEP = 1e-6
-"""A converged-schedule step shorter than this, with residuals within PRECISION_SLACK x tol,
-means rounding, not the method, limits progress: stop and report SOLVED."""
-SCHUR_JITTER = 1e-12
-"""Diagonal jitter added to the unit-diagonal Schur complement only if its Cholesky fails."""
+_STATUS = {"solved": SolverStatus.SOLVED, "iteration_limit": SolverStatus.ITERATION_LIMIT,
+           "numerical_error": SolverStatus.NUMERICAL_ERROR}
 
 
 @dataclass
@@ -140,56 +120,6 @@ class _CoreOutcome:
     nit: int
     message: str
     history: list
-
-
-def _cholesky_or_none(S: torch.Tensor) -> torch.Tensor | None:
-    """Cholesky factor, or ``None`` if ``S`` is not numerically positive definite.
-
-    (``torch.linalg.cholesky`` with ``try`` is ~4x cheaper than ``cholesky_ex`` on the tiny
-    ``m x m`` systems here: measured 28 vs 102 us at m = 4 with torch 2.13 on 2 CPU threads.)
-    """
-    try:
-        return torch.linalg.cholesky(S)
-    except torch.linalg.LinAlgError:
-        return None
-
-
-def _all_finite(v: torch.Tensor) -> bool:
-    """One reduction instead of ``isfinite(v).all()`` (NaN/inf propagate through the sum)."""
-    return math.isfinite(float(v.sum()))
-
-
-def _fraction_to_boundary(v: torch.Tensor, dv: torch.Tensor, tau: float) -> float:
-    """Largest ``alpha <= 1`` with ``v + alpha dv >= (1 - tau) v`` (``v > 0``)."""
-    ratios = torch.where(dv < 0, -tau * v / dv, torch.ones_like(v))
-    return min(1.0, float(ratios.min()))
-
-
-class _SchurSystem:
-    """``(M + diag(w)) v = rhs``, factorized once per iteration, solved for several right-hand sides.
-
-    Near the optimum ``w = s / lam`` spans many decades (-> 0 on active rows, -> inf on
-    inactive ones); Jacobi scaling to a unit diagonal keeps the Cholesky factorization well
-    posed, with a jitter and then a least-squares solve as fall-backs.
-    """
-
-    def __init__(self, M: torch.Tensor, w: torch.Tensor):
-        S = M + torch.diag(w)
-        self.scale = S.diagonal().clamp_min(torch.finfo(S.dtype).tiny).rsqrt()
-        self.S = self.scale[:, None] * S * self.scale[None, :]
-        self.L = _cholesky_or_none(self.S)
-        if self.L is None:
-            self.L = _cholesky_or_none(self.S + SCHUR_JITTER * torch.eye(S.shape[0], dtype=S.dtype, device=S.device))
-
-    def solve(self, rhs: torch.Tensor) -> torch.Tensor | None:
-        """The solution, or ``None`` if it is not finite (a numerically singular system)."""
-        r = (self.scale * rhs)[:, None]
-        if self.L is not None:
-            v = torch.cholesky_solve(r, self.L)[:, 0]
-        else:  # numerically semi-definite: a least-squares solve still gives a usable direction
-            v = torch.linalg.lstsq(self.S, r, driver="gelsd" if r.device.type == "cpu" else None).solution[:, 0]
-        v = self.scale * v
-        return v if _all_finite(v) else None
 
 
 class InteriorPointSolver:
@@ -382,56 +312,6 @@ class InteriorPointSolver:
         return _Problem(hessian, c, An, bn, Y, z, M, An @ z)
 
 
-    @staticmethod
-    def _newton_step(p: _Problem, schur: _SchurSystem, w, q, Ahrd, hrd, rp):
-        """Solve the reduced Newton system for target ``q``; returns (dx, dlam, ds) or None.
-
-        ``rp = A x + s - b`` is the primal residual (rounding only: iterates start feasible).
-        """
-        dlam = schur.solve(w * q + rp - Ahrd)
-        if dlam is None:
-            return None
-        dx = -hrd - p.Y @ dlam
-        return dx, dlam, -rp - p.A @ dx
-
-    def _mehrotra_step(self, p: _Problem, schur: _SchurSystem, s, lam, w, gap, Ahrd, hrd, rp):
-        """Predictor-corrector direction and a step that keeps ``s_i lam_i >= gamma * mean``.
-
-        Falls back to a plain centred direction when the corrector's step is short
-        (Mehrotra's second-order term misleads far from the central path).
-        """
-        m = s.shape[0]
-        dlam_aff = schur.solve(-s + rp - Ahrd)
-        if dlam_aff is None:
-            return None
-        ds_aff = Ahrd - rp + p.M @ dlam_aff  # = -rp - A dx_aff; the predictor needs no O(d m) product
-        alpha_aff = min(_fraction_to_boundary(s, ds_aff, 1.0), _fraction_to_boundary(lam, dlam_aff, 1.0))
-        gap_aff = float((s + alpha_aff * ds_aff) @ (lam + alpha_aff * dlam_aff)) / m
-        sigma = min(1.0, (gap_aff / gap) ** 3) if gap > 0 else 0.0
-        tau = max(FRACTION_TO_BOUNDARY, 1.0 - gap)
-        comp_now = s * lam
-        gamma = min(NEIGHBORHOOD_GAMMA, 0.5 * float(comp_now.min()) / max(float(comp_now.mean()), 1e-300))
-        best = None
-        candidates = (lambda: (sigma * gap - s * lam - ds_aff * dlam_aff) / s,  # Mehrotra corrector
-                      lambda: max(sigma, FALLBACK_CENTERING) * gap / s - lam,  # centred Newton
-                      lambda: gap / s - lam)  # pure centring: unjams iterates stuck at a boundary
-        for target in candidates:
-            step = self._newton_step(p, schur, w, target(), Ahrd, hrd, rp)
-            if step is None:
-                return None
-            dx, dlam, ds = step
-            alpha = min(_fraction_to_boundary(s, ds, tau), _fraction_to_boundary(lam, dlam, tau))
-            while alpha > MIN_STEP:
-                comp = (s + alpha * ds) * (lam + alpha * dlam)
-                if float(comp.min()) >= gamma * float(comp.mean()):
-                    break
-                alpha *= STEP_BACKTRACK
-            if best is None or alpha > best[3]:
-                best = (dx, dlam, ds, alpha)
-            if alpha >= SHORT_STEP:
-                break
-        return best
-
     # ------------------------------------------------------------------ phase I
     def _phase1(self, x0, An, bn):
         """Find a strictly feasible point near ``x0``; returns (x, nit, infeasible-info or None)."""
@@ -465,82 +345,27 @@ class InteriorPointSolver:
         return x, out.nit, (conflict, -t)
 
     # ------------------------------------------------------------------ main loop
-    def _core(self, p: _Problem, x: torch.Tensor, stop_when=None) -> _CoreOutcome:
-        """Interior-point iterations from a strictly feasible ``x``.
+    def _core(self, p: _Problem, x_start: torch.Tensor, stop_when=None) -> _CoreOutcome:
+        """Interior-point iterations from a strictly feasible ``x_start`` (see :mod:`.iterations`).
 
         ``stop_when(x) -> bool`` ends the loop early with status ``SOLVED`` (phase I uses it).
         """
-        m = p.A.shape[0]
-        paper = self.schedule == "paper"
-        lam = torch.ones(m, dtype=x.dtype, device=x.device)
-        history: list[dict[str, float]] = []
-        Ax = p.A @ x
-        s = p.b - Ax  # slacks are iterated, not recomputed: rounding cannot push them below 0
-        status, message, nit = SolverStatus.ITERATION_LIMIT, "", 0
-        for it in range(self.max_iter + 1):
-            rp = Ax + s - p.b
-            hrd = x + p.z + p.Y @ lam  # H^{-1} r_d
-            Ahrd = Ax + p.Az + p.M @ lam  # A H^{-1} r_d
-            gap = float(s @ lam) / m
-            dual_res = float(hrd.abs().max())
-            # cheap objective estimate (H x ~ -c - A^T lam) to scale the gap test
-            fun_est = 0.5 * float(p.c @ x) - 0.5 * float(Ax @ lam)
-            if self.record_history:
-                history.append({"iteration": it, "gap": gap, "dual_residual": dual_res, "min_slack": float(s.min())})
-            dual_scale, gap_scale = 1.0 + float(x.abs().max()), max(1.0, abs(fun_est))
-            if dual_res <= self.tol * dual_scale and m * gap <= self.tol * gap_scale:
-                status, message, nit = SolverStatus.SOLVED, f"converged in {it} iterations", it
-                break
-            dual_ok = dual_res <= PRECISION_SLACK * self.tol * dual_scale
-            gap_ok = m * gap <= PRECISION_SLACK * self.tol * gap_scale
-            if stop_when is not None and stop_when(x):
-                status, message, nit = SolverStatus.SOLVED, f"stopping rule met at iteration {it}", it
-                break
-            if it == self.max_iter:
-                nit = it
-                message = (f"ran the paper schedule's K={it} fixed-step iterations (gap {gap:.2e}, dual residual {dual_res:.2e})"
-                           if paper else f"reached max_iter={it} (gap {gap:.2e}, dual residual {dual_res:.2e})")
-                break
-            w = s / lam
-            if paper:
-                q = PAPER_CENTERING * gap / s - lam
-                step = self._newton_step(p, _SchurSystem(p.M, w), w, q, Ahrd, hrd, rp)
-                if step is None:
-                    status, message, nit = self._numerical_stop(it, dual_ok, gap_ok)
-                    break
-                dx, dlam, ds = step
-                tau = max(FRACTION_TO_BOUNDARY, 1.0 - gap)
-                alpha_p = min(self.eta_theta, _fraction_to_boundary(s, ds, tau))
-                alpha_d = min(self.eta_lambda, _fraction_to_boundary(lam, dlam, tau))
-            else:
-                step = self._mehrotra_step(p, _SchurSystem(p.M, w), s, lam, w, gap, Ahrd, hrd, rp)
-                if step is None:
-                    status, message, nit = self._numerical_stop(it, dual_ok, gap_ok)
-                    break
-                dx, dlam, ds, alpha_p = step
-                alpha_d = alpha_p
-            if not paper and alpha_p < STALL_STEP and dual_ok and gap_ok:
-                status, message, nit = SolverStatus.SOLVED, (
-                    f"stalled at the limit of numerical precision at iteration {it}, "
-                    f"within {PRECISION_SLACK:g} x tol (gap {gap:.2e})"), it
-                break
-            x_new, lam_new = x + alpha_p * dx, lam + alpha_d * dlam
-            if not (_all_finite(x_new) and _all_finite(lam_new)):
-                status, message, nit = self._numerical_stop(it, dual_ok, gap_ok)
-                break
-            if self.record_history:
-                history[-1].update(alpha_primal=alpha_p, alpha_dual=alpha_d)
-            x, lam, s = x_new, lam_new, s + alpha_p * ds
-            Ax = p.A @ x
-        return _CoreOutcome(x, lam, status, nit, message, history)
+        cols = torch.cat([x_start[:, None], p.z[:, None], p.Y], dim=1)
+        reduced = ReducedProblem(
+            M=p.M.cpu().numpy(), b=p.b.cpu().numpy(), A_start=(p.A @ x_start).cpu().numpy(), Az=p.Az.cpu().numpy(),
+            c_start=float(p.c @ x_start), c_z=float(p.c @ p.z),
+            col_norms=torch.linalg.vector_norm(cols, dim=0).cpu().numpy())
 
-    @staticmethod
-    def _numerical_stop(it: int, dual_ok: bool, gap_ok: bool) -> tuple[SolverStatus, str, int]:
-        """Status when the Newton system breaks down: solved-at-precision if nearly optimal."""
-        if dual_ok and gap_ok:
-            return (SolverStatus.SOLVED,
-                    f"reached the limit of numerical precision at iteration {it} within {PRECISION_SLACK:g} x tol", it)
-        return SolverStatus.NUMERICAL_ERROR, f"singular Newton system or non-finite step at iteration {it}", it
+        def expand(alpha: float, beta: float, u: np.ndarray) -> torch.Tensor:
+            return alpha * x_start + beta * p.z + p.Y @ torch.from_numpy(u).to(p.Y)
+
+        paper = self.schedule == "paper"
+        out = iterate(reduced, self.tol, self.max_iter, paper=paper, eta_theta=self.eta_theta,
+                      eta_lambda=self.eta_lambda, record_history=self.record_history,
+                      stop_when=None if stop_when is None else (lambda a, b_, u: stop_when(expand(a, b_, u))))
+        x = expand(out.alpha, out.beta, out.u)
+        lam = torch.from_numpy(out.lam).to(p.Y)
+        return _CoreOutcome(x, lam, _STATUS[out.status], out.nit, out.message, out.history)
 
     # ------------------------------------------------------------------ result
     def _finish(self, hessian, c, A, b, x, lam_kept, kept, row_norm, status, message, nit, phase1_nit,

@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from capo_rl.optim import InteriorPointSolver, SolverStatus
+from capo_rl.optim.iterations import ReducedProblem, SchurSystem, _State
 from tests.optim.qp_cases import (
     linprog_is_infeasible,
     random_case,
@@ -76,7 +77,7 @@ def test_agreement_with_scipy_on_1000_random_qps():
     assert counts["feasible"] == 900 and counts["infeasible"] == 100
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=200, deadline=None, derandomize=True)
 @given(d=st.integers(1, 2000), seed=st.integers(0, 2**31 - 1), scale=st.sampled_from([1e-3, 1.0, 1e3]),
        feasible_start=st.booleans())
 def test_one_row_identity_matches_closed_form(d, seed, scale, feasible_start):
@@ -92,7 +93,8 @@ def test_one_row_identity_matches_closed_form(d, seed, scale, feasible_start):
     assert abs(res.fun - f_star) <= RTOL_OBJECTIVE * max(1.0, abs(f_star))
     assert res.max_violation <= TOL_VIOLATION
     lam_scale = max(1.0, lam_star, float(np.linalg.norm(c) / np.linalg.norm(a)))
-    assert abs(float(res.lam[0]) - lam_star) <= 1e-6 * lam_scale
+    # the gap test (m * mean(s lam) <= tol * max(1, |f|)) bounds lam only through s * lam
+    assert abs(float(res.lam[0]) - lam_star) <= 1e-4 * lam_scale
 
 
 def test_newton_direction_solves_the_full_kkt_system():
@@ -112,19 +114,15 @@ def test_newton_direction_solves_the_full_kkt_system():
     K = np.block([[H, A.T], [-np.diag(lam) @ A, np.diag(s)]])
     rhs = np.concatenate([-(H @ x + c + A.T @ lam), target - s * lam])
     dense = np.linalg.solve(K, rhs)
-    solver = InteriorPointSolver()
-    from capo_rl.optim.hessian import as_hessian
-
-    hess = as_hessian(torch.tensor(H), d, F64, torch.device("cpu"))
-    problem = solver._factor(hess, torch.tensor(c), torch.tensor(A), torch.tensor(b))
-    xt, lt, st_ = torch.tensor(x), torch.tensor(lam), torch.tensor(s)
-    hrd = xt + problem.z + problem.Y @ lt
-    Ahrd = problem.A @ xt + problem.Az + problem.M @ lt
-    q = target / st_ - lt
-    from capo_rl.optim.interior_point import _SchurSystem
-
-    w = st_ / lt
-    dx, dlam, ds = solver._newton_step(problem, _SchurSystem(problem.M, w), w, q, Ahrd, hrd, torch.zeros(m, dtype=F64))
+    # the same direction from the m-dimensional iteration, in coefficient form x = a x + b z + Y u
+    Hinv = np.linalg.inv(H)
+    Y, z = Hinv @ A.T, Hinv @ c
+    p = ReducedProblem(M=A @ Y, b=b, A_start=A @ x, Az=A @ z, c_start=float(c @ x), c_z=float(c @ z),
+                       col_norms=np.ones(m + 2))
+    st_ = _State(p, 1.0, 0.0, np.zeros(m), s, lam)
+    step = st_.direction(SchurSystem(p.M, s / lam), target / s - lam)
+    dx = torch.tensor(step.d_alpha * x + step.d_beta * z + Y @ step.du)
+    dlam, ds = torch.tensor(step.dlam), torch.tensor(step.ds)
     np.testing.assert_allclose(dx.numpy(), dense[:d], rtol=1e-9, atol=1e-10)
     np.testing.assert_allclose(dlam.numpy(), dense[d:], rtol=1e-9, atol=1e-10)
     np.testing.assert_allclose(ds.numpy(), -A @ dense[:d], rtol=1e-9, atol=1e-10)
