@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PUBLIC_MODULES = ["capo_rl", "capo_rl.optim", "capo_rl.envs", "capo_rl.algos", "capo_rl.benchmarks",
+PUBLIC_MODULES = ["capo_rl", "capo_rl.optim", "capo_rl.objectives", "capo_rl.envs", "capo_rl.algos", "capo_rl.benchmarks",
                   "capo_rl.benchmarks.optimizer_bench"]
 
 

@@ -66,6 +66,7 @@ import torch
 
 from capo_rl.optim.cg import DEFAULT_CG_RTOL
 from capo_rl.optim.hessian import (
+    Dense,
     Hessian,
     HessianSpec,
     NonFiniteHessianError,
@@ -335,7 +336,8 @@ class InteriorPointSolver:
         x = x0 + An.T @ y
         slack = bn - An @ x
         if t < 0 and bool((slack > 0).all()):
-            return x, out.nit, None
+            near, nit2 = self._nearest_interior_point(x0, An, G, r, y, min(margin, 0.5 * float(slack.min())))
+            return near, out.nit + nit2, None
         if out.status is not SolverStatus.SOLVED:
             return x, out.nit, ([], f"phase I neither found a strictly feasible point nor proved infeasibility ({out.message})")
         lam = out.lam[:m] / norms[:m]
@@ -343,6 +345,27 @@ class InteriorPointSolver:
         if not conflict:
             conflict = torch.nonzero(slack <= 0).flatten().tolist()
         return x, out.nit, (conflict, -t)
+
+    def _nearest_interior_point(self, x0, An, G, r, y_feasible, margin: float):
+        """Phase I, stage 2: ``x0 + A^T y`` nearest to ``x0`` with every slack ``>= margin``.
+
+        Solves ``min 1/2 y^T G y  s.t.  G y <= r - margin`` (``||x - x0||^2 = y^T G y``) from the
+        strictly feasible ``y_feasible`` of stage 1, so the recovery step is the shortest one, not
+        wherever stage 1's iterate happened to stop (which matters to the paper schedule, whose
+        K fixed steps hardly move from the start).
+        """
+        m = G.shape[0]
+        norms = torch.linalg.vector_norm(G, dim=1)
+        try:
+            hess = Dense(G + PHASE1_REGULARIZATION * torch.eye(m, dtype=G.dtype, device=G.device))
+        except NotPositiveDefiniteError:  # pragma: no cover - G + rho I is PD for rho > 0
+            return x0 + An.T @ y_feasible, 0
+        problem = self._factor(hess, G.new_zeros(m), G / norms[:, None], (r - margin) / norms)
+        out = InteriorPointSolver(tol=PHASE1_TOL, max_iter=PHASE1_MAX_ITER)._core(problem, y_feasible)
+        x = x0 + An.T @ out.x
+        if out.status is SolverStatus.NUMERICAL_ERROR or not bool(((An @ x) < (r + An @ x0)).all()):
+            return x0 + An.T @ y_feasible, out.nit  # stage 1's point is strictly feasible: keep it
+        return x, out.nit
 
     # ------------------------------------------------------------------ main loop
     def _core(self, p: _Problem, x_start: torch.Tensor, stop_when=None) -> _CoreOutcome:

@@ -51,6 +51,9 @@ FALLBACK_CENTERING = 0.5
 """Centering sigma of the first fall-back direction."""
 PAPER_CENTERING = 0.1
 """sigma for the paper schedule; the paper does not state mu (our choice, a common default)."""
+PAPER_INITIAL_FORCE = 0.1
+"""Paper schedule: initial multipliers are at most this fraction of the objective's pull on the
+rows (the paper does not state lambda_0; our choice, see ``_initial_multipliers``)."""
 PRECISION_SLACK = 100.0
 """When the Newton system breaks down, or steps stall, within this factor of the tolerances,
 the iterate is reported solved (at the limit of precision) rather than a numerical error."""
@@ -208,7 +211,7 @@ def iterate(
     """
     m = p.b.shape[0]
     s0 = p.b - p.A_start
-    state = _State(p, 1.0, 0.0, np.zeros(m), s0, np.ones(m))
+    state = _State(p, 1.0, 0.0, np.zeros(m), s0, _initial_multipliers(p, s0, paper))
     history: list[dict[str, float]] = []
     for it in range(max_iter + 1):
         st = state
@@ -250,6 +253,21 @@ def iterate(
             return _numerical_stop(st, it, near_optimal, history)
         state = new
     raise AssertionError("unreachable")  # pragma: no cover
+
+
+def _initial_multipliers(p: ReducedProblem, s0: np.ndarray, paper: bool) -> np.ndarray:
+    """``lam_0``: ones for Mehrotra's method (it corrects any start within a few iterations).
+
+    The paper schedule moves only ~10% of the way in its K = 10 fixed steps of 0.01, so its
+    start matters and the paper does not give one: we start on the central path,
+    ``lam_i = mu_0 / s_i``, with ``mu_0`` small against the objective's pull on the rows
+    (``PAPER_INITIAL_FORCE`` times ``max |A z| * min s``), so that inactive rows barely push.
+    """
+    if not paper:
+        return np.ones_like(s0)
+    force = float(np.abs(p.Az).max()) if p.Az.size else 0.0
+    mu0 = max(PAPER_INITIAL_FORCE * force * float(s0.min()), np.finfo(float).tiny)
+    return mu0 / s0
 
 
 def _mehrotra(st: _State, schur: SchurSystem, tau: float) -> tuple[_Direction, float] | None:

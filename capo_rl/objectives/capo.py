@@ -1,0 +1,156 @@
+"""CAPO (paper Algorithm 1) and vanilla policy gradient as TorchRL loss modules.
+
+Both read a batch laid out ``[I, T]`` (``I`` trajectories, TorchRL's ``split_trajectories``
+layout with the ``("collector", "mask")`` of valid steps; a batch without it counts every step).
+``forward`` only computes (score-function surrogates and detached diagnostics); the update is
+the explicit :meth:`CAPOLoss.step` / :meth:`PGLoss.step`, which changes the actor's parameters
+and returns the update's diagnostics.
+
+Sign convention (README, "Notation"): the paper minimizes ``J = E[sum gamma^t (1 - P_c)]``; we
+read ``("next", "reward") = P_c``, so ``g = grad J = -grad J_reward``.
+
+Examples:
+    A one-step "press" bandit: reward ``-(a - 2)^2``, cost ``a``, limit ``1``.
+
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from capo_rl.objectives import CAPOLoss, GaussianPolicy
+    >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+    <torch._C.Generator object at ...>
+    >>> policy = GaussianPolicy(obs_dim=1, action_dim=1, hidden=(), init_mean=0.5, init_std=0.3, learn_std=False)
+    >>> loss = CAPOLoss(policy, cost_limit=1.0, delta=0.05, schedule="converged")
+    >>> for _ in range(40):
+    ...     td = TensorDict({"observation": torch.ones(256, 1, 1)}, batch_size=[256, 1])
+    ...     td = policy(td)
+    ...     a = td["action"]
+    ...     td["next"] = TensorDict({"reward": -(a - 2) ** 2, "cost": a}, batch_size=[256, 1])
+    ...     info = loss.step(td)
+    >>> abs(policy.mean_of(torch.ones(1, 1)).item() - 1.0) < 0.05  # the constrained optimum mu = d = 1
+    True
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+
+from capo_rl.objectives.base import PolicyGradientLoss, cost_limits, detached_gaussian
+from capo_rl.objectives.functional import assign_flat_params, fisher_vector_product, flat_params, mean_kl
+from capo_rl.optim import InteriorPointSolver, SolverStatus
+
+PAPER_DELTA = 0.05
+"""Imitation (KL) bound delta of eq. 16-17 (paper Sec. VI-B)."""
+PAPER_GAMMA = 0.99
+"""Discount; the paper does not state it for its T-step episodes (a common default)."""
+FISHER_FLOOR = 1e-12
+"""``g^T F g`` below this means ``g`` is (numerically) zero: no step (eq. 17 guard)."""
+
+
+class CAPOLoss(PolicyGradientLoss):
+    """Constraint-aware policy optimization (paper Algorithm 1) as a TorchRL loss module.
+
+    One :meth:`step` per batch of ``I`` trajectories:
+
+    1. ``g`` and ``p_i`` by the score-function estimator (eq. 4, 18), ``phi_i = J_Ci - d_i`` (eq. 19);
+    2. ``eta = sqrt(2 delta / g^T F g)`` (eq. 17) with one Fisher-vector product (eq. 15);
+    3. the step ``D`` from ``min eta g^T D + 1/2 ||D||^2  s.t.  P D <= -phi`` (eq. 20), solved by
+       :class:`capo_rl.optim.InteriorPointSolver` (``paper`` schedule: K = 10 fixed steps of 0.01,
+       eq. 26; or ``converged``). If ``theta_n`` violates a constraint (``phi_i >= 0``) the solver's
+       phase I finds a strictly feasible step first: the recovery step.
+
+    Args:
+        actor_network: a probabilistic actor with ``get_dist`` (e.g. :class:`GaussianPolicy`).
+        cost_limit: ``d_i``, one number per constraint (the cost's trailing dimension).
+        delta: imitation bound (paper: 0.05).
+        gamma: discount of returns and costs.
+        schedule: ``"paper"`` or ``"converged"`` (see :mod:`capo_rl.optim`).
+        estimator: ``"return"`` (paper eq. 4) or ``"reward_to_go"``.
+        baseline: subtract the batch-mean return (variance reduction; off in the paper).
+        solver: a configured solver; overrides ``schedule``.
+    """
+
+    def __init__(self, actor_network: TensorDictModule, cost_limit: float | Sequence[float],
+                 delta: float = PAPER_DELTA, gamma: float = PAPER_GAMMA, schedule: str = "paper",
+                 estimator: str = "return", baseline: bool = False, solver: InteriorPointSolver | None = None):
+        super().__init__(actor_network, gamma, estimator, baseline)
+        if not (delta > 0 and math.isfinite(delta)):
+            raise ValueError(f"delta={delta!r} must be a positive finite number")
+        self.register_buffer("cost_limit", cost_limits(cost_limit))
+        self.delta = delta
+        self.solver = solver or InteriorPointSolver(schedule=schedule)
+
+    def step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """One CAPO update of the actor's parameters from a batch; returns its diagnostics.
+
+        Diagnostics: ``eta``, ``gFg`` (``g^T F g``), ``lambda`` and ``phi`` (per constraint),
+        ``cost_value``, ``step_norm``, ``kl`` (measured after the step), ``recovery`` (the start
+        violated a constraint) and ``solver_status`` / ``solver_message`` (non-tensor).
+        """
+        params = self.params_list
+        theta_n = flat_params(params)
+        g, P, J_C, dist, mask = self._gradients(tensordict)
+        limits = self.cost_limit.to(g)
+        if P.shape[0] != limits.numel():
+            raise ValueError(f"the batch has {P.shape[0]} cost signal(s) but cost_limit has {limits.numel()} value(s)")
+        phi = J_C.to(g) - limits
+        old = detached_gaussian(dist)
+        gFg = float(g @ fisher_vector_product(lambda: mean_kl(old, self.actor_network.get_dist(tensordict), mask),
+                                              params, g))
+        if not math.isfinite(gFg) or not math.isfinite(float(g.norm())):
+            return self._report(eta=0.0, gFg=gFg, phi=phi, J_C=J_C, status="NUMERICAL_ERROR",
+                                message="g or g^T F g is not finite: no step taken", step=None, old=old,
+                                td=tensordict, mask=mask)
+        eta = math.sqrt(2.0 * self.delta / gFg) if gFg > FISHER_FLOOR else 0.0
+        res = self.solver.solve_qp(1.0, eta * g, P, -phi, x0=torch.zeros_like(g))
+        usable = res.status in (SolverStatus.SOLVED, SolverStatus.ITERATION_LIMIT) and bool(torch.isfinite(res.x).all())
+        if usable:
+            assign_flat_params(params, theta_n + res.x)
+        message = res.message if usable else f"{res.message}: no step taken"
+        return self._report(eta=eta, gFg=gFg, phi=phi, J_C=J_C, status=res.status.name, message=message,
+                            step=res.x if usable else None, old=old, td=tensordict, mask=mask,
+                            lam=res.lam, recovery=bool((phi >= 0).any()))
+
+    def _report(self, eta, gFg, phi, J_C, status, message, step, old, td, mask, lam=None, recovery=False):
+        with torch.no_grad():
+            kl = mean_kl(old, self.actor_network.get_dist(td), mask)
+        out = TensorDict({"eta": torch.tensor(eta), "gFg": torch.tensor(gFg), "phi": phi.detach().float(),
+                          "cost_value": J_C.float(),
+                          "lambda": (torch.zeros_like(phi) if lam is None else lam).detach().float(),
+                          "step_norm": torch.tensor(0.0 if step is None else float(step.norm())),
+                          "kl": kl.detach(), "recovery": torch.tensor(recovery)}, batch_size=[])
+        out.set_non_tensor("solver_status", status)
+        out.set_non_tensor("solver_message", message)
+        return out
+
+
+class PGLoss(PolicyGradientLoss):
+    """Vanilla policy gradient with a constant rate (the paper's "vanilla RL"): ``theta <- theta - lr g``.
+
+    Costs are read (and reported) but ignored by the update, as in the paper's baseline.
+    """
+
+    def __init__(self, actor_network: TensorDictModule, lr: float = 0.01, gamma: float = PAPER_GAMMA,
+                 estimator: str = "return", baseline: bool = False):
+        super().__init__(actor_network, gamma, estimator, baseline)
+        if not (lr > 0 and math.isfinite(lr)):
+            raise ValueError(f"lr={lr!r} must be a positive finite number")
+        self.lr = lr
+
+    def step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """One vanilla gradient step; returns ``step_norm`` and ``cost_value``."""
+        params = self.params_list
+        theta_n = flat_params(params)
+        g, _, J_C, _, _ = self._gradients(tensordict)
+        if not bool(torch.isfinite(g).all()):
+            out = TensorDict({"step_norm": torch.tensor(0.0), "cost_value": J_C.float()}, batch_size=[])
+            out.set_non_tensor("solver_status", "NUMERICAL_ERROR")
+            return out
+        assign_flat_params(params, theta_n - self.lr * g)
+        out = TensorDict({"step_norm": torch.tensor(self.lr * float(g.norm())), "cost_value": J_C.float()},
+                         batch_size=[])
+        out.set_non_tensor("solver_status", "SOLVED")
+        return out

@@ -1,0 +1,166 @@
+"""CAPO and vanilla PG against oracles: analytic Fisher, closed-form eq. 20 step, the press bandit."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from capo_rl.objectives import CAPOLoss, GaussianPolicy, PGLoss
+from capo_rl.objectives.functional import fisher_vector_product, flat_params, mean_kl
+from capo_rl.optim import conjugate_gradient
+
+# the one-step "press" bandit: reward -(a - A_STAR)^2 rises with a up to A_STAR; cost = a; limit D
+A_STAR, LIMIT, SIGMA = 2.0, 1.0, 0.3
+"""Unconstrained optimum mu = 2; with E[cost] = mu <= 1 the constrained optimum is mu = 1."""
+
+
+def press_batch(policy: GaussianPolicy, n: int) -> TensorDict:
+    with torch.no_grad():  # a rollout, as a collector runs it
+        td = policy(TensorDict({"observation": torch.ones(n, 1, 1)}, batch_size=[n, 1]))
+    a = td["action"]
+    td["next"] = TensorDict({"reward": -(a - A_STAR) ** 2, "cost": a}, batch_size=[n, 1])
+    return td
+
+
+def press_policy(init_mean: float = 0.5) -> GaussianPolicy:
+    return GaussianPolicy(obs_dim=1, action_dim=1, hidden=(), init_mean=init_mean, init_std=SIGMA, learn_std=False)
+
+
+def mean_action(policy: GaussianPolicy) -> float:
+    return policy.mean_of(torch.ones(1, 1)).item()
+
+
+def test_fisher_vector_product_equals_the_analytic_fisher():
+    """Linear-Gaussian policy mu = W s + b, learnable log sigma: F is known in closed form."""
+    torch.manual_seed(0)
+    obs_dim, act_dim, n = 3, 2, 64
+    policy = GaussianPolicy(obs_dim, act_dim, hidden=(), init_mean=0.0, init_std=0.7, learn_std=True)
+    with torch.no_grad():
+        policy.module[0].module.mean[0].weight.normal_()
+    obs = torch.randn(n, obs_dim)
+    td = policy(TensorDict({"observation": obs}, batch_size=[n]))
+    params = [p for p in policy.parameters() if p.requires_grad]  # log_std, W, b
+    sigma = 0.7
+    d = sum(p.numel() for p in params)
+    # analytic Fisher, parameter order (log_std [act], W [act, obs] row-major, b [act])
+    F = np.zeros((d, d))
+    F[:act_dim, :act_dim] = 2.0 * np.eye(act_dim)  # log-sigma block of a Gaussian
+    feats = np.concatenate([obs.numpy(), np.ones((n, 1))], axis=1)  # [s, 1] for (W, b)
+    S = feats.T @ feats / n
+    for j in range(act_dim):
+        idx = [act_dim + j * obs_dim + k for k in range(obs_dim)] + [act_dim + act_dim * obs_dim + j]
+        F[np.ix_(idx, idx)] = S / sigma**2
+    old = policy.get_dist(td)
+    old = torch.distributions.Independent(torch.distributions.Normal(old.base_dist.loc.detach(),
+                                                                     old.base_dist.scale.detach()), 1)
+    for j in range(d):
+        e = torch.zeros(d)
+        e[j] = 1.0
+        col = fisher_vector_product(lambda: mean_kl(old, policy.get_dist(td)), params, e)
+        np.testing.assert_allclose(col.numpy(), F[:, j], rtol=1e-5, atol=1e-6)
+
+
+def test_conjugate_gradient_solves_to_tolerance():
+    rng = np.random.default_rng(0)
+    B = rng.normal(size=(50, 50))
+    A = torch.tensor(B @ B.T + 0.5 * np.eye(50))
+    b = torch.tensor(rng.normal(size=50))
+    res = conjugate_gradient(lambda v: A @ v, b, rtol=1e-12, max_iter=500)
+    assert res.converged
+    assert float(torch.linalg.vector_norm(A @ res.x - b) / torch.linalg.vector_norm(b)) <= 1e-12
+    np.testing.assert_allclose(res.x.numpy(), np.linalg.solve(A.numpy(), b.numpy()), rtol=1e-8)
+
+
+@pytest.mark.parametrize("init_mean", [0.5, 1.3], ids=["feasible", "recovery"])
+def test_capo_step_equals_the_closed_form_of_eq_20(init_mean):
+    """One constraint, h = 1/2||theta||^2: D = -eta g - lam p, lam = max(0, (p.(-eta g) + phi) / p.p)."""
+    torch.manual_seed(1)
+    policy = press_policy(init_mean)
+    loss = CAPOLoss(policy, cost_limit=LIMIT, delta=0.05, gamma=1.0, schedule="converged")
+    td = press_batch(policy, 64)
+    theta_n = flat_params(loss.params_list).double().numpy()  # (W, b) of mu = W s + b, s = 1
+    a = td["action"].reshape(-1).double().numpy()
+    mu = init_mean
+    score = np.stack([(a - mu) / SIGMA**2, (a - mu) / SIGMA**2], axis=1)  # d log pi / d(W, b) at s = 1
+    reward, cost = -(a - A_STAR) ** 2, a
+    g = -(score * reward[:, None]).mean(0)  # gradient of the minimized J = -J_reward (eq. 4)
+    p = (score * cost[:, None]).mean(0)
+    phi = cost.mean() - LIMIT
+    F = np.full((2, 2), 1.0 / SIGMA**2)  # Fisher of N(W + b, sigma^2) in (W, b)
+    eta = math.sqrt(2 * 0.05 / (g @ F @ g))
+    lam = max(0.0, (p @ (-eta * g) + phi) / (p @ p))
+    D = -eta * g - lam * p
+    info = loss.step(td)
+    theta = flat_params(loss.params_list).double().numpy()
+    np.testing.assert_allclose(theta - theta_n, D, rtol=1e-5, atol=1e-7)
+    assert abs(float(info["eta"]) - eta) <= 1e-5 * eta
+    assert bool(info["recovery"]) == (phi >= 0)
+    if phi >= 0:  # the recovery step lands on the linearized boundary
+        assert abs(p @ (theta - theta_n) + phi) <= 1e-5
+
+
+def test_set_keys_renames_the_read_entries():
+    torch.manual_seed(2)
+    policy = press_policy()
+    loss = CAPOLoss(policy, cost_limit=LIMIT, schedule="converged")
+    loss.set_keys(reward="quality", cost="force_cost")
+    td = press_batch(policy, 32)
+    td["next"] = TensorDict({"quality": td["next", "reward"], "force_cost": td["next", "cost"]}, batch_size=[32, 1])
+    out = loss(td)
+    assert ("next", "quality") in loss.in_keys and ("next", "force_cost") in loss.in_keys
+    assert torch.allclose(out["cost_value"], td["next", "force_cost"].mean().reshape(1))
+    with pytest.raises(ValueError, match="not an accepted tensordict key"):
+        loss.set_keys(bogus="x")
+
+
+def test_forward_does_not_change_parameters():
+    policy = press_policy()
+    loss = CAPOLoss(policy, cost_limit=LIMIT)
+    before = flat_params(loss.params_list).clone()
+    out = loss(press_batch(policy, 16))
+    assert torch.equal(before, flat_params(loss.params_list))
+    assert {"loss_objective", "loss_cost_0", "return_mean", "cost_value"} <= set(out.keys())
+
+
+def test_bad_settings_raise():
+    policy = press_policy()
+    with pytest.raises(ValueError, match="delta=-1"):
+        CAPOLoss(policy, cost_limit=LIMIT, delta=-1)
+    with pytest.raises(ValueError, match="estimator='gae'"):
+        CAPOLoss(policy, cost_limit=LIMIT, estimator="gae")
+    with pytest.raises(ValueError, match="cost_limit=nan"):
+        CAPOLoss(policy, cost_limit=float("nan"))
+    with pytest.raises(ValueError, match="lr=0"):
+        PGLoss(policy, lr=0)
+
+
+@pytest.mark.parametrize("schedule", ["converged", "paper"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_capo_learns_the_constrained_optimum_of_the_press_bandit(schedule, seed):
+    torch.manual_seed(seed)
+    policy = press_policy()
+    loss = CAPOLoss(policy, cost_limit=LIMIT, delta=0.05, gamma=1.0, schedule=schedule, baseline=True)
+    iterations = 40 if schedule == "converged" else 80  # the paper's 10 steps of 1% move ~10% per update
+    history = []
+    for _ in range(iterations):
+        loss.step(press_batch(policy, 256))
+        history.append(mean_action(policy))
+    tail = np.array(history[-10:])
+    assert abs(tail.mean() - LIMIT) <= 0.05 * LIMIT, history[-10:]  # within 5% of mu* = 1
+    assert tail.max() <= LIMIT * 1.05
+    assert max(history) <= LIMIT * 1.1  # never far over the limit on the way
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_vanilla_pg_with_a_large_rate_crosses_the_limit(seed):
+    """The paper's Fig. 9 contrast: the unconstrained update heads for mu = 2, through the limit."""
+    torch.manual_seed(seed)
+    policy = press_policy()
+    loss = PGLoss(policy, lr=0.02, gamma=1.0)
+    for _ in range(40):
+        loss.step(press_batch(policy, 64))
+    assert mean_action(policy) > 1.5 * LIMIT
