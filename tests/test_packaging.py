@@ -8,7 +8,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PUBLIC_MODULES = ["capo_rl", "capo_rl.optim", "capo_rl.objectives", "capo_rl.envs", "capo_rl.algos", "capo_rl.benchmarks",
-                  "capo_rl.benchmarks.optimizer_bench"]
+                  "capo_rl.benchmarks.optimizer_bench", "capo_rl.benchmarks.update_cost_bench"]
 
 
 def test_wheel_install_imports_every_public_module(tmp_path):

@@ -145,12 +145,13 @@ class PGLoss(PolicyGradientLoss):
         params = self.params_list
         theta_n = flat_params(params)
         g, _, J_C, _, _ = self._gradients(tensordict)
-        if not bool(torch.isfinite(g).all()):
-            out = TensorDict({"step_norm": torch.tensor(0.0), "cost_value": J_C.float()}, batch_size=[])
-            out.set_non_tensor("solver_status", "NUMERICAL_ERROR")
-            return out
-        assign_flat_params(params, theta_n - self.lr * g)
-        out = TensorDict({"step_norm": torch.tensor(self.lr * float(g.norm())), "cost_value": J_C.float()},
-                         batch_size=[])
-        out.set_non_tensor("solver_status", "SOLVED")
+        theta = theta_n - self.lr * g
+        finite = bool(torch.isfinite(theta).all())
+        if finite:  # a constant rate can overflow the parameters: refuse that step, say so
+            assign_flat_params(params, theta)
+        out = TensorDict({"step_norm": torch.tensor(self.lr * float(g.norm()) if finite else 0.0),
+                          "cost_value": J_C.float()}, batch_size=[])
+        out.set_non_tensor("solver_status", "SOLVED" if finite else "NUMERICAL_ERROR")
+        out.set_non_tensor("solver_message", "gradient step taken" if finite else
+                           f"lr * g is not finite (|g| = {float(g.norm()):.3g}): no step taken")
         return out

@@ -14,24 +14,7 @@ from capo_rl.objectives.functional import fisher_vector_product, flat_params, me
 from capo_rl.optim import conjugate_gradient
 
 # the one-step "press" bandit: reward -(a - A_STAR)^2 rises with a up to A_STAR; cost = a; limit D
-A_STAR, LIMIT, SIGMA = 2.0, 1.0, 0.3
-"""Unconstrained optimum mu = 2; with E[cost] = mu <= 1 the constrained optimum is mu = 1."""
-
-
-def press_batch(policy: GaussianPolicy, n: int) -> TensorDict:
-    with torch.no_grad():  # a rollout, as a collector runs it
-        td = policy(TensorDict({"observation": torch.ones(n, 1, 1)}, batch_size=[n, 1]))
-    a = td["action"]
-    td["next"] = TensorDict({"reward": -(a - A_STAR) ** 2, "cost": a}, batch_size=[n, 1])
-    return td
-
-
-def press_policy(init_mean: float = 0.5) -> GaussianPolicy:
-    return GaussianPolicy(obs_dim=1, action_dim=1, hidden=(), init_mean=init_mean, init_std=SIGMA, learn_std=False)
-
-
-def mean_action(policy: GaussianPolicy) -> float:
-    return policy.mean_of(torch.ones(1, 1)).item()
+from tests.objectives.press_bandit import A_STAR, LIMIT, SIGMA, mean_action, press_batch, press_policy
 
 
 def test_fisher_vector_product_equals_the_analytic_fisher():
@@ -164,3 +147,12 @@ def test_vanilla_pg_with_a_large_rate_crosses_the_limit(seed):
     for _ in range(40):
         loss.step(press_batch(policy, 64))
     assert mean_action(policy) > 1.5 * LIMIT
+
+
+def test_vanilla_pg_refuses_a_step_that_overflows_the_parameters():
+    policy = press_policy()
+    loss = PGLoss(policy, lr=1e300, gamma=1.0)
+    before = flat_params(loss.params_list).clone()
+    info = loss.step(press_batch(policy, 16))
+    assert info["solver_status"] == "NUMERICAL_ERROR" and "not finite" in info["solver_message"]
+    assert torch.equal(before, flat_params(loss.params_list))

@@ -10,28 +10,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from capo_rl.objectives import GaussianPolicy
 from capo_rl.objectives.functional import flat_params
 from capo_rl.objectives.ppo_lag import PPOLagLoss
-
-A_STAR, LIMIT, SIGMA = 2.0, 1.0, 0.3
-"""Unconstrained optimum mu = 2; with E[cost] = mu <= 1 the constrained optimum is mu = 1 (lambda* = 2)."""
-
-
-def press_batch(policy: GaussianPolicy, n: int) -> TensorDict:
-    with torch.no_grad():  # a rollout, as a collector runs it (writes "action_log_prob")
-        td = policy(TensorDict({"observation": torch.ones(n, 1, 1)}, batch_size=[n, 1]))
-    a = td["action"]
-    td["next"] = TensorDict({"reward": -(a - A_STAR) ** 2, "cost": a}, batch_size=[n, 1])
-    return td
-
-
-def press_policy(init_mean: float = 0.5) -> GaussianPolicy:
-    return GaussianPolicy(obs_dim=1, action_dim=1, hidden=(), init_mean=init_mean, init_std=SIGMA, learn_std=False)
-
-
-def mean_action(policy: GaussianPolicy) -> float:
-    return policy.mean_of(torch.ones(1, 1)).item()
+from tests.objectives.press_bandit import A_STAR, LIMIT, SIGMA, mean_action, press_batch, press_policy
 
 
 def test_forward_is_pure():

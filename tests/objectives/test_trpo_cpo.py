@@ -13,7 +13,7 @@ from capo_rl.objectives.cpo import CPOCase, CPOLoss, cpo_subproblem
 from capo_rl.objectives.functional import flat_params
 from capo_rl.objectives.trpo import TRPOLoss
 from capo_rl.objectives.trust_region import importance_surrogate
-from tests.objectives.test_capo import LIMIT, mean_action, press_batch, press_policy
+from tests.objectives.press_bandit import LIMIT, mean_action, press_batch, press_policy
 
 DELTA = 0.05
 H_NP = np.array([[3.0, 0.5, 0.2], [0.5, 2.0, 0.3], [0.2, 0.3, 1.0]])  # a small explicit SPD "Fisher"

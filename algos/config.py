@@ -1,0 +1,191 @@
+"""The training configuration: one typed dataclass, per-algorithm overrides and ``key=value`` parsing.
+
+A run is resolved in three layers, later ones winning: the :class:`TrainConfig` defaults (the
+paper's settings where it states them), the small per-algorithm dicts in :data:`ALGO_OVERRIDES`,
+and the user's ``key=value`` overrides (:func:`apply_overrides`). :func:`config_for` does all three.
+
+Examples:
+    >>> from capo_rl.algos.config import config_for
+    >>> cfg = config_for("capo", "capo_rl/PendulumCost-v0", ["hidden=32,32", "baseline=true", "max_episode_steps=50"])
+    >>> cfg.hidden, cfg.baseline, cfg.max_episode_steps, cfg.trajectories_per_iteration
+    ((32, 32), True, 50, 5)
+    >>> config_for("pg", "Pendulum-v1", ["lr=oops"])
+    Traceback (most recent call last):
+    ...
+    ValueError: bad value for lr: 'oops' is not a float
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Union
+
+ALGOS = ("capo", "pg", "trpo", "cpo", "ppo_lag")
+"""Algorithm names the trainer knows (see ``capo_rl.algos.trainer.LOSS_REGISTRY``)."""
+LOGGERS = ("csv", "wandb", "tensorboard")
+"""Optional metric sinks; ``metrics.jsonl`` is always written."""
+SCHEDULES = ("paper", "converged")
+"""Interior-point schedules of :class:`capo_rl.optim.InteriorPointSolver` (CAPO only)."""
+ESTIMATORS = ("return", "reward_to_go")
+"""Score-function weights, as in :data:`capo_rl.objectives.base.ESTIMATORS`."""
+GENERIC_COST_LIMIT = 0.5
+"""Default ``d`` on the discounted episode cost ``J_C``: a placeholder for generic envs, not a
+paper value; set ``cost_limit=`` per environment (its scale depends on the env's cost)."""
+DEFAULT_RUNS_DIR = "runs"
+"""Parent of the default run directory ``runs/<algo>_<env>_s<seed>``."""
+_TRUE = ("1", "true", "yes", "on")
+_FALSE = ("0", "false", "no", "off")
+_NONE = ("none", "null")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run needs; the resolved copy is saved as ``config.json``.
+
+    Attributes:
+        algo: one of :data:`ALGOS`.
+        env: a Gymnasium id (``module:Env-v0`` ids too) or a TorchRL env factory ``module:function``.
+        seed: seeds torch, numpy, Python's ``random`` and the env.
+        iterations: ``N``, policy updates (one batch each).
+        trajectories_per_iteration: ``I``, full episodes per update (paper: 5).
+        max_episode_steps: episode length ``T``; ``None`` = the env's registered time limit.
+        cost_limit: ``d`` on ``J_C`` = the mean *discounted* episode cost (what the losses constrain);
+            :data:`GENERIC_COST_LIMIT` by default.
+        gamma: discount of returns and costs.
+        delta: KL / imitation bound (CAPO, TRPO, CPO; paper: 0.05).
+        schedule: CAPO's interior-point schedule, one of :data:`SCHEDULES`.
+        lr: learning rate (PG's constant step; PPO-Lag's optimizer).
+        hidden: hidden-layer widths of the policy mean (paper: a five-layer ReLU MLP = four hidden layers).
+        init_mean: constant initial policy mean.
+        init_std: initial policy standard deviation.
+        baseline: subtract the batch-mean return (off in the paper).
+        estimator: one of :data:`ESTIMATORS` (paper: ``return``).
+        out: run directory; ``None`` = ``runs/<algo>_<env>_s<seed>``.
+        overwrite: allow writing into an existing non-empty run directory.
+        loggers: metric sinks from :data:`LOGGERS` (``wandb`` runs offline unless ``WANDB_MODE`` is set).
+    """
+
+    algo: str
+    env: str
+    seed: int = 0
+    iterations: int = 100
+    trajectories_per_iteration: int = 5
+    max_episode_steps: int | None = None
+    cost_limit: float = GENERIC_COST_LIMIT
+    gamma: float = 0.99
+    delta: float = 0.05
+    schedule: str = "paper"
+    lr: float = 0.01
+    hidden: tuple[int, ...] = (64, 64, 64, 64)
+    init_mean: float = 0.0
+    init_std: float = 1.0
+    baseline: bool = False
+    estimator: str = "return"
+    out: str | None = None
+    overwrite: bool = False
+    loggers: tuple[str, ...] = field(default=("csv",))
+
+    def __post_init__(self) -> None:
+        _check_choice("algo", self.algo, ALGOS)
+        _check_choice("schedule", self.schedule, SCHEDULES)
+        _check_choice("estimator", self.estimator, ESTIMATORS)
+        for name in self.loggers:
+            _check_choice("loggers", name, LOGGERS)
+        for name in ("iterations", "trajectories_per_iteration"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)!r} must be >= 1")
+        if self.max_episode_steps is not None and self.max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps={self.max_episode_steps!r} must be >= 1 or None")
+        if not self.env:
+            raise ValueError("env must be a Gymnasium id or a 'module:function' TorchRL env factory")
+
+    @property
+    def run_dir(self) -> str:
+        """``out``, or the default ``runs/<algo>_<env>_s<seed>`` (``/`` and ``:`` in the id become ``-``)."""
+        if self.out is not None:
+            return self.out
+        env = self.env.replace("/", "-").replace(":", "-")
+        return f"{DEFAULT_RUNS_DIR}/{self.algo}_{env}_s{self.seed}"
+
+    def to_dict(self) -> dict[str, Any]:
+        """The resolved config as JSON-ready values (``out`` filled in)."""
+        d = dataclasses.asdict(self)
+        d["out"] = self.run_dir
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+ALGO_OVERRIDES: Mapping[str, Mapping[str, Any]] = {
+    "capo": {},
+    "pg": {},
+    "trpo": {},
+    "cpo": {},
+    # PPO-Lag steps an Adam-style optimizer: a smaller rate than PG's plain 0.01 gradient step
+    "ppo_lag": {"lr": 3e-4},
+}
+"""Per-algorithm deviations from the shared :class:`TrainConfig` defaults (user overrides win)."""
+
+
+def _check_choice(name: str, value: Any, allowed: Iterable[Any]) -> None:
+    allowed = tuple(allowed)
+    if value not in allowed:
+        raise ValueError(f"{name}={value!r} is not one of {allowed}")
+
+
+def _field_types() -> dict[str, Any]:
+    return typing.get_type_hints(TrainConfig)
+
+
+def _parse(name: str, text: str, tp: Any) -> Any:
+    """``text`` as a value of the annotation ``tp`` (int, float, bool, str, ``X | None``, ``tuple[X, ...]``)."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (Union, types.UnionType):
+        if text.strip().lower() in _NONE and type(None) in args:
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _parse(name, text, inner)
+    if origin is tuple:
+        items = [s.strip() for s in text.split(",") if s.strip()]
+        return tuple(_parse(name, s, args[0]) for s in items)
+    if tp is bool:
+        low = text.strip().lower()
+        if low in _TRUE or low in _FALSE:
+            return low in _TRUE
+        raise ValueError(f"bad value for {name}: {text!r} is not a bool (true/false)")
+    if tp in (int, float):
+        try:
+            return tp(text)
+        except ValueError:
+            raise ValueError(f"bad value for {name}: {text!r} is not a{'n' if tp is int else ''} {tp.__name__}") from None
+    return text
+
+
+def apply_overrides(cfg: TrainConfig, overrides: Iterable[str]) -> TrainConfig:
+    """A copy of ``cfg`` with ``key=value`` strings applied, each value parsed with its field's type.
+
+    Raises:
+        ValueError: (one line) for a malformed item, an unknown key (listing the allowed keys)
+            or a value that does not parse or validate.
+    """
+    types_ = _field_types()
+    changes: dict[str, Any] = {}
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep:
+            raise ValueError(f"override {item!r} is not key=value; allowed keys: {', '.join(types_)}")
+        if key not in types_:
+            raise ValueError(f"unknown config key {key!r}; allowed keys: {', '.join(types_)}")
+        changes[key] = _parse(key, value, types_[key])
+    return dataclasses.replace(cfg, **changes)
+
+
+def config_for(algo: str, env: str, overrides: Iterable[str] = (), **fields: Any) -> TrainConfig:
+    """Defaults, then :data:`ALGO_OVERRIDES` for ``algo``, then ``fields``, then ``key=value`` overrides."""
+    _check_choice("algo", algo, ALGOS)
+    cfg = TrainConfig(algo=algo, env=env)
+    cfg = dataclasses.replace(cfg, **{**ALGO_OVERRIDES[algo], **fields})
+    return apply_overrides(cfg, overrides)

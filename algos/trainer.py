@@ -1,0 +1,279 @@
+"""The on-policy trainer: ``train(cfg)`` collects ``I`` full episodes, calls ``loss.step`` and logs, ``N`` times.
+
+Read :func:`train` top to bottom; everything it calls is defined above it, in the order it is used.
+
+Run directory ``cfg.run_dir``:
+
+* ``config.json``: the resolved :class:`~capo_rl.algos.config.TrainConfig`;
+* ``metrics.jsonl`` and ``metrics.csv`` (with the ``csv`` logger): one row per iteration. Row ``n``
+  describes the batch collected by ``pi_n`` *before* update ``n``. ``return_mean`` / ``cost_mean``
+  are *undiscounted* per-episode sums averaged over the ``I`` episodes (the numbers to compare
+  across algorithms); ``cost_discounted_mean`` is the discounted ``J_C`` the losses constrain, and
+  ``feasible`` is ``cost_discounted_mean <= cost_limit``. The loss's diagnostics follow as ``algo/<name>``;
+* ``summary.json``: final return and cost (the last batch), the best feasible return, total
+  frames and wall time.
+
+Time-limit truncation is not termination: every episode that ends (by either) counts as complete,
+the ``[I, T]`` mask covers exactly its steps, and ``terminated_frac`` reports how many really
+terminated. The Monte-Carlo losses here never bootstrap, so truncation needs no value correction.
+"""
+
+from __future__ import annotations
+
+import csv
+import importlib
+import importlib.util
+import inspect
+import json
+import os
+import random
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector
+from torchrl.collectors.utils import split_trajectories
+from tqdm.auto import tqdm
+
+from capo_rl.algos.config import TrainConfig
+from capo_rl.algos.envs import COST_KEY, make_env
+from capo_rl.objectives import GaussianPolicy
+
+LOSS_REGISTRY: Mapping[str, tuple[str, str]] = {
+    "capo": ("capo_rl.objectives.capo", "CAPOLoss"),
+    "pg": ("capo_rl.objectives.capo", "PGLoss"),
+    "trpo": ("capo_rl.objectives.trpo", "TRPOLoss"),
+    "cpo": ("capo_rl.objectives.cpo", "CPOLoss"),
+    "ppo_lag": ("capo_rl.objectives.ppo_lag", "PPOLagLoss"),
+}
+"""algo -> (module, class), imported lazily so a missing baseline only breaks its own algorithm."""
+LOSS_OPTIONS = ("cost_limit", "delta", "gamma", "schedule", "lr", "estimator", "baseline")
+"""Config fields passed to a loss constructor as keywords, each only if the constructor accepts it."""
+WANDB_PROJECT = "capo-rl"
+"""wandb project name (runs are offline unless WANDB_MODE is set)."""
+OPTIONAL_LOGGER_PACKAGES = {"wandb": "wandb", "tensorboard": "tensorboard"}
+"""logger -> the package it needs (``csv`` needs none)."""
+ALGO_PREFIX = "algo/"
+"""Prefix of the loss diagnostics in the metric rows."""
+
+
+# ---------------------------------------------------------------------------- setup
+class AlgorithmUnavailableError(RuntimeError):
+    """The loss module registered for an algorithm cannot be imported (not written yet, or broken)."""
+
+
+def check_run_dir(cfg: TrainConfig) -> Path:
+    """``cfg.run_dir``; refuse (one line) an existing non-empty one unless ``cfg.overwrite``. Creates nothing."""
+    run_dir = Path(cfg.run_dir)
+    if run_dir.exists() and any(run_dir.iterdir()) and not cfg.overwrite:
+        raise FileExistsError(f"run directory {str(run_dir)!r} exists and is not empty (pass overwrite=true to reuse it)")
+    return run_dir
+
+
+def create_run_dir(run_dir: Path, cfg: TrainConfig) -> None:
+    """Create ``run_dir`` with ``config.json``, clearing a reused one's metric files (no mixing of two runs' rows)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    for name in ("metrics.jsonl", "metrics.csv", "summary.json"):
+        (run_dir / name).unlink(missing_ok=True)
+    (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+
+
+def check_loggers(cfg: TrainConfig) -> None:
+    """Fail fast (one line) when an optional logger's package is not installed."""
+    for name, package in OPTIONAL_LOGGER_PACKAGES.items():
+        if name in cfg.loggers and importlib.util.find_spec(package) is None:
+            raise ValueError(f"logger {name!r} needs the {package!r} package: pip install {package}")
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python's ``random``, numpy and torch (the env is seeded by :func:`make_env`)."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def load_loss_class(algo: str) -> type:
+    """The loss class registered for ``algo``; a one-line error naming it when its module is missing."""
+    module_name, class_name = LOSS_REGISTRY[algo]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as err:
+        raise AlgorithmUnavailableError(f"algorithm {algo!r} is not available: cannot import {module_name} ({err})") from err
+    if not hasattr(module, class_name):
+        raise AlgorithmUnavailableError(f"algorithm {algo!r} is not available: {module_name} has no {class_name}")
+    return getattr(module, class_name)
+
+
+def make_loss(cfg: TrainConfig, actor: GaussianPolicy) -> Any:
+    """``cls(actor, **options)`` with the :data:`LOSS_OPTIONS` that ``cls`` accepts (TRPO takes no cost_limit)."""
+    cls = load_loss_class(cfg.algo)
+    accepted = inspect.signature(cls).parameters
+    return cls(actor, **{name: getattr(cfg, name) for name in LOSS_OPTIONS if name in accepted})
+
+
+# ---------------------------------------------------------------------------- per iteration
+def take_episodes(rollout: TensorDictBase, count: int) -> TensorDictBase:
+    """The first ``count`` episodes of a rollout as a ``[count, T]`` batch with ``("collector", "mask")``.
+
+    The rollout holds ``count * T`` frames from a fresh reset and every episode lasts at most ``T``
+    steps, so its first ``count`` episodes are always complete; any further (early-terminated
+    extras and a cut-off tail) are dropped.
+    """
+    batch = split_trajectories(rollout)
+    if batch.shape[0] < count:
+        raise RuntimeError(f"collected {batch.shape[0]} episodes, expected at least {count}")
+    return batch[:count]
+
+
+def episode_stats(batch: TensorDictBase, gamma: float) -> dict[str, float]:
+    """Undiscounted per-episode return and cost sums (means over episodes), discounted cost, lengths."""
+    mask = batch.get(("collector", "mask")).float()
+    reward = batch.get(("next", "reward")).reshape(mask.shape) * mask
+    cost = batch.get(("next", COST_KEY)).reshape(mask.shape) * mask
+    discount = gamma ** torch.arange(mask.shape[1], dtype=torch.float32)
+    length = mask.sum(1)
+    last = (length.long() - 1).clamp_min(0).unsqueeze(1)
+    terminated = batch.get(("next", "terminated")).reshape(mask.shape).gather(1, last)
+    return {"return_mean": reward.sum(1).mean().item(),
+            "cost_mean": cost.sum(1).mean().item(),
+            "cost_discounted_mean": (cost * discount).sum(1).mean().item(),
+            "episode_length_mean": length.mean().item(),
+            "terminated_frac": terminated.float().mean().item()}
+
+
+def flatten_diagnostics(diag: TensorDictBase, prefix: str = ALGO_PREFIX) -> dict[str, Any]:
+    """``loss.step``'s TensorDict as flat JSON-ready values: scalars, ``name_i`` per vector entry, strings."""
+    out: dict[str, Any] = {}
+    for key, value in _leaves(diag.to_dict(), ""):
+        name = prefix + key
+        if isinstance(value, torch.Tensor):
+            flat = value.detach().cpu().reshape(-1)
+            if flat.numel() == 1:
+                out[name] = flat.item()
+            else:
+                out.update({f"{name}_{i}": v for i, v in enumerate(flat.tolist())})
+        else:
+            out[name] = value if isinstance(value, (str, int, float, bool)) or value is None else str(value)
+    return out
+
+
+def _leaves(d: Mapping[str, Any], stem: str):
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            yield from _leaves(v, f"{stem}{k}/")
+        else:
+            yield f"{stem}{k}", v
+
+
+class MetricWriter:
+    """``metrics.jsonl`` (always) plus the configured loggers: ``csv``, ``wandb`` (offline by default), ``tensorboard``."""
+
+    def __init__(self, run_dir: Path, cfg: TrainConfig):
+        self.run_dir = run_dir
+        self.rows: list[dict[str, Any]] = []
+        self._jsonl = (run_dir / "metrics.jsonl").open("w")
+        self._csv = "csv" in cfg.loggers
+        self._wandb = self._tb = None
+        if "wandb" in cfg.loggers:
+            os.environ.setdefault("WANDB_MODE", "offline")  # never upload unless the user asked for it
+            import wandb
+
+            self._wandb = wandb.init(project=WANDB_PROJECT, dir=str(run_dir), config=cfg.to_dict(),
+                                     name=run_dir.name, reinit=True)
+        if "tensorboard" in cfg.loggers:
+            from torch.utils.tensorboard import SummaryWriter  # needs tensorboard: see check_loggers
+
+            self._tb = SummaryWriter(log_dir=str(run_dir / "tensorboard"))
+
+    def write(self, row: dict[str, Any]) -> None:
+        """Append one row everywhere (the CSV is rewritten, so its header is the union of the rows' keys)."""
+        self.rows.append(row)
+        self._jsonl.write(json.dumps(row) + "\n")
+        self._jsonl.flush()
+        if self._csv:
+            fields = list(dict.fromkeys(k for r in self.rows for k in r))
+            with (self.run_dir / "metrics.csv").open("w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=fields)
+                writer.writeheader()
+                writer.writerows(self.rows)
+        numeric = {k: float(v) for k, v in row.items() if isinstance(v, (int, float))}
+        if self._wandb is not None:
+            self._wandb.log(numeric, step=row["iteration"])
+        if self._tb is not None:
+            for k, v in numeric.items():
+                self._tb.add_scalar(k, v, global_step=row["iteration"])
+
+    def close(self) -> None:
+        self._jsonl.close()
+        if self._wandb is not None:
+            self._wandb.finish()
+        if self._tb is not None:
+            self._tb.close()
+
+
+def summarize(rows: list[dict[str, Any]], wall_time_s: float) -> dict[str, Any]:
+    """Final return and cost (last batch), best feasible return (``None`` if never feasible), frames, time."""
+    feasible = [r["return_mean"] for r in rows if r["feasible"]]
+    last = rows[-1] if rows else {}
+    return {"iterations": len(rows),
+            "final_return": last.get("return_mean"),
+            "final_cost": last.get("cost_mean"),
+            "final_cost_discounted": last.get("cost_discounted_mean"),
+            "best_feasible_return": max(feasible) if feasible else None,
+            "total_frames": last.get("frames", 0),
+            "wall_time_s": wall_time_s}
+
+
+# ---------------------------------------------------------------------------- the loop
+def train(cfg: TrainConfig) -> dict[str, Any]:
+    """Train ``cfg.algo`` on ``cfg.env`` for ``cfg.iterations`` updates; returns ``summary.json``'s content."""
+    run_dir = check_run_dir(cfg)  # fail fast, before any work
+    check_loggers(cfg)
+    seed_everything(cfg.seed)
+
+    env, horizon = make_env(cfg.env, cfg.max_episode_steps, seed=cfg.seed)
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    action_dim = env.action_spec.shape[-1]
+    actor = GaussianPolicy(obs_dim, action_dim, hidden=cfg.hidden, init_mean=cfg.init_mean, init_std=cfg.init_std)
+    loss = make_loss(cfg, actor)
+    create_run_dir(run_dir, cfg)  # only once the env and the loss exist: a bad config leaves no directory
+
+    # I full episodes per batch: a reset at each batch, I*T frames, episodes capped at T steps
+    frames_per_batch = cfg.trajectories_per_iteration * horizon
+    collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=cfg.iterations * frames_per_batch,
+                          reset_at_each_iter=True, max_frames_per_traj=horizon,
+                          auto_register_policy_transforms=False)  # the actor needs no env transforms
+    writer = MetricWriter(run_dir, cfg)
+    start = time.perf_counter()
+    progress = tqdm(total=cfg.iterations, desc=f"{cfg.algo} {cfg.env}", unit="it")
+    try:
+        collect_start = time.perf_counter()
+        for iteration, rollout in enumerate(collector):
+            batch = take_episodes(rollout, cfg.trajectories_per_iteration)
+            collect_time = time.perf_counter() - collect_start
+            stats = episode_stats(batch, cfg.gamma)
+
+            update_start = time.perf_counter()
+            diagnostics = loss.step(batch)
+            update_time = time.perf_counter() - update_start
+
+            row = {"iteration": iteration, "frames": (iteration + 1) * frames_per_batch, **stats,
+                   "cost_limit": cfg.cost_limit, "feasible": stats["cost_discounted_mean"] <= cfg.cost_limit,
+                   "wall_time_s": time.perf_counter() - start, "collect_time_s": collect_time,
+                   "update_time_s": update_time, **flatten_diagnostics(diagnostics)}
+            writer.write(row)
+            progress.update(1)
+            progress.set_postfix(ret=f"{stats['return_mean']:.3g}", cost=f"{stats['cost_mean']:.3g}")
+            collect_start = time.perf_counter()
+    finally:
+        progress.close()
+        collector.shutdown()
+        writer.close()
+
+    summary = summarize(writer.rows, time.perf_counter() - start)
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary

@@ -1,0 +1,190 @@
+"""The trainer, its config, env construction and the ``capo-rl`` CLI, on tiny runs."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.collectors import Collector
+from torchrl.envs import EnvBase
+
+from capo_rl.algos import trainer
+from capo_rl.algos.config import TrainConfig, apply_overrides, config_for
+from capo_rl.algos.envs import make_env
+from capo_rl.algos.trainer import take_episodes, train
+from capo_rl.cli import main
+
+TINY_ID = "TinyCost-v0"
+"""A 1-D task registered by this module, made as ``tests.algos.test_trainer:TinyCost-v0``."""
+TINY_HORIZON = 6
+TINY_TERMINATE_AT = 1.5
+"""TinyCost terminates (a real termination, not a time limit) once ``|x|`` exceeds this."""
+TINY = ["iterations=3", "trajectories_per_iteration=2", "max_episode_steps=20", "hidden=16"]
+REQUIRED = {"iteration", "frames", "return_mean", "cost_mean", "cost_limit", "wall_time_s", "update_time_s"}
+
+
+class TinyCostEnv(gym.Env):
+    """``x <- x + a``; reward ``-x^2``, cost ``|a|`` in ``info``; terminates when ``|x| > 1.5``."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = float(self.np_random.uniform(-0.5, 0.5))
+        return np.array([self.x], np.float32), {}
+
+    def step(self, action):
+        a = float(np.clip(action, -1.0, 1.0)[0])
+        self.x += a
+        obs = np.array([self.x], np.float32)
+        return obs, -self.x ** 2, abs(self.x) > TINY_TERMINATE_AT, False, {"cost": abs(a)}
+
+
+if TINY_ID not in gym.registry:
+    gym.register(TINY_ID, entry_point=TinyCostEnv, max_episode_steps=TINY_HORIZON)
+
+
+def _cfg(algo: str, tmp_path, *extra: str) -> TrainConfig:
+    return config_for(algo, "capo_rl/PendulumCost-v0", [*TINY, f"out={tmp_path / algo}", *extra])
+
+
+# ---------------------------------------------------------------------------- config
+def test_overrides_parse_with_field_types():
+    cfg = apply_overrides(TrainConfig(algo="capo", env="x"),
+                          ["seed=3", "gamma=0.9", "baseline=true", "hidden=32,32", "max_episode_steps=none",
+                           "loggers=csv,wandb", "hidden=8", "out=runs/a"])
+    assert (cfg.seed, cfg.gamma, cfg.baseline, cfg.hidden, cfg.max_episode_steps, cfg.loggers, cfg.out) == \
+        (3, 0.9, True, (8,), None, ("csv", "wandb"), "runs/a")
+    assert apply_overrides(cfg, ["hidden="]).hidden == ()  # a linear policy
+
+
+def test_algo_overrides_sit_under_user_overrides():
+    assert config_for("ppo_lag", "x").lr != TrainConfig(algo="ppo_lag", env="x").lr
+    assert config_for("ppo_lag", "x", ["lr=0.5"]).lr == 0.5
+
+
+@pytest.mark.parametrize(("item", "match"), [
+    ("nope=1", r"unknown config key 'nope'; allowed keys: algo, env, seed"),
+    ("seed=1.5", "bad value for seed"),
+    ("baseline=maybe", "bad value for baseline"),
+    ("schedule=fast", "schedule='fast' is not one of"),
+    ("seed", "is not key=value"),
+])
+def test_bad_overrides_raise_one_line(item, match):
+    with pytest.raises(ValueError, match=match) as err:
+        apply_overrides(TrainConfig(algo="capo", env="x"), [item])
+    assert "\n" not in str(err.value)
+
+
+# ---------------------------------------------------------------------------- envs
+def test_pendulum_cost_env_writes_next_cost():
+    env, horizon = make_env("capo_rl/PendulumCost-v0", max_episode_steps=5, seed=0)
+    td = env.rollout(5)
+    assert horizon == 5 and td["next", "cost"].shape == (5, 1)
+    assert set(td["next", "cost"].unique().tolist()) <= {0.0, 1.0}
+
+
+def tiny_torchrl_env() -> EnvBase:
+    """A TorchRL env factory (``module:function``) for :func:`make_env`."""
+    return make_env(f"{__name__}:{TINY_ID}")[0]
+
+
+def test_module_env_id_keeps_early_terminated_episodes_whole():
+    env, horizon = make_env(f"{__name__}:{TINY_ID}", seed=0)
+    assert horizon == TINY_HORIZON
+    push = TensorDictModule(torch.ones_like, in_keys=["observation"], out_keys=["action"])  # a = 1: |x| > 1.5 soon
+    collector = Collector(env, push, frames_per_batch=2 * horizon, total_frames=2 * horizon, reset_at_each_iter=True,
+                          max_frames_per_traj=horizon, auto_register_policy_transforms=False)
+    batch = take_episodes(next(iter(collector)), 2)
+    collector.shutdown()
+    lengths = batch["collector", "mask"].sum(1)
+    assert batch.shape[0] == 2 and bool((lengths < horizon).all())
+    last = batch["next", "terminated"].squeeze(-1)[torch.arange(2), lengths - 1]
+    assert bool(last.all()) and not bool(batch["next", "truncated"].any())
+
+
+def test_torchrl_factory_env_needs_a_horizon():
+    with pytest.raises(ValueError, match="pass max_episode_steps"):
+        make_env(f"{__name__}:tiny_torchrl_env")
+    env, horizon = make_env(f"{__name__}:tiny_torchrl_env", max_episode_steps=3, seed=0)
+    td = env.rollout(10, break_when_any_done=False)
+    assert horizon == 3 and td["next", "cost"].shape == (10, 1) and bool(td["next", "done"][2])
+
+
+def test_missing_cost_in_info_is_a_clear_error():
+    with pytest.raises(KeyError, match="returned no info"):
+        make_env("Pendulum-v1", max_episode_steps=3)[0].rollout(3)
+
+
+# ---------------------------------------------------------------------------- runs
+@pytest.mark.parametrize("algo", ["capo", "pg"])
+def test_tiny_run_writes_the_run_directory(algo, tmp_path):
+    summary = train(_cfg(algo, tmp_path))
+    run = tmp_path / algo
+    assert {p.name for p in run.iterdir()} >= {"config.json", "metrics.jsonl", "metrics.csv", "summary.json"}
+    config = json.loads((run / "config.json").read_text())
+    assert config["algo"] == algo and config["hidden"] == [16] and config["out"] == str(run)
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [0, 1, 2] and [r["frames"] for r in rows] == [40, 80, 120]
+    for r in rows:
+        assert r.keys() >= REQUIRED and r["algo/solver_status"] and any(k.startswith("algo/") for k in r)
+        assert r["episode_length_mean"] == 20 and r["terminated_frac"] == 0.0  # time limit is truncation
+    with (run / "metrics.csv").open() as f:
+        assert [int(r["iteration"]) for r in csv.DictReader(f)] == [0, 1, 2]
+    assert json.loads((run / "summary.json").read_text()) == summary
+    assert summary["total_frames"] == 120 and summary["final_return"] == rows[-1]["return_mean"]
+
+
+def test_refuses_to_overwrite_a_non_empty_run_dir(tmp_path):
+    (tmp_path / "pg").mkdir()
+    (tmp_path / "pg" / "keep.txt").write_text("x")
+    with pytest.raises(FileExistsError, match="exists and is not empty") as err:
+        train(_cfg("pg", tmp_path))
+    assert "\n" not in str(err.value)
+    train(_cfg("pg", tmp_path, "iterations=1", "overwrite=true"))
+    assert len((tmp_path / "pg" / "metrics.jsonl").read_text().splitlines()) == 1
+
+
+def test_module_env_id_trains(tmp_path):
+    cfg = config_for("capo", f"{__name__}:{TINY_ID}", ["iterations=2", "trajectories_per_iteration=3", "hidden=",
+                                                        f"out={tmp_path / 'tiny'}", "cost_limit=2"])
+    summary = train(cfg)
+    rows = [json.loads(line) for line in (tmp_path / "tiny" / "metrics.jsonl").read_text().splitlines()]
+    assert summary["iterations"] == 2 and all(r["episode_length_mean"] <= TINY_HORIZON for r in rows)
+
+
+def test_unavailable_algorithm_names_it(tmp_path, monkeypatch):
+    monkeypatch.setitem(trainer.LOSS_REGISTRY, "cpo", ("capo_rl.objectives.not_written_yet", "CPOLoss"))
+    with pytest.raises(trainer.AlgorithmUnavailableError, match="algorithm 'cpo' is not available") as err:
+        train(_cfg("cpo", tmp_path))
+    assert "\n" not in str(err.value) and not (tmp_path / "cpo").exists()
+
+
+# ---------------------------------------------------------------------------- CLI
+def test_cli_train(tmp_path, capsys):
+    out = tmp_path / "cli"
+    assert main(["train", "--algo", "pg", "--env", "capo_rl/PendulumCost-v0", "--out", str(out), *TINY]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["run_dir"] == str(out)
+    assert main(["train", "--algo", "pg", "--env", "capo_rl/PendulumCost-v0", "--out", str(out), *TINY]) == 2
+    assert "exists and is not empty" in capsys.readouterr().err
+    assert main(["train", "--algo", "pg", "--env", "x", "bogus=1"]) == 2
+    assert "unknown config key 'bogus'" in capsys.readouterr().err
+
+
+def test_cli_help(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["train", "--help"])
+    assert exit_.value.code == 0 and "key=value" in capsys.readouterr().out
+
+
+def test_missing_logger_package_fails_before_any_work(tmp_path, monkeypatch):
+    monkeypatch.setitem(trainer.OPTIONAL_LOGGER_PACKAGES, "tensorboard", "no_such_tensorboard_package")
+    with pytest.raises(ValueError, match="logger 'tensorboard' needs"):
+        train(_cfg("pg", tmp_path, "loggers=csv,tensorboard"))
+    assert not (tmp_path / "pg").exists()
