@@ -33,3 +33,25 @@ def press_policy(init_mean: float = 0.5) -> GaussianPolicy:
 def mean_action(policy: GaussianPolicy) -> float:
     """The policy mean mu."""
     return policy.mean_of(torch.ones(1, 1)).item()
+
+
+HORIZON = 5
+"""The multi-step variant: T = 5 presses per episode, episode cost limit HORIZON * LIMIT (gamma = 1),
+so the constrained optimum is again mu* = LIMIT at every step."""
+
+
+def press_episodes(policy: GaussianPolicy, n: int, horizon: int = HORIZON) -> TensorDict:
+    """``n`` episodes of ``horizon`` presses, ``[n, horizon]``, with a ``("collector", "mask")``.
+
+    The observation is the normalized time ``t / horizon`` (a Markov state); the last steps of every
+    other episode are masked out (shorter episodes, as ``split_trajectories`` pads them).
+    """
+    t = torch.arange(horizon, dtype=torch.float32).expand(n, horizon) / horizon
+    with torch.no_grad():
+        td = policy(TensorDict({"observation": t.unsqueeze(-1)}, batch_size=[n, horizon]))
+    a = td["action"]
+    td["next"] = TensorDict({"reward": -(a - A_STAR) ** 2, "cost": a}, batch_size=[n, horizon])
+    mask = torch.ones(n, horizon, dtype=torch.bool)
+    mask[1::2, horizon - 1:] = False
+    td["collector", "mask"] = mask
+    return td
