@@ -236,7 +236,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     seed_everything(cfg.seed)
 
     env, horizon = make_env(cfg.env, cfg.max_episode_steps, seed=cfg.seed)
-    obs_dim = env.observation_spec["observation"].shape[-1]
+    obs_dim = tuple(env.observation_spec["observation"].shape)  # a vector or an image: the policy flattens
     action_dim = env.action_spec.shape[-1]
     actor = GaussianPolicy(obs_dim, action_dim, hidden=cfg.hidden, init_mean=cfg.init_mean, init_std=cfg.init_std)
     loss = make_loss(cfg, actor)

@@ -8,6 +8,12 @@ Examples:
     >>> td = pi(TensorDict({"observation": torch.zeros(4, 3)}, batch_size=[4]))
     >>> td["action"].shape, round(pi.mean_of(torch.zeros(1, 3)).item(), 6)  # constant initial policy
     (torch.Size([4, 1]), 0.5)
+
+    On images (a batch of 1 x 8 x 8 frames), flattened into the MLP:
+
+    >>> img = GaussianPolicy(obs_dim=(1, 8, 8), action_dim=1, hidden=(32,), init_mean=0.5)
+    >>> img(TensorDict({"observation": torch.rand(5, 2, 1, 8, 8)}, batch_size=[5, 2]))["action"].shape
+    torch.Size([5, 2, 1])
 """
 
 from __future__ import annotations
@@ -24,11 +30,12 @@ from torchrl.modules import IndependentNormal, ProbabilisticActor
 class _MeanStd(nn.Module):
     """An MLP mean (ReLU hidden layers) and a state-independent log standard deviation."""
 
-    def __init__(self, obs_dim: int, action_dim: int, hidden: Sequence[int], init_mean: float, init_std: float,
-                 learn_std: bool):
+    def __init__(self, obs_shape: tuple[int, ...], action_dim: int, hidden: Sequence[int], init_mean: float,
+                 init_std: float, learn_std: bool):
         super().__init__()
-        layers: list[nn.Module] = []
-        width = obs_dim
+        # an image (e.g. the 1 x H x W B-mode frame) is flattened: the paper's policy is an MLP on it
+        layers: list[nn.Module] = [nn.Flatten(start_dim=-len(obs_shape))] if len(obs_shape) > 1 else []
+        width = math.prod(obs_shape)
         for h in hidden:
             layers += [nn.Linear(width, h), nn.ReLU()]
             width = h
@@ -48,7 +55,8 @@ class GaussianPolicy(ProbabilisticActor):
     """``a ~ N(mu(s), diag(sigma^2))`` with an MLP ``mu`` and a learnable (or fixed) ``log sigma``.
 
     Args:
-        obs_dim: observation size (flattened).
+        obs_dim: observation size, or its shape (e.g. ``(1, 128, 128)`` for an image, flattened
+            into the MLP as in the paper's five-layer ReLU MLP on the ultrasound image).
         action_dim: action size.
         hidden: hidden-layer widths (the paper's five-layer ReLU MLP: four hidden layers).
         init_mean: constant initial mean (zero last-layer weights).
@@ -57,14 +65,15 @@ class GaussianPolicy(ProbabilisticActor):
         obs_key: observation key.
     """
 
-    def __init__(self, obs_dim: int, action_dim: int, hidden: Sequence[int] = (64, 64, 64, 64),
+    def __init__(self, obs_dim: int | Sequence[int], action_dim: int, hidden: Sequence[int] = (64, 64, 64, 64),
                  init_mean: float = 0.0, init_std: float = 1.0, learn_std: bool = True,
                  obs_key: str = "observation"):
-        if obs_dim < 1 or action_dim < 1:
-            raise ValueError(f"obs_dim={obs_dim} and action_dim={action_dim} must be >= 1")
+        obs_shape = (int(obs_dim),) if isinstance(obs_dim, int) else tuple(int(n) for n in obs_dim)
+        if not obs_shape or min(obs_shape) < 1 or action_dim < 1:
+            raise ValueError(f"obs_dim={obs_dim} and action_dim={action_dim} must be >= 1 (obs_dim may be a shape)")
         if not init_std > 0:
             raise ValueError(f"init_std={init_std!r} must be > 0")
-        net = TensorDictModule(_MeanStd(obs_dim, action_dim, hidden, init_mean, init_std, learn_std),
+        net = TensorDictModule(_MeanStd(obs_shape, action_dim, hidden, init_mean, init_std, learn_std),
                                in_keys=[obs_key], out_keys=["loc", "scale"])
         super().__init__(net, in_keys=["loc", "scale"], out_keys=["action"], distribution_class=IndependentNormal,
                          return_log_prob=True, default_interaction_type=InteractionType.RANDOM)
