@@ -38,7 +38,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 
-from capo_rl.objectives.base import PolicyGradientLoss, cost_limits, detached_gaussian
+from capo_rl.objectives.base import GAE_LAMBDA, PolicyGradientLoss, cost_limits, detached_gaussian
 from capo_rl.objectives.functional import assign_flat_params, fisher_vector_product, flat_params, mean_kl
 from capo_rl.optim import InteriorPointSolver, SolverStatus
 
@@ -68,15 +68,20 @@ class CAPOLoss(PolicyGradientLoss):
         delta: imitation bound (paper: 0.05).
         gamma: discount of returns and costs.
         schedule: ``"paper"`` or ``"converged"`` (see :mod:`capo_rl.optim`).
-        estimator: ``"return"`` (paper eq. 4) or ``"reward_to_go"``.
+        estimator: ``"return"`` (paper eq. 4), ``"reward_to_go"`` or ``"gae"`` (learned critics).
         baseline: subtract the batch-mean return (variance reduction; off in the paper).
         solver: a configured solver; overrides ``schedule``.
+        value_network, cost_value_network, gae_lambda: the critics and lambda of ``estimator="gae"``
+            (see :class:`~capo_rl.objectives.base.PolicyGradientLoss`); the critics are fitted after each step.
     """
 
     def __init__(self, actor_network: TensorDictModule, cost_limit: float | Sequence[float],
                  delta: float = PAPER_DELTA, gamma: float = PAPER_GAMMA, schedule: str = "paper",
-                 estimator: str = "return", baseline: bool = False, solver: InteriorPointSolver | None = None):
-        super().__init__(actor_network, gamma, estimator, baseline)
+                 estimator: str = "return", baseline: bool = False, solver: InteriorPointSolver | None = None,
+                 value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
+                 gae_lambda: float = GAE_LAMBDA):
+        super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,
+                         cost_value_network=cost_value_network, gae_lambda=gae_lambda)
         if not (delta > 0 and math.isfinite(delta)):
             raise ValueError(f"delta={delta!r} must be a positive finite number")
         self.register_buffer("cost_limit", cost_limits(cost_limit))
@@ -93,6 +98,7 @@ class CAPOLoss(PolicyGradientLoss):
         params = self.params_list
         theta_n = flat_params(params)
         g, P, J_C, dist, mask = self._gradients(tensordict)
+        self.fit_values(tensordict)  # after the gradients, which use the old critics
         limits = self.cost_limit.to(g)
         if P.shape[0] != limits.numel():
             raise ValueError(f"the batch has {P.shape[0]} cost signal(s) but cost_limit has {limits.numel()} value(s)")
@@ -134,8 +140,11 @@ class PGLoss(PolicyGradientLoss):
     """
 
     def __init__(self, actor_network: TensorDictModule, lr: float = 0.01, gamma: float = PAPER_GAMMA,
-                 estimator: str = "return", baseline: bool = False):
-        super().__init__(actor_network, gamma, estimator, baseline)
+                 estimator: str = "return", baseline: bool = False,
+                 value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
+                 gae_lambda: float = GAE_LAMBDA):
+        super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,
+                         cost_value_network=cost_value_network, gae_lambda=gae_lambda)
         if not (lr > 0 and math.isfinite(lr)):
             raise ValueError(f"lr={lr!r} must be a positive finite number")
         self.lr = lr
@@ -145,6 +154,7 @@ class PGLoss(PolicyGradientLoss):
         params = self.params_list
         theta_n = flat_params(params)
         g, _, J_C, _, _ = self._gradients(tensordict)
+        self.fit_values(tensordict)  # after the gradient, which uses the old critics
         theta = theta_n - self.lr * g
         finite = bool(torch.isfinite(theta).all())
         if finite:  # a constant rate can overflow the parameters: refuse that step, say so

@@ -40,7 +40,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 
-from capo_rl.objectives.base import cost_limits
+from capo_rl.objectives.base import GAE_LAMBDA, cost_limits
 from capo_rl.objectives.capo import PAPER_GAMMA
 from capo_rl.objectives.trust_region import (
     CURVATURE_FLOOR,
@@ -211,20 +211,25 @@ class CPOLoss(TrustRegionLoss):
         cost_limit: ``d``, one number (the batch must carry one cost signal).
         delta: KL trust-region size (default: CAPO's 0.05).
         gamma: discount of returns and costs.
-        estimator: ``"return"`` or ``"reward_to_go"``.
+        estimator: ``"return"``, ``"reward_to_go"`` or ``"gae"``.
         baseline: subtract the batch-mean return and cost (variance reduction).
         damping: Fisher damping, ``H = F + damping I``.
         cg_iters: conjugate-gradient iterations.
         backtrack_decay: line-search step decay.
         backtrack_steps: line-search tries.
+        value_network, cost_value_network, gae_lambda: the critics and lambda of ``estimator="gae"``
+            (see :class:`~capo_rl.objectives.base.PolicyGradientLoss`); the critics are fitted after each step.
     """
 
     def __init__(self, actor_network: TensorDictModule, cost_limit: float | Sequence[float],
                  delta: float = DEFAULT_DELTA, gamma: float = PAPER_GAMMA, estimator: str = "return",
                  baseline: bool = False, damping: float = DEFAULT_DAMPING, cg_iters: int = DEFAULT_CG_ITERS,
-                 backtrack_decay: float = DEFAULT_BACKTRACK_DECAY, backtrack_steps: int = DEFAULT_BACKTRACK_STEPS):
+                 backtrack_decay: float = DEFAULT_BACKTRACK_DECAY, backtrack_steps: int = DEFAULT_BACKTRACK_STEPS,
+                 value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
+                 gae_lambda: float = GAE_LAMBDA):
         super().__init__(actor_network, gamma, estimator, baseline, delta, damping, cg_iters, backtrack_decay,
-                         backtrack_steps)
+                         backtrack_steps, value_network=value_network,
+                         cost_value_network=cost_value_network, gae_lambda=gae_lambda)
         limits = cost_limits(cost_limit)
         if limits.numel() != 1:
             raise ValueError(f"cost_limit={cost_limit!r}: CPOLoss handles exactly one constraint")

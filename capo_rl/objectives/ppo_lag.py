@@ -42,7 +42,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 
-from capo_rl.objectives.base import PolicyGradientLoss, cost_limits
+from capo_rl.objectives.base import GAE_LAMBDA, PolicyGradientLoss, cost_limits
 from capo_rl.objectives.functional import discounted_returns
 
 CLIP_EPSILON = 0.2
@@ -86,8 +86,10 @@ class PPOLagLoss(PolicyGradientLoss):
         multiplier_lr: rate of the multiplier's projected gradient ascent.
         multiplier_init: initial ``lambda >= 0`` (one number, or one per constraint).
         gamma: discount of returns and costs.
-        estimator: ``"return"`` or ``"reward_to_go"`` (the advantages' estimator).
+        estimator: ``"return"``, ``"reward_to_go"`` or ``"gae"`` (the advantages' estimator).
         baseline: subtract the batch-mean return from every advantage (variance reduction).
+        value_network, cost_value_network, gae_lambda: the critics and lambda of ``estimator="gae"``
+            (see :class:`~capo_rl.objectives.base.PolicyGradientLoss`); the critics are fitted after each step.
     """
 
     @dataclass
@@ -108,8 +110,11 @@ class PPOLagLoss(PolicyGradientLoss):
     def __init__(self, actor_network: TensorDictModule, cost_limit: float | Sequence[float],
                  clip_epsilon: float = CLIP_EPSILON, epochs: int = PPO_EPOCHS, lr: float = PPO_LR,
                  multiplier_lr: float = MULTIPLIER_LR, multiplier_init: float | Sequence[float] = MULTIPLIER_INIT,
-                 gamma: float = GAMMA, estimator: str = "return", baseline: bool = False):
-        super().__init__(actor_network, gamma, estimator, baseline)
+                 gamma: float = GAMMA, estimator: str = "return", baseline: bool = False,
+                 value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
+                 gae_lambda: float = GAE_LAMBDA):
+        super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,
+                         cost_value_network=cost_value_network, gae_lambda=gae_lambda)
         self.clip_epsilon = _positive("clip_epsilon", clip_epsilon)
         if not (isinstance(epochs, int) and not isinstance(epochs, bool) and epochs >= 1):
             raise ValueError(f"epochs={epochs!r} must be an integer >= 1")
@@ -144,8 +149,8 @@ class PPOLagLoss(PolicyGradientLoss):
             raise ValueError(f"the batch has {cost.shape[0]} cost signal(s) but cost_limit has "
                              f"{self.cost_limit.numel()} value(s)")
         lam = self.multiplier.to(reward)
-        A_r = self._weights(reward, mask)
-        A_c = torch.stack([self._weights(c, mask) for c in cost])  # [m, I] or [m, I, T]
+        A_r = self._weights(reward, mask, td)
+        A_c = torch.stack([self._weights(c, mask, td, i) for i, c in enumerate(cost)])  # [m, I] or [m, I, T]
         A = (A_r - torch.einsum("m,m...->...", lam, A_c)) / (1.0 + lam.sum())
         if A.ndim == 1:  # one Psi per trajectory: the same weight on every step
             A = A.unsqueeze(-1).expand(td.batch_size)
@@ -205,6 +210,7 @@ class PPOLagLoss(PolicyGradientLoss):
         """
         mask = self._mask(tensordict)
         A, J_r, J_C = self._advantage(tensordict, mask)
+        self.fit_values(tensordict)  # after the advantages, which use the old critics
         old_log_prob = self._old_log_prob(tensordict)
         status, first_loss = "SOLVED", None
         for _ in range(self.epochs):

@@ -31,7 +31,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 
-from capo_rl.objectives.base import PolicyGradientLoss, detached_gaussian
+from capo_rl.objectives.base import GAE_LAMBDA, PolicyGradientLoss, detached_gaussian
 from capo_rl.objectives.functional import assign_flat_params, fisher_vector_product, flat_params, mean_kl
 from capo_rl.optim import conjugate_gradient
 from capo_rl.optim.cg import CGResult, MatVec
@@ -130,18 +130,23 @@ class TrustRegionLoss(PolicyGradientLoss):
     Args:
         actor_network: a probabilistic actor with ``get_dist`` (a (squashed) Gaussian policy).
         gamma: discount of returns and costs.
-        estimator: ``"return"`` or ``"reward_to_go"``.
+        estimator: ``"return"``, ``"reward_to_go"`` or ``"gae"``.
         baseline: subtract the batch-mean return (variance reduction).
         delta: KL trust-region size.
         damping: ``H = F + damping I``.
         cg_iters: conjugate-gradient iterations.
         backtrack_decay: line-search step decay, in ``(0, 1)``.
         backtrack_steps: line-search tries, ``>= 1``.
+        value_network, cost_value_network, gae_lambda: the critics and lambda of ``estimator="gae"``
+            (see :class:`~capo_rl.objectives.base.PolicyGradientLoss`); the critics are fitted after each step.
     """
 
     def __init__(self, actor_network: TensorDictModule, gamma: float, estimator: str, baseline: bool,
-                 delta: float, damping: float, cg_iters: int, backtrack_decay: float, backtrack_steps: int):
-        super().__init__(actor_network, gamma, estimator, baseline)
+                 delta: float, damping: float, cg_iters: int, backtrack_decay: float, backtrack_steps: int,
+                 value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
+                 gae_lambda: float = GAE_LAMBDA):
+        super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,
+                         cost_value_network=cost_value_network, gae_lambda=gae_lambda)
         if not (delta > 0 and math.isfinite(delta)):
             raise ValueError(f"delta={delta!r} must be a positive finite number")
         if not (damping >= 0 and math.isfinite(damping)):
@@ -171,10 +176,12 @@ class TrustRegionLoss(PolicyGradientLoss):
             return fisher_vector_product(lambda: mean_kl(old, self.actor_network.get_dist(td), mask), params, v,
                                          self.damping)
 
-        return _TrustRegionBatch(g=g, P=P, J_C=J_C, old=old, old_log_prob=old_log_prob, mask=mask,
-                                 reward_weights=self._weights(reward, mask).detach(),
-                                 cost_weights=[self._weights(c, mask).detach() for c in cost],
+        batch = _TrustRegionBatch(g=g, P=P, J_C=J_C, old=old, old_log_prob=old_log_prob, mask=mask,
+                                 reward_weights=self._weights(reward, mask, td).detach(),
+                                 cost_weights=[self._weights(c, mask, td, i).detach() for i, c in enumerate(cost)],
                                  theta_old=flat_params(params), hvp=hvp)
+        self.fit_values(td)  # after the weights, which use the old critics
+        return batch
 
     @torch.no_grad()
     def _evaluate(self, td: TensorDictBase, batch: _TrustRegionBatch) -> tuple[float, list[float], float]:
