@@ -113,12 +113,23 @@ class CAPOLoss(PolicyGradientLoss):
         eta = math.sqrt(2.0 * self.delta / gFg) if gFg > FISHER_FLOOR else 0.0
         res = self.solver.solve_qp(1.0, eta * g, P, -phi, x0=torch.zeros_like(g))
         usable = res.status in (SolverStatus.SOLVED, SolverStatus.ITERATION_LIMIT) and bool(torch.isfinite(res.x).all())
+        step, message, recovery = res.x, res.message, bool((phi >= 0).any())
+        if usable and recovery:
+            # eq. 20 bounds a feasible step through eta (eq. 17), but a recovery step D ~ phi / |p| has no
+            # such bound: keep it inside the same imitation bound, 1/2 D^T F D <= delta (as CPO's
+            # recovery does); later updates finish the recovery
+            dFd = float(step @ fisher_vector_product(
+                lambda: mean_kl(old, self.actor_network.get_dist(tensordict), mask), params, step))
+            if math.isfinite(dFd) and 0.5 * dFd > self.delta:
+                step = step * math.sqrt(2.0 * self.delta / dFd)
+                message = f"{message}; recovery step scaled into the KL bound (1/2 D^T F D was {0.5 * dFd:.3g})"
         if usable:
-            assign_flat_params(params, theta_n + res.x)
-        message = res.message if usable else f"{res.message}: no step taken"
+            assign_flat_params(params, theta_n + step)
+        else:
+            message = f"{res.message}: no step taken"
         return self._report(eta=eta, gFg=gFg, phi=phi, J_C=J_C, status=res.status.name, message=message,
-                            step=res.x if usable else None, old=old, td=tensordict, mask=mask,
-                            lam=res.lam, recovery=bool((phi >= 0).any()))
+                            step=step if usable else None, old=old, td=tensordict, mask=mask,
+                            lam=res.lam, recovery=recovery)
 
     def _report(self, eta, gFg, phi, J_C, status, message, step, old, td, mask, lam=None, recovery=False):
         with torch.no_grad():

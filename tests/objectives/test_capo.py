@@ -77,13 +77,15 @@ def test_capo_step_equals_the_closed_form_of_eq_20(init_mean):
     eta = math.sqrt(2 * 0.05 / (g @ F @ g))
     lam = max(0.0, (p @ (-eta * g) + phi) / (p @ p))
     D = -eta * g - lam * p
+    if phi >= 0:  # recovery: eq. 20's step, scaled into the imitation bound 1/2 D^T F D <= delta
+        D = D * min(1.0, math.sqrt(2 * 0.05 / (D @ F @ D)))
     info = loss.step(td)
     theta = flat_params(loss.params_list).double().numpy()
     np.testing.assert_allclose(theta - theta_n, D, rtol=1e-5, atol=1e-7)
     assert abs(float(info["eta"]) - eta) <= 1e-5 * eta
     assert bool(info["recovery"]) == (phi >= 0)
-    if phi >= 0:  # the recovery step lands on the linearized boundary
-        assert abs(p @ (theta - theta_n) + phi) <= 1e-5
+    if phi >= 0:  # the recovery step moves toward the linearized boundary, within the KL bound
+        assert p @ (theta - theta_n) < 0 and float(info["kl"]) <= 0.05 * 1.05
 
 
 def test_set_keys_renames_the_read_entries():
@@ -156,3 +158,17 @@ def test_vanilla_pg_refuses_a_step_that_overflows_the_parameters():
     info = loss.step(press_batch(policy, 16))
     assert info["solver_status"] == "NUMERICAL_ERROR" and "not finite" in info["solver_message"]
     assert torch.equal(before, flat_params(loss.params_list))
+
+
+def test_capo_steps_a_squashed_policy_within_its_kl_bound():
+    """TanhNormal policies: the KL (on the base Gaussian) and the detached expert both work."""
+    torch.manual_seed(3)
+    policy = GaussianPolicy(obs_dim=1, action_dim=1, hidden=(), init_mean=0.0, init_std=0.5, learn_std=True,
+                            action_bounds=(0.0, 4.0))
+    loss = CAPOLoss(policy, cost_limit=LIMIT, delta=0.05, schedule="converged", baseline=True)
+    for _ in range(5):
+        td = press_batch(policy, 128)
+        assert bool(((td["action"] >= 0) & (td["action"] <= 4)).all())
+        info = loss.step(td)
+        assert info["solver_status"] in ("SOLVED", "ITERATION_LIMIT")
+        assert float(info["kl"]) <= 0.05 * 1.5  # the quadratic model of eq. 14 holds near theta_n
