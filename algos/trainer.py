@@ -25,8 +25,10 @@ import importlib
 import importlib.util
 import inspect
 import json
+import math
 import os
 import random
+import sys
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -248,6 +250,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                           reset_at_each_iter=True, max_frames_per_traj=horizon,
                           auto_register_policy_transforms=False)  # the actor needs no env transforms
     writer = MetricWriter(run_dir, cfg)
+    stopped: str | None = None  # why training ended early, if it did
     start = time.perf_counter()
     progress = tqdm(total=cfg.iterations, desc=f"{cfg.algo} {cfg.env}", unit="it")
     try:
@@ -256,6 +259,12 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             batch = take_episodes(rollout, cfg.trajectories_per_iteration)
             collect_time = time.perf_counter() - collect_start
             stats = episode_stats(batch, cfg.gamma)
+            if not math.isfinite(stats["return_mean"]) or not bool(torch.isfinite(batch["action"]).all()):
+                # a diverged policy (e.g. vanilla PG at too large a rate): stop and say so, never log NaN on
+                stopped = (f"stopped at iteration {iteration}: the policy produced non-finite actions or returns "
+                           "(diverged parameters); see the last rows of metrics.jsonl")
+                print(f"capo-rl: {stopped}", file=sys.stderr)
+                break
 
             update_start = time.perf_counter()
             diagnostics = loss.step(batch)
@@ -275,5 +284,6 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         writer.close()
 
     summary = summarize(writer.rows, time.perf_counter() - start)
+    summary["stopped"] = stopped
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 
 import gymnasium as gym
 import numpy as np
@@ -188,3 +189,11 @@ def test_missing_logger_package_fails_before_any_work(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="logger 'tensorboard' needs"):
         train(_cfg("pg", tmp_path, "loggers=csv,tensorboard"))
     assert not (tmp_path / "pg").exists()
+
+
+def test_a_diverging_policy_stops_training_with_a_reason(tmp_path):
+    """Vanilla PG at a huge constant rate overflows the policy: the run stops, it does not log NaN on."""
+    summary = train(_cfg("pg", tmp_path, "iterations=8", "lr=1e36"))
+    assert summary["stopped"] is not None and "non-finite" in summary["stopped"]
+    rows = [json.loads(line) for line in (tmp_path / "pg" / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) < 8 and all(math.isfinite(r["return_mean"]) for r in rows)
