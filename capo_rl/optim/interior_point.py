@@ -18,15 +18,18 @@ term), gives::
 an ``m x m`` Schur complement. ``H`` is constant, so ``Y = H^{-1} A^T`` and
 ``z = H^{-1} c`` are computed once (closed form for ``h I`` and ``diag(h)``, one
 Cholesky for a dense ``H``, ``m + 1`` conjugate-gradient solves for an operator),
-after which ``H^{-1} r_d = x + z + Y lam`` and each iteration costs ``O(d m + m^3)``.
+after which ``H^{-1} r_d = x + z + Y lam``. Every iterate then stays in the span of
+``x0``, ``z`` and the columns of ``Y``, so the iterations run on ``m + 2`` coefficients
+(:mod:`capo_rl.optim.iterations`): ``O(m^3)`` per iteration, independent of ``d``; the only
+``d``-dependent work is the ``O(d m^2)`` set-up and forming ``x`` once at the end.
 
 Schedules:
 
 * ``converged`` (default): Mehrotra predictor-corrector, fraction-to-boundary
   steps, barrier ``mu`` driven to zero, stop at tolerance.
 * ``paper``: eq. 26, fixed steps ``x += eta_theta dx``, ``lam += eta_lambda dlam``
-  for ``K`` iterations. The paper leaves ``mu`` unspecified; we centre on
-  ``sigma = 0.1`` times the current mean complementarity. Steps are additionally
+  for ``K`` iterations. The paper leaves ``mu`` and ``lam_0`` unspecified; we centre on
+  ``sigma = 0.1`` times the current mean complementarity and start ``lam`` on the central path. Steps are additionally
   capped by the fraction-to-boundary rule, so iterates stay strictly feasible
   (the paper's claim for eq. 26) even when a fixed step would cross a boundary.
 
@@ -34,7 +37,8 @@ A strictly feasible start is needed by both. When ``x0`` is missing or not stric
 feasible, phase I solves, in the row space of ``A``,
 ``min t + rho/2 (||y||^2 + t^2)  s.t.  A (x0 + A^T y) - t <= b,  t >= -margin``
 with the same interior-point core; ``t* >= 0`` proves there is no strictly feasible
-point and its multipliers name the conflicting rows.
+point and its multipliers name the conflicting rows. Otherwise stage 2 returns the point
+nearest ``x0`` whose slacks all exceed a small margin (the shortest recovery step).
 
 Examples:
     Project ``-c`` onto the half-space ``x_0 + x_1 <= 1`` (closed form ``x = -c - lam a``):
