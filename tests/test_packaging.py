@@ -8,7 +8,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PUBLIC_MODULES = ["capo_rl", "capo_rl.optim", "capo_rl.objectives", "capo_rl.envs", "capo_rl.algos", "capo_rl.benchmarks",
-                  "capo_rl.benchmarks.optimizer_bench", "capo_rl.benchmarks.update_cost_bench"]
+                  "capo_rl.benchmarks.optimizer_bench", "capo_rl.benchmarks.update_cost_bench", "capo_rl.envs.xarm6"]
 
 
 def test_wheel_install_imports_every_public_module(tmp_path):
@@ -20,7 +20,8 @@ def test_wheel_install_imports_every_public_module(tmp_path):
                    check=True, cwd=tmp_path)
     code = ("import importlib, capo_rl; "
             f"[importlib.import_module(m) for m in {PUBLIC_MODULES!r}]; "
-            f"assert capo_rl.__file__.startswith({str(site)!r}), capo_rl.__file__; print('ok')")
+            f"assert capo_rl.__file__.startswith({str(site)!r}), capo_rl.__file__; "
+            "import capo_rl.envs.xarm6 as arm; assert arm.ASSET.is_file(), arm.ASSET; print('ok')")  # MJCF shipped
     # -I: isolated mode, so neither the checkout nor the editable install is on sys.path
     env_path = [sys.executable, "-I", "-c", f"import sys; sys.path.insert(0, {str(site)!r}); exec({code!r})"]
     out = subprocess.run(env_path, check=True, cwd=tmp_path, capture_output=True, text=True)
