@@ -113,9 +113,14 @@ def test_module_env_id_keeps_early_terminated_episodes_whole():
 def test_torchrl_factory_env_needs_a_horizon():
     with pytest.raises(ValueError, match="pass max_episode_steps"):
         make_env(f"{__name__}:tiny_torchrl_env")
+    torch.manual_seed(0)  # env.rollout draws random actions from torch's generator
     env, horizon = make_env(f"{__name__}:tiny_torchrl_env", max_episode_steps=3, seed=0)
     td = env.rollout(10, break_when_any_done=False)
-    assert horizon == 3 and td["next", "cost"].shape == (10, 1) and bool(td["next", "done"][2])
+    assert horizon == 3 and td["next", "cost"].shape == (10, 1)
+    # the horizon is enforced: no episode runs longer than 3 steps (it may terminate earlier)
+    ends = torch.nonzero(td["next", "done"].reshape(-1)).reshape(-1).tolist()
+    lengths = np.diff([-1, *ends])
+    assert ends and lengths.max() <= 3 and 10 - 1 - ends[-1] < 3
 
 
 def test_missing_cost_in_info_is_a_clear_error():
