@@ -11,6 +11,7 @@ Examples:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -40,6 +41,17 @@ VALUE_EPOCHS = 10
 """Epochs of critic fitting per :meth:`PolicyGradientLoss.fit_values` (PPO, Table 3, MuJoCo)."""
 VALUE_MINIBATCH = 64
 """Steps per critic minibatch (PPO, Table 3, MuJoCo)."""
+
+
+def positive_finite(name: str, value: float) -> float:
+    """``value`` as a float if it is a positive finite number, else a one-line ValueError naming it.
+
+    >>> positive_finite("delta", 0.05)
+    0.05
+    """
+    if isinstance(value, bool) or not (isinstance(value, (int, float)) and value > 0 and math.isfinite(value)):
+        raise ValueError(f"{name}={value!r} must be a positive finite number")
+    return float(value)
 
 
 def cost_limits(cost_limit: float | Sequence[float]) -> torch.Tensor:

@@ -38,7 +38,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 
-from capo_rl.objectives.base import GAE_LAMBDA, PolicyGradientLoss, cost_limits, detached_gaussian
+from capo_rl.objectives.base import GAE_LAMBDA, PolicyGradientLoss, cost_limits, detached_gaussian, positive_finite
 from capo_rl.objectives.functional import assign_flat_params, fisher_vector_product, flat_params, mean_kl
 from capo_rl.optim import InteriorPointSolver, SolverStatus
 
@@ -82,8 +82,7 @@ class CAPOLoss(PolicyGradientLoss):
                  gae_lambda: float = GAE_LAMBDA):
         super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,
                          cost_value_network=cost_value_network, gae_lambda=gae_lambda)
-        if not (delta > 0 and math.isfinite(delta)):
-            raise ValueError(f"delta={delta!r} must be a positive finite number")
+        delta = positive_finite("delta", delta)
         self.register_buffer("cost_limit", cost_limits(cost_limit))
         self.delta = delta
         self.solver = solver or InteriorPointSolver(schedule=schedule)
@@ -156,9 +155,7 @@ class PGLoss(PolicyGradientLoss):
                  gae_lambda: float = GAE_LAMBDA):
         super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,
                          cost_value_network=cost_value_network, gae_lambda=gae_lambda)
-        if not (lr > 0 and math.isfinite(lr)):
-            raise ValueError(f"lr={lr!r} must be a positive finite number")
-        self.lr = lr
+        self.lr = positive_finite("lr", lr)
 
     def step(self, tensordict: TensorDictBase) -> TensorDictBase:
         """One vanilla gradient step; returns ``step_norm`` and ``cost_value``."""

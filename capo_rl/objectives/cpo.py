@@ -40,7 +40,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 
-from capo_rl.objectives.base import GAE_LAMBDA, cost_limits
+from capo_rl.objectives.base import GAE_LAMBDA, cost_limits, positive_finite
 from capo_rl.objectives.capo import PAPER_GAMMA
 from capo_rl.objectives.trust_region import (
     CURVATURE_FLOOR,
@@ -153,8 +153,7 @@ def cpo_subproblem(g: torch.Tensor, b: torch.Tensor, c: float, hvp: MatVec, delt
     A pure function of ``(g, b, c, H, delta)``: ``hvp`` is ``v -> H v`` (symmetric positive definite),
     ``H^{-1} g`` and ``H^{-1} b`` come from ``cg_iters`` conjugate-gradient iterations.
     """
-    if not (delta > 0 and math.isfinite(delta)):
-        raise ValueError(f"delta={delta!r} must be a positive finite number")
+    delta = positive_finite("delta", delta)
     c = float(c)
     cg_x = natural_direction(hvp, g, cg_iters)
     x = cg_x.x

@@ -33,7 +33,6 @@ Examples:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -42,7 +41,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 
-from capo_rl.objectives.base import GAE_LAMBDA, PolicyGradientLoss, cost_limits
+from capo_rl.objectives.base import GAE_LAMBDA, PolicyGradientLoss, cost_limits, positive_finite
 from capo_rl.objectives.functional import discounted_returns
 
 CLIP_EPSILON = 0.2
@@ -66,12 +65,6 @@ MULTIPLIER_INIT = 0.0
 """Initial lambda (OmniSafe: 0.001; 0 is the unconstrained start)."""
 GAMMA = 0.99
 """Discount of returns and costs (the same default as :class:`capo_rl.objectives.CAPOLoss`)."""
-
-
-def _positive(name: str, value: float) -> float:
-    if not (isinstance(value, (int, float)) and value > 0 and math.isfinite(value)):
-        raise ValueError(f"{name}={value!r} must be a positive finite number")
-    return float(value)
 
 
 class PPOLagLoss(PolicyGradientLoss):
@@ -115,12 +108,12 @@ class PPOLagLoss(PolicyGradientLoss):
                  gae_lambda: float = GAE_LAMBDA):
         super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,
                          cost_value_network=cost_value_network, gae_lambda=gae_lambda)
-        self.clip_epsilon = _positive("clip_epsilon", clip_epsilon)
+        self.clip_epsilon = positive_finite("clip_epsilon", clip_epsilon)
         if not (isinstance(epochs, int) and not isinstance(epochs, bool) and epochs >= 1):
             raise ValueError(f"epochs={epochs!r} must be an integer >= 1")
         self.epochs = epochs
-        self.lr = _positive("lr", lr)
-        self.multiplier_lr = _positive("multiplier_lr", multiplier_lr)
+        self.lr = positive_finite("lr", lr)
+        self.multiplier_lr = positive_finite("multiplier_lr", multiplier_lr)
         limits = cost_limits(cost_limit)
         init = torch.as_tensor(multiplier_init, dtype=torch.float64).reshape(-1)
         if init.numel() not in (1, limits.numel()) or not torch.isfinite(init).all() or (init < 0).any():

@@ -31,7 +31,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 
-from capo_rl.objectives.base import GAE_LAMBDA, PolicyGradientLoss, detached_gaussian
+from capo_rl.objectives.base import GAE_LAMBDA, PolicyGradientLoss, detached_gaussian, positive_finite
 from capo_rl.objectives.functional import assign_flat_params, fisher_vector_product, flat_params, mean_kl
 from capo_rl.optim import conjugate_gradient
 from capo_rl.optim.cg import CGResult, MatVec
@@ -147,8 +147,7 @@ class TrustRegionLoss(PolicyGradientLoss):
                  gae_lambda: float = GAE_LAMBDA):
         super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,
                          cost_value_network=cost_value_network, gae_lambda=gae_lambda)
-        if not (delta > 0 and math.isfinite(delta)):
-            raise ValueError(f"delta={delta!r} must be a positive finite number")
+        delta = positive_finite("delta", delta)
         if not (damping >= 0 and math.isfinite(damping)):
             raise ValueError(f"damping={damping!r} must be a non-negative finite number")
         if not (isinstance(cg_iters, int) and cg_iters >= 1):
