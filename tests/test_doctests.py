@@ -9,12 +9,21 @@ import pkgutil
 import pytest
 
 import capo_rl
+import capo_rl.algos
+import capo_rl.benchmarks
+import capo_rl.envs
+
+SUBPACKAGES = (capo_rl, capo_rl.algos, capo_rl.benchmarks, capo_rl.envs)
+"""envs/, algos/ and benchmarks/ install into capo_rl through package_dir: an editable install does
+not put them under ``capo_rl.__path__``, so each is walked on its own."""
 
 
 def _modules() -> list[str]:
-    names = [capo_rl.__name__]
-    for info in pkgutil.walk_packages(capo_rl.__path__, prefix="capo_rl."):
-        names.append(info.name)
+    names = {capo_rl.__name__}
+    for package in SUBPACKAGES:
+        names.add(package.__name__)
+        for info in pkgutil.walk_packages(package.__path__, prefix=package.__name__ + "."):
+            names.add(info.name)
     return sorted(names)
 
 

@@ -1,0 +1,364 @@
+"""A procedural upper-body phantom: the skin of a back, soft tissue, and a scoliotic spine inside.
+
+All geometry lives in the *phantom frame* (metres): ``x`` lateral (patient's left positive),
+``y`` caudo-cranial (0 at the sacrum's spinous process, increasing towards the neck), ``z`` up
+(the phantom lies prone on a table at ``z = 0``, its back facing up, towards the probe).
+
+What is modelled, and why it matters for the images and forces:
+
+- **Skin** ``skin_height(x, y)``: a transversely convex back (radius ``lateral_radius``) with the
+  sagittal profile of lumbar lordosis and thoracic kyphosis, and a midline furrow over the
+  spinous processes that is deep in the lumbar region (between the erector spinae) and absent,
+  even slightly raised, over the prominent thoracic processes. A flat probe bridges the lumbar
+  furrow: its centre scanlines, right over the spinous process, couple last.
+- **Soft tissue** over the spinous-process tip, ``tissue_thickness(y)``: thick over the lumbar
+  spine, thin over the thoracic spine. Thick tissue attenuates more and compresses more.
+- **Spine**: 18 levels, ``S1`` (sacrum) to ``T1``, each vertebra with a spinous process, laminae,
+  articular processes and transverse processes, built as a dorsal bone height field
+  ``bone_height(x, y)`` (the first bone a beam from the back meets; shadow lies beneath it).
+  The lateral curve is a smooth single (C) curve with a given Cobb angle and apex level; its
+  ground truth is ``centreline(y)`` and ``true_cobb_deg()``.
+
+Dimensions are representative adult values, chosen for a phantom rather than measured on one
+(the paper's phantom is not described beyond its 195 N/m mean stiffness): they are named
+constants below, each with what it stands for.
+
+Examples:
+    >>> ph = Phantom()
+    >>> ph.levels[0], ph.levels[-1], len(ph.levels)
+    ('S1', 'T1', 18)
+    >>> round(ph.true_cobb_deg(), 3)
+    20.0
+    >>> x, y = ph.key_location("lumbar_2")
+    >>> round(float(ph.tissue_thickness(y)) * 1000, 1)  # mm of tissue over the L3 spinous process
+    30.0
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+LEVELS = ("S1", "L5", "L4", "L3", "L2", "L1") + tuple(f"T{i}" for i in range(12, 0, -1))
+"""Spinous processes from the sacrum (S1) to the upper thoracic spine (T1), caudal to cranial."""
+
+KEY_LOCATIONS = {
+    "lumbar_1": "L4", "lumbar_2": "L3", "lumbar_3": "L2",
+    "thoracic_1": "T11", "thoracic_2": "T9", "thoracic_3": "T7",
+}
+"""The six key locations of the paper's Sec. VI-B (three lumbar, three thoracic) and their levels."""
+
+LUMBAR_SEGMENT_M = 0.036
+"""Level-to-level spacing in the lumbar spine: vertebral body (~26 mm) plus disc (~10 mm), adult."""
+THORACIC_SEGMENT_M = 0.025
+"""Level-to-level spacing in the thoracic spine: vertebral body (~20 mm) plus disc (~5 mm), adult."""
+SACRUM_TO_L5_M = 0.030
+"""S1 to L5 spinous-process spacing (the lumbosacral step is shorter than a lumbar segment)."""
+
+NOMINAL_COBB_DEG = 20.0
+"""Cobb angle of the nominal phantom: a mild-to-moderate curve (scoliosis is >= 10 degrees)."""
+
+TABLE_GRID_M = 2.5e-4
+"""Resolution of the tabulated bone height field (finer than the 7.5 MHz beam's ~0.5 mm lateral width)."""
+NO_BONE = -1.0
+"""Bone height where no bone lies under the back (the beam runs on into deep tissue)."""
+
+
+@dataclass(frozen=True)
+class PhantomConfig:
+    """Anatomical parameters of one phantom (lengths in metres, angles in degrees).
+
+    >>> PhantomConfig().cobb_deg
+    20.0
+    >>> PhantomConfig.sample(3) == PhantomConfig.sample(3)
+    True
+    """
+
+    cobb_deg: float = NOMINAL_COBB_DEG
+    apex_level: str = "T8"
+    curve_half_width_m: float = 0.075
+    """Distance from the apex to the most tilted (end) vertebrae of the curve (~3 thoracic levels)."""
+    lumbar_tissue_m: float = 0.030
+    """Skin to spinous-process tip over the lumbar spine (adult range ~20-50 mm, BMI dependent)."""
+    thoracic_tissue_m: float = 0.014
+    """Skin to spinous-process tip over the thoracic spine (adult range ~8-25 mm)."""
+    lumbar_furrow_m: float = 0.005
+    """Depth of the lumbar midline furrow between the erector spinae."""
+    thoracic_furrow_m: float = -0.001
+    """Thoracic midline: negative = the spinous processes raise a slight ridge."""
+    furrow_width_m: float = 0.009
+    """Gaussian half-width of the midline furrow."""
+    lateral_radius_m: float = 0.13
+    """Transverse radius of curvature of the back (the flanks fall away from the midline)."""
+    back_height_m: float = 0.16
+    """Height of the back's midline above the table at the sacrum (a prone adult torso)."""
+    lordosis_m: float = 0.010
+    """Depth of the lumbar lordosis (the back dips at mid-lumbar)."""
+    kyphosis_m: float = 0.018
+    """Height of the thoracic kyphosis (the back rises at mid-thoracic)."""
+
+    def __post_init__(self):
+        if not (0.0 <= self.cobb_deg < 90.0):
+            raise ValueError(f"cobb_deg={self.cobb_deg} must lie in [0, 90)")
+        if self.apex_level not in LEVELS[1:-1]:
+            raise ValueError(f"apex_level={self.apex_level!r} must be one of {LEVELS[1:-1]}")
+        for name in ("curve_half_width_m", "lumbar_tissue_m", "thoracic_tissue_m", "furrow_width_m",
+                     "lateral_radius_m", "back_height_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}={value} must be a positive finite length")
+
+    @classmethod
+    def sample(cls, phantom_seed: int) -> PhantomConfig:
+        """A reproducible phantom variant: curve, apex, tissue and shape drawn from ``phantom_seed``."""
+        rng = np.random.default_rng([phantom_seed, 0x5E1E])
+        base = cls()
+        tissue = rng.uniform(0.85, 1.15)
+        return replace(
+            base,
+            cobb_deg=float(rng.uniform(10.0, 40.0)),
+            apex_level=str(rng.choice(["T6", "T7", "T8", "T9", "T10", "T11", "L1", "L2"])),
+            curve_half_width_m=float(rng.uniform(0.06, 0.10)),
+            lumbar_tissue_m=base.lumbar_tissue_m * tissue,
+            thoracic_tissue_m=base.thoracic_tissue_m * tissue,
+            lumbar_furrow_m=float(rng.uniform(0.003, 0.007)),
+            lateral_radius_m=float(rng.uniform(0.11, 0.16)),
+            lordosis_m=float(rng.uniform(0.005, 0.015)),
+            kyphosis_m=float(rng.uniform(0.010, 0.025)),
+        )
+
+
+@dataclass(frozen=True)
+class VertebraShape:
+    """Dorsal bone elements of one vertebra, relative to its spinous-process tip (metres, depths down)."""
+
+    process_length: float
+    """Caudo-cranial extent of the spinous process's dorsal tip."""
+    process_radius: float
+    """Transverse radius of the rounded spinous-process tip."""
+    lamina_depth: float
+    """Laminae lie this far below the tip."""
+    lamina_half_width: tuple[float, float]
+    """Lateral extent of each lamina (from, to) off the midline."""
+    facet_depth: float
+    facet_half_width: tuple[float, float]
+    transverse_depth: float
+    transverse_half_width: tuple[float, float]
+    transverse_length: float
+    """Caudo-cranial thickness of a transverse process."""
+    lamina_length: float
+    """Caudo-cranial extent of the laminae and facets (the interlaminar gap lies between vertebrae)."""
+
+
+LUMBAR_SHAPE = VertebraShape(0.022, 0.004, 0.016, (0.006, 0.016), 0.013, (0.016, 0.024),
+                             0.022, (0.024, 0.045), 0.010, 0.026)
+"""Lumbar vertebra: broad horizontal spinous process, deep laminae, long transverse processes."""
+THORACIC_SHAPE = VertebraShape(0.012, 0.003, 0.011, (0.005, 0.013), 0.009, (0.013, 0.019),
+                               0.014, (0.019, 0.035), 0.008, 0.020)
+"""Thoracic vertebra: narrow spinous process, shallow laminae, shorter transverse processes."""
+
+
+@dataclass
+class Phantom:
+    """The phantom's geometry: skin, tissue thickness, tabulated bone height field, ground truth.
+
+    ``phantom_seed`` None gives the nominal phantom (``PhantomConfig()``); an integer gives the
+    variant ``PhantomConfig.sample(phantom_seed)`` (and seeds the tissue's scatterer field).
+    """
+
+    config: PhantomConfig | None = None
+    phantom_seed: int | None = None
+    level_y: dict[str, float] = field(init=False)
+
+    def __post_init__(self):
+        if self.config is None:
+            self.config = PhantomConfig() if self.phantom_seed is None else PhantomConfig.sample(self.phantom_seed)
+        self.level_y = _level_positions()
+        cfg = self.config
+        self._apex_y = self.level_y[cfg.apex_level]
+        w = cfg.curve_half_width_m
+        # Gaussian lateral curve x_c = D exp(-u^2/2), u = (y - apex)/w: the tangent is steepest at
+        # u = +-1 (the end vertebrae), tilt atan(D e^-1/2 / w) each side, so Cobb = 2 atan(D e^-1/2 / w).
+        self._deviation = w * math.exp(0.5) * math.tan(math.radians(cfg.cobb_deg) / 2.0)
+        self._tl_y = 0.5 * (self.level_y["L1"] + self.level_y["T12"])
+        self._tabulate_bone()
+
+    @property
+    def levels(self) -> tuple[str, ...]:
+        """Level names, caudal to cranial."""
+        return LEVELS
+
+    @property
+    def seed(self) -> int:
+        """The integer that seeds the tissue's scatterer field (0 for the nominal phantom)."""
+        return 0 if self.phantom_seed is None else int(self.phantom_seed)
+
+    @property
+    def length(self) -> float:
+        """Sacrum (S1) to T1, along y."""
+        return self.level_y["T1"]
+
+    # ----- ground truth -----------------------------------------------------------------------
+    def centreline(self, y):
+        """Lateral position ``x`` of the spinous processes at ``y`` (the scoliotic curve)."""
+        u = (np.asarray(y, dtype=float) - self._apex_y) / self.config.curve_half_width_m
+        return self._deviation * np.exp(-0.5 * u * u)
+
+    def centreline_slope(self, y):
+        """``dx/dy`` of the centreline (the coronal tilt of the vertebra at ``y`` is its arctangent)."""
+        u = (np.asarray(y, dtype=float) - self._apex_y) / self.config.curve_half_width_m
+        return -self._deviation * u / self.config.curve_half_width_m * np.exp(-0.5 * u * u)
+
+    def true_cobb_deg(self) -> float:
+        """Cobb angle measured on the ground-truth centreline: largest difference of coronal tilts."""
+        y = np.linspace(0.0, self.length, 4001)
+        tilt = np.degrees(np.arctan(self.centreline_slope(y)))
+        return float(tilt.max() - tilt.min())
+
+    def key_location(self, name: str) -> tuple[float, float]:
+        """``(x, y)`` of a key location's spinous process (see ``KEY_LOCATIONS``)."""
+        if name not in KEY_LOCATIONS:
+            raise ValueError(f"location={name!r} is not a key location; choose from {sorted(KEY_LOCATIONS)}")
+        y = self.level_y[KEY_LOCATIONS[name]]
+        return float(self.centreline(y)), float(y)
+
+    def spinous_process_tip(self, y):
+        """Phantom-frame ``(x, z)`` of the spinous-process tip line at ``y`` (undeformed)."""
+        x = self.centreline(y)
+        return x, self.skin_height(x, y) - self.tissue_thickness(y)
+
+    def nearest_level(self, y) -> str:
+        """The level whose spinous process is closest to ``y``."""
+        ys = np.array([self.level_y[n] for n in LEVELS])
+        return LEVELS[int(np.argmin(np.abs(ys - float(y))))]
+
+    # ----- soft tissue and skin ---------------------------------------------------------------
+    def _lumbar_weight(self, y):
+        """1 over the lumbar spine, 0 over the thoracic spine, a smooth step at the T12/L1 junction."""
+        return 1.0 / (1.0 + np.exp((np.asarray(y, dtype=float) - self._tl_y) / 0.012))
+
+    def tissue_thickness(self, y):
+        """Skin to spinous-process tip (m), undeformed."""
+        cfg, w = self.config, self._lumbar_weight(y)
+        return cfg.thoracic_tissue_m + (cfg.lumbar_tissue_m - cfg.thoracic_tissue_m) * w
+
+    def furrow_depth(self, y):
+        """Depth of the midline furrow at ``y`` (negative: a ridge)."""
+        cfg, w = self.config, self._lumbar_weight(y)
+        return cfg.thoracic_furrow_m + (cfg.lumbar_furrow_m - cfg.thoracic_furrow_m) * w
+
+    def fascia_depth(self, y):
+        """Depth below the skin of the fascia between subcutaneous fat and muscle (35% of the tissue)."""
+        return 0.35 * self.tissue_thickness(y)
+
+    def back_profile(self, y):
+        """Midline height of the back without the furrow: lordosis dip and kyphosis hump."""
+        cfg = self.config
+        y = np.asarray(y, dtype=float)
+        lumbar_mid = 0.5 * (self.level_y["L5"] + self.level_y["L1"])
+        thoracic_mid = self.level_y["T7"]
+        return (cfg.back_height_m - cfg.lordosis_m * np.exp(-0.5 * ((y - lumbar_mid) / 0.06) ** 2)
+                + cfg.kyphosis_m * np.exp(-0.5 * ((y - thoracic_mid) / 0.09) ** 2))
+
+    def skin_height(self, x, y):
+        """Undeformed skin height ``z`` above the table at ``(x, y)``."""
+        x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+        cfg = self.config
+        off = x - self.centreline(y)
+        furrow = self.furrow_depth(y) * np.exp(-0.5 * (off / cfg.furrow_width_m) ** 2)
+        return self.back_profile(y) - x * x / (2.0 * cfg.lateral_radius_m) - furrow
+
+    def skin_normal(self, x, y, eps: float = 1e-4) -> np.ndarray:
+        """Outward unit normal of the skin at ``(x, y)`` (central differences), shape ``(..., 3)``."""
+        x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+        dzdx = (self.skin_height(x + eps, y) - self.skin_height(x - eps, y)) / (2 * eps)
+        dzdy = (self.skin_height(x, y + eps) - self.skin_height(x, y - eps)) / (2 * eps)
+        n = np.stack([-dzdx, -dzdy, np.ones_like(dzdx)], axis=-1)
+        return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+    # ----- bone -------------------------------------------------------------------------------
+    def bone_height(self, x, y):
+        """Height of the first bone under ``(x, y)`` (bilinear in the table), ``NO_BONE`` where none."""
+        x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+        fx = (x - self._x0) / TABLE_GRID_M
+        fy = (y - self._y0) / TABLE_GRID_M
+        nx, ny = self._bone.shape[1], self._bone.shape[0]
+        inside = (fx >= 0) & (fx <= nx - 1) & (fy >= 0) & (fy <= ny - 1)
+        fx, fy = np.clip(fx, 0, nx - 1.001), np.clip(fy, 0, ny - 1.001)
+        ix, iy = fx.astype(np.intp), fy.astype(np.intp)
+        tx, ty = fx - ix, fy - iy
+        t = self._bone
+        z00, z01, z10, z11 = t[iy, ix], t[iy, ix + 1], t[iy + 1, ix], t[iy + 1, ix + 1]
+        z = (z00 * (1 - tx) + z01 * tx) * (1 - ty) + (z10 * (1 - tx) + z11 * tx) * ty
+        # a cell that mixes bone and no-bone is an edge: take its nearest corner, not a blend
+        mixed = np.minimum(np.minimum(z00, z01), np.minimum(z10, z11)) <= NO_BONE
+        nearest = t[np.rint(fy).astype(np.intp), np.rint(fx).astype(np.intp)]
+        z = np.where(mixed, nearest, z)
+        return np.where(inside, z, NO_BONE)
+
+    def _tabulate_bone(self):
+        half_width = 0.08
+        self._x0, self._y0 = -half_width, -0.03
+        xs = np.arange(self._x0, half_width + TABLE_GRID_M / 2, TABLE_GRID_M)
+        ys = np.arange(self._y0, self.length + 0.03 + TABLE_GRID_M / 2, TABLE_GRID_M)
+        bone = np.full((ys.size, xs.size), NO_BONE)
+        for name in LEVELS:
+            yv = self.level_y[name]
+            shape = LUMBAR_SHAPE if (name.startswith("L") or name == "S1") else THORACIC_SHAPE
+            rows = np.nonzero(np.abs(ys - yv) < 0.03)[0]
+            X, Y = np.meshgrid(xs, ys[rows])
+            bone[rows] = np.maximum(bone[rows], self._vertebra_height(name, shape, X, Y))
+        self._bone = bone
+
+    def _vertebra_height(self, name: str, shape: VertebraShape, X, Y):
+        """Dorsal bone height of one vertebra on a grid (NO_BONE off its elements)."""
+        yv = self.level_y[name]
+        xc = float(self.centreline(yv))
+        tilt = math.atan(float(self.centreline_slope(yv)))
+        # vertebra-local coordinates: lateral xi, cranial eta, rotated with the coronal tilt
+        dx, dy = X - xc, Y - yv
+        xi = dx * math.cos(tilt) - dy * math.sin(tilt)
+        eta = dx * math.sin(tilt) + dy * math.cos(tilt)
+        tip = float(self.skin_height(xc, yv) - self.tissue_thickness(yv))
+        out = np.full(X.shape, NO_BONE)
+
+        def element(depth, lateral, half_length, round_radius=0.0015):
+            lo, hi = lateral
+            a = np.abs(xi)
+            on = (a >= lo) & (a <= hi) & (np.abs(eta) <= half_length)
+            # rounded edges: the surface drops towards the element's borders
+            edge = np.minimum(np.minimum(a - lo, hi - a), half_length - np.abs(eta))
+            drop = np.where(edge < round_radius, round_radius - np.sqrt(np.maximum(
+                round_radius ** 2 - (round_radius - edge) ** 2, 0.0)), 0.0)
+            return np.where(on, tip - depth - drop, NO_BONE)
+
+        # spinous process: a rounded ridge, highest on the midline
+        r = shape.process_radius
+        a = np.abs(xi)
+        on_sp = (a <= r) & (np.abs(eta) <= shape.process_length / 2)
+        sp = np.where(on_sp, tip - (r - np.sqrt(np.maximum(r * r - xi * xi, 0.0))), NO_BONE)
+        # the ridge's flanks run down to the laminae
+        flank = (a > r) & (a < shape.lamina_half_width[0]) & (np.abs(eta) <= shape.process_length / 2)
+        slope_depth = r + (a - r) / (shape.lamina_half_width[0] - r) * (shape.lamina_depth - r)
+        sp = np.where(flank, tip - slope_depth, sp)
+        out = np.maximum(out, sp)
+        out = np.maximum(out, element(shape.lamina_depth, shape.lamina_half_width, shape.lamina_length / 2))
+        out = np.maximum(out, element(shape.facet_depth, shape.facet_half_width, shape.lamina_length / 2))
+        out = np.maximum(out, element(shape.transverse_depth, shape.transverse_half_width,
+                                      shape.transverse_length / 2))
+        if name == "S1":  # the sacrum: a broad bony plate below S1's process, no interlaminar gap caudally
+            plate = (np.abs(xi) <= 0.045) & (eta <= 0.0) & (eta >= -0.03)
+            out = np.maximum(out, np.where(plate, tip - shape.lamina_depth, NO_BONE))
+        return out
+
+
+def _level_positions() -> dict[str, float]:
+    """y of each level's spinous process: S1 at 0, then L5..L1 and T12..T1 at the segment spacings."""
+    positions, y = {"S1": 0.0}, SACRUM_TO_L5_M
+    for name in LEVELS[1:]:
+        positions[name] = y
+        y += LUMBAR_SEGMENT_M if name.startswith("L") else THORACIC_SEGMENT_M
+    # the L1 -> T12 step is a lumbar segment; the loop adds it after L1 (name "L1") as above
+    return positions

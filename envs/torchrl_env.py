@@ -1,0 +1,106 @@
+"""The ultrasound world as a TorchRL ``EnvBase`` (torchrl's ``DMControlWrapper`` rejects composer envs).
+
+TensorDict keys (all float32): ``image`` (1 x H x W, in [0, 1]), ``force`` (3, N, measured,
+probe frame, z = beam), ``force_magnitude`` (1, N), ``indentation`` (1, m), ``probe_pose`` (7:
+lens position in the phantom frame, m, then quaternion w x y z), ``location`` (1, m along the
+back from S1), ``cost`` (1, see ``envs/task.py``); ``action`` is the force set-point (1, N); the
+reward is the image quality in [0, 1]. ``done = terminated | truncated``: the key-location task
+truncates after ``episode_frames``; a scan terminates at its end; a shield trip terminates.
+
+Examples:
+    >>> from torchrl.envs.utils import check_env_specs
+    >>> env = SpineUltrasoundEnv(location="thoracic_2", episode_frames=3, image_shape=(32, 32))
+    >>> check_env_specs(env, seed=0)
+    >>> td = env.rollout(5)
+    >>> td.batch_size, bool(td["next", "truncated"][-1])
+    (torch.Size([3]), True)
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from .task import POSE_SIZE, SpineTask, TaskConfig
+
+OBSERVATION_KEYS = ("image", "force", "force_magnitude", "indentation", "probe_pose", "location")
+
+
+class SpineUltrasoundEnv(EnvBase):
+    """Key-location or scan episodes of the ultrasound simulator, as a TorchRL environment.
+
+    Args:
+        config: a ``TaskConfig``; keyword overrides (``location=``, ``phantom_seed=``, ...) replace its fields.
+        scorer: image-quality scorer (default: the analytic scorer).
+        device: where the tensordicts live (the simulator runs on the CPU).
+    """
+
+    batch_locked = True
+
+    def __init__(self, config: TaskConfig | None = None, scorer=None, device: str | torch.device = "cpu", **overrides):
+        config = replace(config or TaskConfig(), **overrides)
+        super().__init__(device=device, batch_size=torch.Size([]))
+        self.task = SpineTask(config, scorer)
+        self._seed: int | None = None
+        self._episode = 0
+        h, w = config.image_shape
+        self.observation_spec = Composite(
+            image=Bounded(0.0, 1.0, shape=(1, h, w), dtype=torch.float32, device=self.device),
+            force=Unbounded(shape=(3,), dtype=torch.float32, device=self.device),
+            force_magnitude=Unbounded(shape=(1,), dtype=torch.float32, device=self.device),
+            indentation=Unbounded(shape=(1,), dtype=torch.float32, device=self.device),
+            probe_pose=Unbounded(shape=(POSE_SIZE,), dtype=torch.float32, device=self.device),
+            location=Unbounded(shape=(1,), dtype=torch.float32, device=self.device),
+            cost=Unbounded(shape=(1,), dtype=torch.float32, device=self.device),
+            shape=(),
+        )
+        self.action_spec = Bounded(0.0, config.max_setpoint, shape=(1,), dtype=torch.float32, device=self.device)
+        self.reward_spec = Bounded(0.0, 1.0, shape=(1,), dtype=torch.float32, device=self.device)
+        flag = Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)
+        self.full_done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=())
+
+    @property
+    def config(self) -> TaskConfig:
+        """The episode configuration."""
+        return self.task.config
+
+    def _tensordict(self, obs: dict, cost: float) -> TensorDict:
+        data = {k: torch.as_tensor(obs[k], device=self.device) for k in OBSERVATION_KEYS}
+        data["cost"] = torch.tensor([cost], dtype=torch.float32, device=self.device)
+        return TensorDict(data, batch_size=())
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        seed = None if self._seed is None else self._seed + self._episode
+        self._episode += 1
+        obs, _ = self.task.reset(seed=seed)
+        out = self._tensordict(obs, 0.0)
+        false = torch.zeros(1, dtype=torch.bool, device=self.device)
+        out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
+        obs, reward, cost, terminated, truncated, _ = self.task.step(action)
+        out = self._tensordict(obs, cost)
+        out.update({
+            "reward": torch.tensor([reward], dtype=torch.float32, device=self.device),
+            "terminated": torch.tensor([terminated], device=self.device),
+            "truncated": torch.tensor([truncated], device=self.device),
+            "done": torch.tensor([terminated or truncated], device=self.device),
+        })
+        return out
+
+    def _set_seed(self, seed: int | None):
+        """Seeds the noise of every following episode (episode k uses ``seed + k``)."""
+        self._seed, self._episode = seed, 0
+        return seed
+
+
+def make_key_location_env(location: str = "lumbar_1", **overrides) -> SpineUltrasoundEnv:
+    """Factory for ``capo-rl train --env capo_rl.envs.torchrl_env:make_key_location_env``."""
+    return SpineUltrasoundEnv(location=location, **overrides)

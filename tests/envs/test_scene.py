@@ -1,0 +1,32 @@
+"""The scene renders offscreen (EGL or OSMesa from Debian's Mesa packages; see scripts/install_render_deps.sh)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from capo_rl.benchmarks.ultrasound_figures import render_scene
+from capo_rl.envs.phantom import Phantom
+from capo_rl.envs.world import PHANTOM_ORIGIN, build_scene
+
+
+def test_scene_png_shows_arm_and_phantom(tmp_path):
+    path = render_scene(tmp_path / "scene.png")
+    image = cv2.imread(str(path))
+    assert image.shape == (600, 800, 3)
+    assert image.std() > 20  # not blank: floor, table, arm, phantom
+    # the skin's flesh tone is present (the phantom is in view)
+    b, g, r = (image[..., i].astype(int) for i in range(3))
+    assert np.mean((r > 150) & (r > g + 20) & (g > b)) > 0.02
+
+
+def test_the_drawn_skin_is_the_phantom_skin():
+    ph = Phantom()
+    arena, _ = build_scene(ph)
+    (hfield,) = arena.mjcf_model.find_all("hfield")
+    elevation = np.asarray(hfield.elevation).reshape(hfield.nrow, hfield.ncol) * hfield.size[2]
+    ys = np.linspace(-0.05, ph.length + 0.05, hfield.nrow)
+    xs = np.linspace(-hfield.size[0], hfield.size[0], hfield.ncol)
+    X, Y = np.meshgrid(xs, ys)
+    np.testing.assert_allclose(elevation, np.maximum(ph.skin_height(X, Y), 0.0), atol=1e-9)
+    assert PHANTOM_ORIGIN[2] == 0.0  # the phantom lies on the table top
