@@ -78,7 +78,7 @@ def measure_parallel(workers: int = 2, frames: int = 1000, image_shape: tuple[in
     from torchrl.envs import ParallelEnv
 
     make = functools.partial(SpineUltrasoundEnv, location=LOCATION, episode_frames=10 ** 9, image_shape=image_shape)
-    env = ParallelEnv(workers, make, mp_start_method="fork")
+    env = ParallelEnv(workers, make, mp_start_method="fork", num_threads=1, num_sub_threads=1)
     try:
         env.set_seed(0)
         policy = _constant_policy((workers,))
