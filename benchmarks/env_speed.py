@@ -5,7 +5,8 @@ One run measures, on the same key location and model:
 1. **physics only**: ``UltrasoundSim(imaging=False).step`` (arm dynamics, tissue, sensor, shield
    and the whole control stack; no image);
 2. **full step**, single process: the TorchRL ``SpineUltrasoundEnv`` at ``H x W`` images
-   (physics + B-mode image + scorer + tensordict), via ``env.rollout``;
+   (physics + B-mode image + analytic scorer + tensordict), via ``env.rollout``; then the same
+   with the default reward, the detector's ``P_c`` (one network inference per step);
 3. **full step, ParallelEnv** with ``--workers`` processes (total and per worker).
 
 Each is reported in frames/s, physics steps/s, and as a multiple of real time (one frame is
@@ -61,9 +62,9 @@ def _constant_policy(batch: tuple = ()):
     return lambda td: td.set("action", action)
 
 
-def measure_env(frames: int = 2000, image_shape: tuple[int, int] = (128, 128)) -> dict:
-    """Frames/s of the TorchRL env's full step, single process."""
-    env = SpineUltrasoundEnv(location=LOCATION, episode_frames=10 ** 9, image_shape=image_shape)
+def measure_env(frames: int = 2000, image_shape: tuple[int, int] = (128, 128), scorer: str = "analytic") -> dict:
+    """Frames/s of the TorchRL env's full step, single process, with reward ``scorer``."""
+    env = SpineUltrasoundEnv(location=LOCATION, episode_frames=10 ** 9, image_shape=image_shape, scorer=scorer)
     env.set_seed(0)
     policy = _constant_policy()
     env.rollout(20, policy=policy)
@@ -74,10 +75,11 @@ def measure_env(frames: int = 2000, image_shape: tuple[int, int] = (128, 128)) -
 
 
 def measure_parallel(workers: int = 2, frames: int = 1000, image_shape: tuple[int, int] = (128, 128)) -> dict:
-    """Frames/s of ``workers`` envs under ``ParallelEnv`` (``frames`` steps of the batched env)."""
+    """Frames/s of ``workers`` envs (analytic reward) under ``ParallelEnv`` (``frames`` steps of the batched env)."""
     from torchrl.envs import ParallelEnv
 
-    make = functools.partial(SpineUltrasoundEnv, location=LOCATION, episode_frames=10 ** 9, image_shape=image_shape)
+    make = functools.partial(SpineUltrasoundEnv, location=LOCATION, episode_frames=10 ** 9, image_shape=image_shape,
+                             scorer="analytic")
     env = ParallelEnv(workers, make, mp_start_method="fork", num_threads=1, num_sub_threads=1)
     try:
         env.set_seed(0)
@@ -102,6 +104,7 @@ def run(out: Path, frames: int, workers: int, image_shape: tuple[int, int]) -> d
     results = {}
     steps = [("physics_only", lambda: measure_physics(frames)),
              ("full_step", lambda: measure_env(frames, image_shape)),
+             ("full_step_detector_reward", lambda: measure_env(frames // 2, image_shape, scorer="detector")),
              (f"full_step_parallel_{workers}", lambda: measure_parallel(workers, frames // 2, image_shape))]
     for name, fn in tqdm(steps, desc="env speed"):
         results[name] = fn()
@@ -113,7 +116,7 @@ def run(out: Path, frames: int, workers: int, image_shape: tuple[int, int]) -> d
     out.mkdir(parents=True, exist_ok=True)
     (out / "env_speed.json").write_text(json.dumps(results, indent=2))
     rows = ["| measurement | frames/s | physics steps/s | x real time |", "|---|---:|---:|---:|"]
-    for name in ("physics_only", "full_step", f"full_step_parallel_{workers}"):
+    for name in ("physics_only", "full_step", "full_step_detector_reward", f"full_step_parallel_{workers}"):
         r = results[name]
         label = name.replace("_", " ")
         if "workers" in r:

@@ -66,7 +66,12 @@ def render_scene(path: Path, location: str = "lumbar_2", force: float = 3.0) -> 
     sim.reset(location=location, force=force)
     for _ in range(10):
         sim.step(force)
-    renderer = mujoco.Renderer(sim.model, *SCENE_SIZE)
+    try:
+        renderer = mujoco.Renderer(sim.model, *SCENE_SIZE)
+    except mujoco.FatalError as err:
+        raise RuntimeError(f"offscreen OpenGL failed ({err}; MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}): set "
+                           "MUJOCO_GL=egl or osmesa before anything imports mujoco (torchrl does), and install "
+                           "Mesa with scripts/install_render_deps.sh") from err
     try:
         renderer.update_scene(sim.data, camera="scene")
         rgb = renderer.render()

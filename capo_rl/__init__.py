@@ -6,4 +6,10 @@ tensordict key ``("next", "reward")`` carries the image quality ``P_c`` (to maxi
 and ``("next", "cost")`` the constraint cost (to keep below ``cost_limit``).
 """
 
+import os as _os
+
+# MuJoCo picks its OpenGL backend on first import (torchrl imports it too): headless EGL unless the
+# user chose (MUJOCO_GL=osmesa or glfw); see scripts/install_render_deps.sh.
+_os.environ.setdefault("MUJOCO_GL", "egl")
+
 __version__ = "0.1.0"

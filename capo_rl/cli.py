@@ -1,6 +1,7 @@
 """The ``capo-rl`` command line.
 
 ``capo-rl train --algo capo --env capo_rl/PendulumCost-v0 --out runs/demo iterations=20 hidden=32,32``
+``capo-rl train-detector --size small --out runs/detector --seed 0``
 
 Design rule: the library ``capo_rl`` must not import ``capo_rl.algos`` (the scripts) at module
 level, so ``import capo_rl.cli`` stays light and the library never depends on the scripts; the
@@ -36,7 +37,40 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--out", default=None, help="run directory (default runs/<algo>_<env>_s<seed>)")
     train.add_argument("--overwrite", action="store_true", help="reuse an existing non-empty run directory")
     train.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. seed=1 hidden=32,32")
+    detector = commands.add_parser(
+        "train-detector", help="train the spinous-process detector on simulator frames",
+        description="Render labelled B-mode frames from phantom variants, train the detector (ResNet18 topology, "
+                    "heatmap head), validate on unseen variants; writes checkpoints, metrics.csv and summary.json.",
+        epilog="example: capo-rl train-detector --size small --out runs/detector --seed 0")
+    detector.add_argument("--size", default="small", choices=("small", "paper"), help="network width preset")
+    detector.add_argument("--out", required=True, help="run directory (must be new or empty)")
+    detector.add_argument("--seed", type=int, default=0)
+    detector.add_argument("--epochs", type=int, default=None)
+    detector.add_argument("--frames-per-phantom", type=int, default=None)
+    detector.add_argument("--train-phantoms", default=None, help="phantom seeds, e.g. 0-5")
+    detector.add_argument("--val-phantoms", default=None, help="held-out phantom seeds, e.g. 100,101")
     return parser
+
+
+def _train_detector(args: argparse.Namespace) -> int:
+    """Run ``train-detector``; a configuration error prints one line and returns :data:`EXIT_USAGE`."""
+    from capo_rl.envs.dataset import parse_seeds  # lazy: see the module docstring
+    from capo_rl.envs.detector_train import DetectorTrainConfig, train_detector
+
+    fields = {"size": args.size, "seed": args.seed}
+    for name in ("epochs", "frames_per_phantom"):
+        if getattr(args, name) is not None:
+            fields[name] = getattr(args, name)
+    try:
+        for name in ("train_phantoms", "val_phantoms"):
+            if getattr(args, name) is not None:
+                fields[name] = tuple(parse_seeds(getattr(args, name)))
+        summary = train_detector(DetectorTrainConfig(**fields), args.out)
+    except (ValueError, FileExistsError) as err:
+        print(f"capo-rl: error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    print(json.dumps(summary["best"]))
+    return 0
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -64,7 +98,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     algorithm) prints one line to stderr and returns :data:`EXIT_USAGE`.
     """
     args = build_parser().parse_args(argv)
-    return _train(args)
+    return _train_detector(args) if args.command == "train-detector" else _train(args)
 
 
 if __name__ == "__main__":

@@ -9,11 +9,6 @@ Layers, bottom up: ``phantom`` (geometry), ``tissue`` and ``contact`` (mechanics
 (episodes), then the interfaces ``torchrl_env``, ``gym_env`` and ``composer_env``.
 """
 
-import os
-
-# headless machines: MuJoCo's offscreen rendering must not look for an X display
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-from .gym_env import register as _register  # noqa: E402
+from .gym_env import register as _register  # (capo_rl/__init__.py chose the headless MuJoCo GL backend)
 
 _register()

@@ -21,8 +21,8 @@ Examples:
     >>> pen = lens_penetration(ph, *pose, lateral=np.linspace(-0.019, 0.019, 5))
     >>> bool(pen.max() > 0.0029)
     True
-    >>> t = interface_transmission(np.array([0.0, 2e3, 2e4]), touching=np.array([False, True, True]))
-    >>> (t ** 2).round(2).tolist()  # round trip: air gap, 2 kPa, 20 kPa
+    >>> t = interface_transmission(np.array([0.0, 6e3, 6e4]), touching=np.array([False, True, True]))
+    >>> (t ** 2).round(2).tolist()  # round trip: air gap, 6 kPa, 60 kPa
     [0.0, 0.5, 0.98]
 """
 
@@ -36,9 +36,11 @@ from .probe import APERTURE_M, CENTER_FREQUENCY_HZ, ELEVATION_M
 TISSUE_IMPEDANCE_RAYL = 1.63e6
 """Characteristic acoustic impedance of soft tissue (Duck 1990, 'Physical Properties of Tissue')."""
 ANGULAR_FREQUENCY = 2.0 * np.pi * CENTER_FREQUENCY_HZ
-HALF_COUPLING_PRESSURE_PA = 2.0e3
-"""Contact pressure at which the round-trip coupling is 0.5 (2 kPa, a model assumption: full lens
-contact at about 0.8 N; skin-gel contacts seal small air pockets at pressures of a few kPa)."""
+HALF_COUPLING_PRESSURE_PA = 6.0e3
+"""Contact pressure at which the round-trip coupling is 0.5 (model assumption, calibrated to the
+paper's observation, Sec. VI-B, Fig. 6 and 8, that images at both a lumbar and a thoracic location are
+unclear at 0.5 N and clear at 5 N: 6 kPa is 2.3 N spread over the whole lens; clinical scanning applies
+a few newtons over a few cm^2, i.e. a few to ~15 kPa)."""
 GEL_FILM_M = 3.0e-4
 """Couplant gel bridges gaps up to this thickness (a thin film; beyond it is air)."""
 _HALF_COUPLING_STIFFNESS = ANGULAR_FREQUENCY * TISSUE_IMPEDANCE_RAYL / 2.0

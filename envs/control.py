@@ -177,6 +177,18 @@ def cross3(a, b) -> np.ndarray:
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
+def axis_angle_matrix(axis, angle: float) -> np.ndarray:
+    """Rotation matrix about unit ``axis`` by ``angle`` rad (Rodrigues).
+
+    >>> axis_angle_matrix([0.0, 0.0, 1.0], math.pi / 2).round(6).tolist()[0]
+    [0.0, -1.0, 0.0]
+    """
+    a = np.asarray(axis, dtype=float)
+    a = a / np.linalg.norm(a)
+    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
+
+
 def rotation_error(R: np.ndarray, R_target: np.ndarray) -> np.ndarray:
     """Small-angle rotation vector taking ``R`` to ``R_target`` (world frame): 0.5 sum_i r_i x t_i.
 

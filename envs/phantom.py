@@ -229,6 +229,17 @@ class Phantom:
         x = self.centreline(y)
         return x, self.skin_height(x, y) - self.tissue_thickness(y)
 
+    def process_level(self, y) -> str | None:
+        """The level whose spinous process spans ``y`` caudo-cranially, or None over an interspinous gap.
+
+        >>> ph = Phantom()
+        >>> ph.process_level(ph.level_y["L3"]), ph.process_level(ph.level_y["L3"] + 0.018)
+        ('L3', None)
+        """
+        level = self.nearest_level(y)
+        shape = LUMBAR_SHAPE if level[0] in "LS" else THORACIC_SHAPE
+        return level if abs(float(y) - self.level_y[level]) <= shape.process_length / 2 else None
+
     def nearest_level(self, y) -> str:
         """The level whose spinous process is closest to ``y``."""
         ys = np.array([self.level_y[n] for n in LEVELS])

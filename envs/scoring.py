@@ -31,6 +31,7 @@ Examples:
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -114,3 +115,44 @@ class AnalyticScorer:
             return 0.0
         z = (self.contrast_db(b) - self.midpoint_db) / self.width_db
         return float(1.0 / (1.0 + math.exp(-min(max(z, -500.0), 500.0))))
+
+
+SHIPPED_DETECTOR = Path(__file__).parent / "assets" / "detector_small.pt"
+"""The trained small detector shipped with the package (``capo-rl train-detector --size small --seed 0``)."""
+
+
+class DetectorScorer:
+    """The paper's reward: ``P_c``, the trained detector's confidence that it located the spinous process.
+
+    Loads ``checkpoint`` (default: the shipped small detector) with ``torch.load(weights_only=True)``.
+    ``score`` reads the image only, never the ground truth.
+    """
+
+    def __init__(self, checkpoint: str | Path | None = None):
+        from .detector import load_detector
+
+        self.checkpoint = Path(checkpoint) if checkpoint is not None else SHIPPED_DETECTOR
+        self.model, self.meta = load_detector(self.checkpoint)
+        self.model.eval()
+
+    def locate(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Confidences (N,) and located points (N, 2; image row, col) for images (N, H, W) in [0, 1]."""
+        from .detector import predict
+
+        return predict(self.model, np.asarray(images, dtype=np.float32))
+
+    def score(self, b: BModeImage) -> float:
+        """``P_c`` of one frame."""
+        return float(self.locate(b.image[None])[0][0])
+
+
+SCORERS = ("detector", "analytic")
+
+
+def make_scorer(name: str):
+    """A scorer by name: ``"detector"`` (the paper's ``P_c``) or ``"analytic"`` (the ground-truth stand-in)."""
+    if name == "detector":
+        return DetectorScorer()
+    if name == "analytic":
+        return AnalyticScorer()
+    raise ValueError(f"scorer={name!r} is not one of {SCORERS}")

@@ -36,9 +36,10 @@ from .control import (
     task_space_inertia,
 )
 from .ft_sensor import FTReadingModel
+from .imaging import equilibrium_lens_pose, form_image
 from .phantom import KEY_LOCATIONS, Phantom
-from .probe import APERTURE_M, PROBE_MASS_KG
-from .tissue import DEFAULT_MEAN_STIFFNESS, TISSUE_DAMPING_NS_PER_M, TissueMechanics, calibrate_deep_stiffness
+from .probe import PROBE_MASS_KG
+from .tissue import DEFAULT_MEAN_STIFFNESS, TISSUE_DAMPING_NS_PER_M, TissueMechanics, calibrate_for_phantom
 from .world import PHANTOM_ORIGIN, build_scene
 
 if TYPE_CHECKING:
@@ -110,8 +111,7 @@ class UltrasoundSim:
         if not (self.frame_period > 0 and abs(substeps - round(substeps)) < 1e-6):
             raise ValueError(f"frame_period={self.frame_period} s must be a positive multiple of the {self.dt} s timestep")
         self.substeps = int(round(substeps))
-        key_thickness = [float(self.phantom.tissue_thickness(self.phantom.key_location(k)[1])) for k in KEY_LOCATIONS]
-        self.deep_stiffness = calibrate_deep_stiffness(key_thickness, self.mean_stiffness)
+        self.deep_stiffness = calibrate_for_phantom(self.phantom, self.mean_stiffness)
         nv = self.model.nv
         self._jac = np.zeros((6, nv))
         self._minv_jt_t = np.zeros((6, nv))
@@ -121,10 +121,9 @@ class UltrasoundSim:
         self.pi = PIForceController()
         self.bmode = None
         if self.imaging:
-            from .bmode import BModeSimulator  # imaging is optional: physics-only runs never load it
+            from .bmode import BModeSimulator
 
             self.bmode = BModeSimulator(self.phantom, image_shape=self.image_shape)
-        self._scan_lateral = np.linspace(-APERTURE_M / 2, APERTURE_M / 2, self.image_shape[1])
         self.planner = PathPlanner(y=0.0)
 
     # ----- set-up -----------------------------------------------------------------------------
@@ -154,30 +153,6 @@ class UltrasoundSim:
     def mechanics_at(self, y: float) -> TissueMechanics:
         """The tissue's force-indentation law at caudo-cranial position ``y``."""
         return TissueMechanics(float(self.phantom.tissue_thickness(y)), self.deep_stiffness)
-
-    def footprint_normal(self, x: float, y: float) -> np.ndarray:
-        """Normal of the skin plane fitted under a lens centred on the skin at ``(x, y)``."""
-        R = orientation_target(self.phantom.skin_normal(x, y))
-        centre = np.array([x, y, float(self.phantom.skin_height(x, y))])
-        return contact.footprint_plane(self.phantom, centre, R)[1]
-
-    def _target_pose(self, x: float, y: float, depth: float, through: np.ndarray | None = None):
-        """Lens pose (phantom frame) normal to the footprint, its first contact ``depth`` below the skin.
-
-        With ``through``, the lens slides in its plane until its beam axis passes through that point
-        (the control target), so that a reset starts where the controllers would hold it.
-        """
-        R = orientation_target(self.footprint_normal(x, y))
-        beam = R[:, 2]
-        centre = np.array([x, y, float(self.phantom.skin_height(x, y))])
-        for _ in range(4):
-            if through is not None:
-                e = through - centre
-                centre = centre + e - float(e @ beam) * beam
-            pen = contact.lens_penetration(self.phantom, centre, R, contact.FOOTPRINT_LATERAL, contact.FOOTPRINT_ELEVATION)
-            # along the beam by the missing depth (penetration is measured vertically)
-            centre = centre + (depth - float(pen.max())) / -beam[2] * beam
-        return centre, R
 
     def _solve_ik(self, position: np.ndarray, R: np.ndarray) -> None:
         """Damped least-squares IK of the lens site to a world pose (from the last solution)."""
@@ -220,7 +195,7 @@ class UltrasoundSim:
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         # tare in air: lens 10 mm above the skin, at rest, gravity compensated
-        centre, R = self._target_pose(x, y, -0.01)
+        centre, R = equilibrium_lens_pose(self.phantom, x, y, -0.01)
         self._solve_ik(centre + PHANTOM_ORIGIN, R)
         self._rest_forward()
         self.reading.tare(self._raw_force(), self._raw_torque(), self._probe_rotation())
@@ -228,7 +203,7 @@ class UltrasoundSim:
         depth = float(self._mechanics.indentation(force))
         self.pi.reset(measured=force)
         self._target_position = self._process_target(y)
-        centre, R = self._target_pose(x, y, depth, through=self._target_position)
+        centre, R = equilibrium_lens_pose(self.phantom, x, y, depth, through=self._target_position)
         self._solve_ik(centre + PHANTOM_ORIGIN, R)
         self._rest_forward()
         self._target_R = R
@@ -387,12 +362,7 @@ class UltrasoundSim:
         mujoco.mju_mat2Quat(quat, d.site_xmat[self._face])
         image = bmode = None
         if self.bmode is not None:
-            pen = contact.lens_penetration(self.phantom, centre, R, self._scan_lateral)[0]
-            deep_shift = elastic / self.deep_stiffness
-            transmission = contact.scanline_transmission(elastic, pen, deep_shift)
-            from .bmode import ProbeFrame
-
-            bmode = self.bmode.render(ProbeFrame(centre, R[:, 0].copy(), R[:, 2].copy()), transmission, deep_shift, self.rng)
+            bmode = form_image(self.bmode, centre, R, elastic, self.deep_stiffness, self.rng)
             image = bmode.image
         axis_error = math.degrees(math.acos(min(1.0, max(-1.0, float(-R[:, 2] @ normal)))))
         return Frame(image=image, bmode=bmode, force=force, contact_force=elastic, max_measured_force=max_force,

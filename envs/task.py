@@ -34,6 +34,7 @@ import numpy as np
 
 from .control import DEFAULT_HARD_LIMIT_N, DEFAULT_MAX_SETPOINT_N, SCAN_SPEED_M_PER_S, ForceShield
 from .phantom import KEY_LOCATIONS, Phantom
+from .scoring import SCORERS, make_scorer
 from .sim import Frame, UltrasoundSim
 from .tissue import DEFAULT_MEAN_STIFFNESS
 
@@ -68,12 +69,17 @@ class TaskConfig:
     """Scan end (m from S1); default T1."""
     scan_speed: float = SCAN_SPEED_M_PER_S
     record_scan: bool = False
+    scorer: str = "detector"
+    """Reward: ``"detector"``, the trained detector's confidence P_c (the paper's reward), or
+    ``"analytic"``, the ground-truth echo-contrast stand-in (``envs/scoring.py``)."""
 
     def __post_init__(self):
         if self.task not in TASKS:
             raise ValueError(f"task={self.task!r} is not one of {TASKS}")
         if self.location not in KEY_LOCATIONS:
             raise ValueError(f"location={self.location!r} is not one of {sorted(KEY_LOCATIONS)}")
+        if self.scorer not in SCORERS:
+            raise ValueError(f"scorer={self.scorer!r} is not one of {SCORERS}")
         if self.cost_type not in COST_TYPES:
             raise ValueError(f"cost_type={self.cost_type!r} is not one of {COST_TYPES}")
         if not (isinstance(self.episode_frames, int) and self.episode_frames >= 1):
@@ -94,7 +100,7 @@ class SpineTask:
 
     config: TaskConfig = field(default_factory=TaskConfig)
     scorer: object | None = None
-    """An image-quality scorer with ``score(bmode) -> float``; default the analytic scorer."""
+    """An image-quality scorer with ``score(bmode) -> float``; default: ``make_scorer(config.scorer)``."""
 
     def __post_init__(self):
         cfg = self.config
@@ -103,9 +109,7 @@ class SpineTask:
         self.sim = UltrasoundSim(self.phantom, mean_stiffness=cfg.mean_stiffness, image_shape=cfg.image_shape,
                                  shield=shield)
         if self.scorer is None:
-            from .scoring import AnalyticScorer
-
-            self.scorer = AnalyticScorer()
+            self.scorer = make_scorer(cfg.scorer)
         self.frames = 0
         self.record: dict[str, list] = {"image": [], "probe_position": [], "probe_quaternion": [], "force": [],
                                         "setpoint": [], "location": []}

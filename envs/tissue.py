@@ -151,3 +151,11 @@ def calibrate_deep_stiffness(thicknesses, mean_stiffness: float = DEFAULT_MEAN_S
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if mean(math.exp(mid)) < mean_stiffness else (lo, mid)
     return math.exp(0.5 * (lo + hi))
+
+
+def calibrate_for_phantom(phantom, mean_stiffness: float = DEFAULT_MEAN_STIFFNESS) -> float:
+    """The deep stiffness that gives ``phantom`` its mean stiffness over the six key locations."""
+    from .phantom import KEY_LOCATIONS
+
+    return calibrate_deep_stiffness([float(phantom.tissue_thickness(phantom.key_location(k)[1])) for k in KEY_LOCATIONS],
+                                    mean_stiffness)

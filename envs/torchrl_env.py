@@ -25,6 +25,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+from torchrl.envs.transforms import Transform
 
 from .task import POSE_SIZE, SpineTask, TaskConfig
 
@@ -43,6 +44,8 @@ class SpineUltrasoundEnv(EnvBase):
     batch_locked = True
 
     def __init__(self, config: TaskConfig | None = None, scorer=None, device: str | torch.device = "cpu", **overrides):
+        if isinstance(scorer, str):  # a scorer by name is a TaskConfig field
+            overrides["scorer"], scorer = scorer, None
         config = replace(config or TaskConfig(), **overrides)
         super().__init__(device=device, batch_size=torch.Size([]))
         self.task = SpineTask(config, scorer)
@@ -99,6 +102,31 @@ class SpineUltrasoundEnv(EnvBase):
         """Seeds the noise of every following episode (episode k uses ``seed + k``)."""
         self._seed, self._episode = seed, 0
         return seed
+
+
+class DetectorReward(Transform):
+    """Sets ``("next", "reward")`` to the detector's ``P_c`` from ``("next", "image")``, one batched pass.
+
+    For batched envs: ``TransformedEnv(ParallelEnv(n, make_env_with_scorer_analytic), DetectorReward())``
+    runs the network once per step on all ``n`` images in the main process instead of ``n`` single
+    inferences in the workers (``envs/scoring.DetectorScorer``; ``checkpoint`` default: the shipped one).
+    """
+
+    def __init__(self, checkpoint=None):
+        super().__init__(in_keys=["image"], out_keys=["reward"])
+        from .scoring import DetectorScorer
+
+        self.scorer = DetectorScorer(checkpoint)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        images = next_tensordict.get("image")
+        confidence, _ = self.scorer.locate(images.reshape(-1, *images.shape[-2:]).detach().cpu().numpy())
+        reward = torch.as_tensor(confidence, dtype=torch.float32, device=images.device)
+        next_tensordict.set("reward", reward.reshape(*images.shape[:-3], 1))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset
 
 
 def make_key_location_env(location: str = "lumbar_1", **overrides) -> SpineUltrasoundEnv:

@@ -137,3 +137,22 @@ def test_composer_environment_steps_with_the_same_simulator():
     assert steps == 3
     assert ts.observation["image"].shape == (1, *SMALL)
     assert 0.5 < ts.observation["measured_force"][2] < 3.5
+
+
+def test_detector_reward_transform_scores_a_parallel_batch_in_one_pass():
+    from torchrl.envs import TransformedEnv
+
+    from capo_rl.envs.scoring import DetectorScorer
+    from capo_rl.envs.torchrl_env import DetectorReward
+
+    make = functools.partial(SpineUltrasoundEnv, location="thoracic_1", episode_frames=3, scorer="analytic")
+    penv = TransformedEnv(ParallelEnv(2, make, mp_start_method="fork"), DetectorReward())
+    try:
+        penv.set_seed(0)
+        td = penv.rollout(3, policy=lambda td: td.set("action", torch.full((2, 1), 4.0)))
+    finally:
+        penv.close()
+    images = td["next", "image"].reshape(-1, *td["next", "image"].shape[-2:]).numpy()
+    expected, _ = DetectorScorer().locate(images)
+    np.testing.assert_allclose(td["next", "reward"].reshape(-1).numpy(), expected, atol=1e-6)
+    check_env_specs(TransformedEnv(make(), DetectorReward()), seed=0)

@@ -1,0 +1,103 @@
+"""The detector's data set, its metrics, the shipped detector as the env's reward, and the CLI."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import mannwhitneyu
+
+from capo_rl.cli import EXIT_USAGE, main
+from capo_rl.envs.dataset import DatasetConfig, generate, parse_seeds
+from capo_rl.envs.detector_train import DetectorTrainConfig, auroc, evaluate
+from capo_rl.envs.phantom import Phantom
+from capo_rl.envs.scoring import SHIPPED_DETECTOR, DetectorScorer, make_scorer
+from capo_rl.envs.sim import UltrasoundSim
+
+SMALL = DatasetConfig(frames_per_phantom=40, image_shape=(128, 128))
+
+
+@pytest.fixture(scope="module")
+def data():
+    return generate([7], SMALL, seed=3)
+
+
+def test_generation_is_deterministic_and_labels_are_consistent(data):
+    again = generate([7], SMALL, seed=3)
+    for key in data:
+        np.testing.assert_array_equal(data[key], again[key])
+    assert not np.array_equal(generate([7], SMALL, seed=4)["images"], data["images"])
+    present, in_view = data["present"], data["in_view"]
+    assert np.all(in_view[present])  # a visible process is in view
+    assert np.isnan(data["pixel"][~present]).all() and np.isfinite(data["pixel"][present]).all()
+    h, w = SMALL.image_shape
+    assert np.all((data["pixel"][present] >= 0) & (data["pixel"][present] <= [h - 1, w - 1]))
+    lo, hi = SMALL.force_range
+    assert np.all((data["force"] >= lo) & (data["force"] <= hi))
+    assert 0.15 < present.mean() < 0.85  # both classes well represented
+    # frames over an interspinous gap are never labelled present
+    ph = Phantom(phantom_seed=7)
+    gaps = np.array([ph.process_level(y) is None for y in data["y"]])
+    assert gaps.any() and not present[gaps].any()
+
+
+def test_a_labelled_process_is_where_the_image_shows_a_bone_echo(data):
+    present = np.nonzero(data["present"] & (data["force"] > 3.0))[0]
+    assert present.size >= 3
+    for i in present:
+        r, c = np.round(data["pixel"][i]).astype(int)
+        image = data["images"][i].astype(float)
+        echo = image[max(r - 2, 0):r + 3, max(c - 2, 0):c + 3].mean()
+        shadow = image[r + 6:r + 14, max(c - 2, 0):c + 3].mean()  # 3-6 mm below the tip: noise only
+        assert echo > shadow + 40, (i, echo, shadow)
+
+
+def test_bad_dataset_arguments_fail_clearly():
+    with pytest.raises(ValueError, match="force_range"):
+        DatasetConfig(force_range=(5.0, 1.0))
+    with pytest.raises(ValueError, match="frames_per_phantom"):
+        DatasetConfig(frames_per_phantom=0)
+    with pytest.raises(ValueError, match="phantom seeds 'a-b'"):
+        parse_seeds("a-b")
+    with pytest.raises(ValueError, match="overlap"):
+        DetectorTrainConfig(train_phantoms=(0, 1), val_phantoms=(1,))
+
+
+def test_auroc_agrees_with_the_mann_whitney_statistic():
+    rng = np.random.default_rng(0)
+    scores = np.round(rng.normal(size=300), 1)  # with ties
+    labels = rng.random(300) < 0.4
+    scores[labels] += 0.7
+    pos, neg = scores[labels], scores[~labels]
+    expected = mannwhitneyu(pos, neg).statistic / (pos.size * neg.size)
+    assert auroc(scores, labels) == pytest.approx(expected, abs=1e-12)
+    with pytest.raises(ValueError, match="both classes"):
+        auroc(np.ones(3), np.ones(3, bool))
+
+
+def test_the_shipped_detector_finds_processes_on_an_unseen_phantom(data):
+    scorer = DetectorScorer()
+    assert scorer.checkpoint == SHIPPED_DETECTOR and SHIPPED_DETECTOR.stat().st_size < 5e6
+    assert 7 not in scorer.meta["config"]["train_phantoms"]
+    metrics = evaluate(scorer.model, data)
+    print("shipped detector on phantom 7:", {k: round(v, 3) for k, v in metrics.items() if isinstance(v, float)})
+    assert metrics["auroc"] > 0.9 and metrics["median_error_mm"] < 3.0
+
+
+def test_detector_reward_rises_with_force_at_a_lumbar_key_location():
+    sim = UltrasoundSim(seed=0)
+    scorer = make_scorer("detector")
+    p_c = {}
+    for force in (0.5, 5.0):
+        sim.reset(location="lumbar_2", force=0.5, seed=0)
+        frames = [sim.step(force) for _ in range(35)][-5:]
+        p_c[force] = float(np.mean([scorer.score(f.bmode) for f in frames]))
+    assert p_c[5.0] > p_c[0.5] + 0.3, p_c
+
+
+def test_cli_train_detector_refuses_bad_input(tmp_path, capsys):
+    (tmp_path / "keep.txt").write_text("results")
+    assert main(["train-detector", "--out", str(tmp_path), "--epochs", "1"]) == EXIT_USAGE
+    assert "not empty" in capsys.readouterr().err
+    assert (tmp_path / "keep.txt").read_text() == "results"  # nothing overwritten
+    assert main(["train-detector", "--out", str(tmp_path / "new"), "--train-phantoms", "x"]) == EXIT_USAGE
+    assert "phantom seeds 'x'" in capsys.readouterr().err
