@@ -42,7 +42,7 @@ from capo_rl.envs.sim import UltrasoundSim
 
 FIG8_FORCES = tuple(float(f) for f in np.arange(0.5, 5.01, 0.5))
 FIG8_LOCATIONS = ("lumbar_2", "thoracic_2")
-FIG8_SEEDS = (0, 1, 2)
+FIG8_SEEDS = (0, 1, 2, 3, 4)
 RHO_TARGET, RISE_TARGET = 0.9, 0.3
 
 
