@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 from dm_control import composer, mjcf
+from dm_control.composer.observation import observable
 
 from .control import cross3
 
@@ -39,8 +40,24 @@ TORQUE_NOISE_NM = 0.005
 GRAVITY_M_PER_S2 = 9.81
 
 
+class FTSensorObservables(composer.Observables):
+    """The raw (untared, noise-free) MuJoCo force and torque readings; ``FTReadingModel`` makes them a measurement."""
+
+    # the sensors exist only after attach_tool, so they are bound when read, not when built
+    @composer.observable
+    def raw_force(self):
+        return observable.Generic(lambda physics: physics.bind(self._entity.force_sensor).sensordata.copy())
+
+    @composer.observable
+    def raw_torque(self):
+        return observable.Generic(lambda physics: physics.bind(self._entity.torque_sensor).sensordata.copy())
+
+
 class FTSensor(composer.Entity):
     """Sensor housing with a ``tool`` site; ``attach_tool`` mounts a probe and adds the MuJoCo sensors."""
+
+    def _build_observables(self):
+        return FTSensorObservables(self)
 
     def _build(self, name: str | None = None):
         self._mjcf_root = mjcf.from_path(str(ASSET))

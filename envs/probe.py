@@ -17,6 +17,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from dm_control import composer, mjcf
+from dm_control.composer.observation import observable
 
 ASSET = Path(__file__).parent / "assets" / "probe.xml"
 
@@ -40,8 +41,23 @@ PROBE_MASS_KG = 0.1201
 """Handle, head and lens masses in envs/assets/probe.xml (a linear probe weighs ~100-150 g)."""
 
 
+class ProbeObservables(composer.Observables):
+    """The lens pose (world frame): its centre and its orientation matrix (columns: aperture, elevation, beam)."""
+
+    @composer.observable
+    def face_position(self):
+        return observable.MJCFFeature("xpos", self._entity.face)
+
+    @composer.observable
+    def face_orientation(self):
+        return observable.MJCFFeature("xmat", self._entity.face)
+
+
 class Probe(composer.Entity):
     """The probe: ``mount`` site (sensor side) and ``face`` site (lens centre; z = beam, x = aperture)."""
+
+    def _build_observables(self):
+        return ProbeObservables(self)
 
     def _build(self, name: str | None = None):
         self._mjcf_root = mjcf.from_path(str(ASSET))

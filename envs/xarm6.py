@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 from dm_control import composer, mjcf
+from dm_control.composer.observation import observable
 
 ASSET = Path(__file__).parent / "assets" / "xarm6.xml"
 
@@ -71,8 +72,27 @@ def _origin(xyz, rpy) -> np.ndarray:
     return T
 
 
+class XArm6Observables(composer.Observables):
+    """Joint positions and velocities, and the flange pose."""
+
+    @composer.observable
+    def joint_positions(self):
+        return observable.MJCFFeature("qpos", self._entity.joints)
+
+    @composer.observable
+    def joint_velocities(self):
+        return observable.MJCFFeature("qvel", self._entity.joints)
+
+    @composer.observable
+    def flange_position(self):
+        return observable.MJCFFeature("xpos", self._entity.flange)
+
+
 class XArm6(composer.Entity):
     """The arm: six hinge joints, six torque motors (efforts as ctrlrange), a ``flange`` site."""
+
+    def _build_observables(self):
+        return XArm6Observables(self)
 
     def _build(self, name: str | None = None):
         self._mjcf_root = mjcf.from_path(str(ASSET))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pytest
 
 from capo_rl.benchmarks.ultrasound_figures import render_scene
 from capo_rl.envs.phantom import Phantom
@@ -30,3 +31,18 @@ def test_the_drawn_skin_is_the_phantom_skin():
     X, Y = np.meshgrid(xs, ys)
     np.testing.assert_allclose(elevation, np.maximum(ph.skin_height(X, Y), 0.0), atol=1e-9)
     assert PHANTOM_ORIGIN[2] == 0.0  # the phantom lies on the table top
+
+
+def test_entity_observables_read_the_compiled_scene():
+    from dm_control import mjcf
+
+    arena, scene = build_scene(Phantom())
+    physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
+    physics.forward()
+    q = scene.arm.observables.joint_positions(physics)
+    assert q.shape == (6,)
+    face = scene.probe.observables.face_position(physics)
+    flange = scene.arm.observables.flange_position(physics)
+    # sensor (37.5 mm) plus probe (120 mm) between flange and lens, along the tool axis
+    assert np.linalg.norm(face - flange) == pytest.approx(0.0375 + 0.12, abs=1e-9)
+    assert scene.sensor.observables.raw_force(physics).shape == (3,)
