@@ -12,8 +12,8 @@ Examples:
     >>> ph = Phantom()
     >>> x, y = ph.key_location("thoracic_2")
     >>> mech = TissueMechanics(float(ph.tissue_thickness(y)), deep_stiffness=300.0)
-    >>> centre, R = equilibrium_lens_pose(ph, x, y, float(mech.indentation(3.0)))
-    >>> b = form_image(BModeSimulator(ph, image_shape=(64, 64)), centre, R, 3.0, 300.0, np.random.default_rng(0))
+    >>> centre, R = equilibrium_lens_pose(ph, x, y, float(mech.indentation(5.0)))
+    >>> b = form_image(BModeSimulator(ph, image_shape=(64, 64)), centre, R, 5.0, 300.0, np.random.default_rng(0))
     >>> b.image.shape, b.coupled_fraction
     ((64, 64), 1.0)
 """
