@@ -67,6 +67,7 @@ class TrainConfig:
         out: run directory; ``None`` = ``runs/<algo>_<env>_s<seed>``.
         overwrite: allow writing into an existing non-empty run directory.
         loggers: metric sinks from :data:`LOGGERS` (``wandb`` runs offline unless ``WANDB_MODE`` is set).
+        observation_key: the env's observation the policy reads (``image`` for the ultrasound envs).
     """
 
     algo: str
@@ -88,6 +89,7 @@ class TrainConfig:
     out: str | None = None
     overwrite: bool = False
     loggers: tuple[str, ...] = field(default=("csv",))
+    observation_key: str = "observation"
 
     def __post_init__(self) -> None:
         _check_choice("algo", self.algo, ALGOS)

@@ -238,16 +238,22 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     seed_everything(cfg.seed)
 
     env, horizon = make_env(cfg.env, cfg.max_episode_steps, seed=cfg.seed)
-    obs_dim = tuple(env.observation_spec["observation"].shape)  # a vector or an image: the policy flattens
+    if cfg.observation_key not in env.observation_spec.keys(True):
+        raise ValueError(f"observation_key={cfg.observation_key!r} is not an observation of {cfg.env!r}; it has "
+                         f"{sorted(str(k) for k in env.observation_spec.keys(True))}")
+    obs_dim = tuple(env.observation_spec[cfg.observation_key].shape)  # a vector or an image: the policy flattens
     action_dim = env.action_spec.shape[-1]
-    actor = GaussianPolicy(obs_dim, action_dim, hidden=cfg.hidden, init_mean=cfg.init_mean, init_std=cfg.init_std)
+    actor = GaussianPolicy(obs_dim, action_dim, hidden=cfg.hidden, init_mean=cfg.init_mean, init_std=cfg.init_std,
+                           obs_key=cfg.observation_key)
     loss = make_loss(cfg, actor)
     create_run_dir(run_dir, cfg)  # only once the env and the loss exist: a bad config leaves no directory
 
     # I full episodes per batch: a reset at each batch, I*T frames, episodes capped at T steps
     frames_per_batch = cfg.trajectories_per_iteration * horizon
+    # a factory env's StepCounter (make_env) already enforces T; torchrl refuses a second limit
+    has_step_counter = "step_count" in env.observation_spec.keys(True)
     collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=cfg.iterations * frames_per_batch,
-                          reset_at_each_iter=True, max_frames_per_traj=horizon,
+                          reset_at_each_iter=True, max_frames_per_traj=0 if has_step_counter else horizon,
                           auto_register_policy_transforms=False)  # the actor needs no env transforms
     writer = MetricWriter(run_dir, cfg)
     stopped: str | None = None  # why training ended early, if it did

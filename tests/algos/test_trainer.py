@@ -202,3 +202,17 @@ def test_a_diverging_policy_stops_training_with_a_reason(tmp_path):
     assert summary["stopped"] is not None and "non-finite" in summary["stopped"]
     rows = [json.loads(line) for line in (tmp_path / "pg" / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) < 8 and all(math.isfinite(r["return_mean"]) for r in rows)
+
+
+def test_trains_capo_on_the_ultrasound_key_location_env_from_images(tmp_path):
+    """The paper's state is the ultrasound image: ``observation_key=image`` feeds it to the policy."""
+    cfg = config_for("capo", "capo_rl.envs.torchrl_env:make_key_location_env",
+                     ["iterations=2", "trajectories_per_iteration=2", "max_episode_steps=3", "hidden=8",
+                      "observation_key=image", "init_mean=2.0", "cost_limit=0.5", f"out={tmp_path / 'us'}"])
+    summary = train(cfg)
+    rows = [json.loads(line) for line in (tmp_path / "us" / "metrics.jsonl").read_text().splitlines()]
+    assert summary["iterations"] == 2 and all(r["episode_length_mean"] == 3 for r in rows)
+    assert all(0.0 <= r["return_mean"] <= 3.0 for r in rows)  # P_c in [0, 1] per step
+    with pytest.raises(ValueError, match="observation_key='pixels'"):
+        train(config_for("pg", "capo_rl.envs.torchrl_env:make_key_location_env",
+                         ["max_episode_steps=3", "observation_key=pixels", f"out={tmp_path / 'bad'}"]))
