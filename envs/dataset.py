@@ -11,16 +11,18 @@ pitch out of it). The lens pose is the one a settled force controller holds
 Labels come from the phantom's geometry projected into the image (``BModeImage.sp_pixel``):
 
 - ``in_view``: a spinous process lies in the image plane and inside the image;
-- ``present``: in view *and* its scanline is acoustically coupled (round-trip transmission at
-  least ``COUPLED_THRESHOLD``): a process behind an air gap is not in the image, whatever the
-  geometry says. ``present`` is the detector's target; ``pixel`` is (row, col), NaN if absent.
+- ``coupling``: the round-trip transmission of the scanline through the process (0 when not in
+  view): how much of its echo reaches the probe;
+- ``present``: in view *and* coupled (``coupling`` at least ``COUPLED_THRESHOLD``): a process behind
+  an air gap is not in the image, whatever the geometry says. ``pixel`` is (row, col) of every
+  in-view process, NaN when none is in view.
 
 Examples:
     >>> data = generate([3], DatasetConfig(frames_per_phantom=8, image_shape=(64, 64)), seed=0)
     >>> data["images"].shape, data["images"].dtype, data["pixel"].shape
     ((8, 64, 64), dtype('uint8'), (8, 2))
-    >>> bool(np.isnan(data["pixel"][~data["present"]]).all())
-    True
+    >>> bool(np.isnan(data["pixel"][~data["in_view"]]).all()), bool((data["coupling"][data["present"]] >= 0.5).all())
+    (True, True)
 """
 
 from __future__ import annotations
@@ -76,7 +78,8 @@ def _frames_for(phantom: Phantom, bmode: BModeSimulator, deep_stiffness: float, 
                 rng: np.random.Generator) -> dict[str, np.ndarray]:
     H, W = cfg.image_shape
     out = {"images": np.zeros((n, H, W), np.uint8), "pixel": np.full((n, 2), np.nan, np.float32),
-           "present": np.zeros(n, bool), "in_view": np.zeros(n, bool), "force": np.zeros(n, np.float32),
+           "present": np.zeros(n, bool), "in_view": np.zeros(n, bool), "coupling": np.zeros(n, np.float32),
+           "force": np.zeros(n, np.float32),
            "y": np.zeros(n, np.float32), "roll_deg": np.zeros(n, np.float32)}
     y_lo, y_hi = phantom.level_y["L5"] - 0.015, phantom.level_y["T1"]
     log_lo, log_hi = np.log(cfg.force_range[0]), np.log(cfg.force_range[1])
@@ -101,13 +104,14 @@ def _frames_for(phantom: Phantom, bmode: BModeSimulator, deep_stiffness: float, 
         centre, R = equilibrium_lens_pose(phantom, x, y, float(mech.indentation(force)), R=R)
         b = form_image(bmode, centre, R, force, deep_stiffness, rng)
         in_view = b.sp_pixel is not None and phantom.process_level(centre[1]) is not None
-        present = False
+        coupling = 0.0
         if in_view:
             col = int(np.clip(round(b.sp_pixel[1]), 0, W - 1))
-            present = bool(b.transmission[col] ** 2 >= COUPLED_THRESHOLD)
-        out["images"][i] = np.round(np.clip(b.image, 0.0, 1.0) * 255).astype(np.uint8)
-        if present:
+            coupling = float(b.transmission[col] ** 2)
             out["pixel"][i] = b.sp_pixel
+        present = coupling >= COUPLED_THRESHOLD
+        out["images"][i] = np.round(np.clip(b.image, 0.0, 1.0) * 255).astype(np.uint8)
+        out["coupling"][i] = coupling
         out["present"][i], out["in_view"][i] = present, in_view
         out["force"][i], out["y"][i], out["roll_deg"][i] = force, centre[1], roll
     return out
@@ -118,8 +122,9 @@ def generate(phantom_seeds: Sequence[int], config: DatasetConfig | None = None, 
     """Frames from each phantom variant in ``phantom_seeds`` (``config.frames_per_phantom`` each).
 
     Deterministic in ``(phantom_seeds, config, seed)``. Returns arrays: ``images`` (N, H, W) uint8
-    (the display, 8-bit as a scanner outputs it), ``pixel`` (N, 2) float32 (row, col; NaN when
-    absent), ``present``, ``in_view`` (bool), ``force`` (N), ``y`` (m), ``roll_deg``, ``phantom_seed``.
+    (the display, 8-bit as a scanner outputs it), ``pixel`` (N, 2) float32 (row, col; NaN when none
+    is in view), ``present``, ``in_view`` (bool), ``coupling``, ``force`` (N), ``y`` (m), ``roll_deg``,
+    ``phantom_seed``.
     """
     cfg = config or DatasetConfig()
     seeds = [int(s) for s in phantom_seeds]

@@ -320,6 +320,36 @@ def heatmap_loss(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     return -total / pos.sum().clamp(min=1)
 
 
+QUALITY_FOCAL_BETA = 2.0
+"""Modulation exponent of the quality focal loss (Li et al., Generalized Focal Loss, NeurIPS 2020: beta 2)."""
+
+
+def quality_focal_loss(logits: torch.Tensor, targets: torch.Tensor, beta: float = QUALITY_FOCAL_BETA) -> torch.Tensor:
+    """Quality focal loss for *graded* heatmap targets in [0, 1], per labelled frame.
+
+    ``-1 / max(1, P) sum_cells |y - p|^beta (y log p + (1 - y) log(1 - p))`` with ``p = sigmoid(logits)``
+    and ``P`` the number of frames whose target has a peak. Unlike ``heatmap_loss`` it needs no cell at
+    exactly 1: a peak of height ``q`` teaches the network to answer ``q``, so its confidence can track
+    how clearly a process shows (Li et al. 2020, for detection quality scores).
+
+    Examples:
+        >>> import torch
+        >>> y = 0.6 * gaussian_heatmap_targets(torch.tensor([[16.0, 16.0]]), torch.tensor([True]), (8, 8))
+        >>> right, over = torch.logit(y.clamp(1e-4, 1 - 1e-4)), torch.logit((y * 1.6).clamp(1e-4, 1 - 1e-4))
+        >>> bool(quality_focal_loss(right, y) < quality_focal_loss(over, y))
+        True
+    """
+    if logits.shape != targets.shape:
+        raise ValueError(f"logits and targets must have the same shape, got {tuple(logits.shape)} and {tuple(targets.shape)}")
+    logits = logits.float()
+    targets = targets.to(logits.dtype)
+    p = torch.sigmoid(logits)
+    bce = -(targets * F.logsigmoid(logits) + (1.0 - targets) * F.logsigmoid(-logits))
+    total = ((targets - p).abs().pow(beta) * bce).sum()
+    frames = (targets.flatten(1).amax(dim=1) > 0).sum()
+    return total / frames.clamp(min=1)
+
+
 def decode(logits: torch.Tensor, stride: int = HEATMAP_STRIDE) -> tuple[torch.Tensor, torch.Tensor]:
     """Confidence ``P_c`` ``(N,)`` and located point ``(N, 2)`` (image ``(row, col)``) of logits ``(N, 1, h, w)``.
 

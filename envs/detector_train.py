@@ -36,9 +36,12 @@ from .detector import (
     heatmap_loss,
     make_detector,
     predict,
+    quality_focal_loss,
     save_checkpoint,
 )
 from .probe import APERTURE_M, IMAGING_DEPTH_M
+
+TARGETS = ("coupling", "binary")
 
 
 @dataclass(frozen=True)
@@ -54,8 +57,14 @@ class DetectorTrainConfig:
     batch_size: int = 32
     lr: float = 2e-3
     weight_decay: float = 1e-4
+    targets: str = "coupling"
+    """``"coupling"``: heatmap peaks as high as the process's round-trip coupling, trained with the quality
+    focal loss, so ``P_c`` tracks how much of the echo reaches the probe; ``"binary"``: peaks of 1 on
+    coupled processes only, CenterNet's focal loss (confidence = detectable or not)."""
 
     def __post_init__(self):
+        if self.targets not in TARGETS:
+            raise ValueError(f"targets={self.targets!r} is not one of {TARGETS}")
         if self.size not in DETECTOR_SIZES:
             raise ValueError(f"size={self.size!r} is not one of {sorted(DETECTOR_SIZES)}")
         if set(self.train_phantoms) & set(self.val_phantoms):
@@ -129,7 +138,10 @@ def train_detector(cfg: DetectorTrainConfig, out: Path, progress: bool = True) -
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=cfg.lr, total_steps=steps, pct_start=0.15)
     images = torch.from_numpy(train["images"]).unsqueeze(1)
     pixels = torch.from_numpy(np.nan_to_num(train["pixel"], nan=0.0))
-    present = torch.from_numpy(train["present"])
+    graded = cfg.targets == "coupling"
+    labelled = torch.from_numpy(train["in_view"] if graded else train["present"])
+    amplitude = torch.from_numpy(train["coupling"] if graded else train["present"].astype(np.float32))
+    loss_fn = quality_focal_loss if graded else heatmap_loss
     rng = np.random.default_rng(cfg.seed)
     meta = {"config": asdict(cfg), "dataset": asdict(data_cfg)}
     best, history = None, []
@@ -142,8 +154,8 @@ def train_detector(cfg: DetectorTrainConfig, out: Path, progress: bool = True) -
             idx = torch.from_numpy(idx)
             x = images[idx].float() / 255.0
             logits = model(x)
-            target = gaussian_heatmap_targets(pixels[idx], present[idx], tuple(logits.shape[-2:]))
-            loss = heatmap_loss(logits, target)
+            target = gaussian_heatmap_targets(pixels[idx], labelled[idx], tuple(logits.shape[-2:]))
+            loss = loss_fn(logits, target * amplitude[idx].view(-1, 1, 1, 1))
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite detector loss at epoch {epoch}: lower lr={cfg.lr}")
             optimizer.zero_grad()

@@ -28,7 +28,8 @@ def test_generation_is_deterministic_and_labels_are_consistent(data):
     assert not np.array_equal(generate([7], SMALL, seed=4)["images"], data["images"])
     present, in_view = data["present"], data["in_view"]
     assert np.all(in_view[present])  # a visible process is in view
-    assert np.isnan(data["pixel"][~present]).all() and np.isfinite(data["pixel"][present]).all()
+    assert np.isnan(data["pixel"][~in_view]).all() and np.isfinite(data["pixel"][in_view]).all()
+    assert np.all(data["coupling"][present] >= 0.5) and np.all(data["coupling"][~in_view] == 0)
     h, w = SMALL.image_shape
     assert np.all((data["pixel"][present] >= 0) & (data["pixel"][present] <= [h - 1, w - 1]))
     lo, hi = SMALL.force_range

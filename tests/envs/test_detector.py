@@ -358,3 +358,20 @@ def test_tiny_training_learns_to_find_a_bar():
     print(result)
     assert result["median_error_px"] < 3.0, result
     assert result["conf_present"] > result["conf_absent"] + 0.3, result
+
+
+def test_quality_focal_loss_is_finite_and_minimised_at_the_graded_target():
+    from capo_rl.envs.detector import quality_focal_loss
+
+    y = 0.6 * gaussian_heatmap_targets(torch.tensor([[40.0, 60.0]]), torch.tensor([True]), (32, 32))
+    logits_at = torch.logit(y.clamp(1e-6, 1 - 1e-6))
+    losses = {}
+    for scale in (0.5, 1.0, 1.5):
+        peak = torch.logit((y * scale).clamp(1e-6, 1 - 1e-6))
+        losses[scale] = float(quality_focal_loss(peak, y))
+    assert losses[1.0] < losses[0.5] and losses[1.0] < losses[1.5]
+    assert float(quality_focal_loss(logits_at, y)) < 1e-3
+    extreme = torch.full_like(y, 1e4)
+    assert torch.isfinite(quality_focal_loss(extreme, y)) and torch.isfinite(quality_focal_loss(-extreme, y))
+    # no labelled frame: normalised by at least one
+    assert torch.isfinite(quality_focal_loss(torch.zeros_like(y), torch.zeros_like(y)))
