@@ -291,6 +291,14 @@ def gaussian_heatmap_targets(
     return targets[:, None]
 
 
+def _loss_inputs(logits: torch.Tensor, targets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Both heatmap losses' inputs: same shape, float logits, targets in their dtype."""
+    if logits.shape != targets.shape:
+        raise ValueError(f"logits and targets must have the same shape, got {tuple(logits.shape)} and {tuple(targets.shape)}")
+    logits = logits.float()
+    return logits, targets.to(logits.dtype)
+
+
 def heatmap_loss(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     """CenterNet's penalty-reduced pixel-wise focal loss (alpha 2, beta 4), per present frame.
 
@@ -306,10 +314,7 @@ def heatmap_loss(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
         >>> bool(heatmap_loss(good, y) < heatmap_loss(bad, y))
         True
     """
-    if logits.shape != targets.shape:
-        raise ValueError(f"logits and targets must have the same shape, got {tuple(logits.shape)} and {tuple(targets.shape)}")
-    logits = logits.float()
-    targets = targets.to(logits.dtype)
+    logits, targets = _loss_inputs(logits, targets)
     pos = targets == 1.0
     log_p = F.logsigmoid(logits)
     log_1mp = F.logsigmoid(-logits)
@@ -339,10 +344,7 @@ def quality_focal_loss(logits: torch.Tensor, targets: torch.Tensor, beta: float 
         >>> bool(quality_focal_loss(right, y) < quality_focal_loss(over, y))
         True
     """
-    if logits.shape != targets.shape:
-        raise ValueError(f"logits and targets must have the same shape, got {tuple(logits.shape)} and {tuple(targets.shape)}")
-    logits = logits.float()
-    targets = targets.to(logits.dtype)
+    logits, targets = _loss_inputs(logits, targets)
     p = torch.sigmoid(logits)
     bce = -(targets * F.logsigmoid(logits) + (1.0 - targets) * F.logsigmoid(-logits))
     total = ((targets - p).abs().pow(beta) * bce).sum()

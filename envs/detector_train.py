@@ -31,7 +31,6 @@ import torch
 from .dataset import DatasetConfig, generate
 from .detector import (
     DETECTOR_SIZES,
-    decode,
     gaussian_heatmap_targets,
     heatmap_loss,
     make_detector,
@@ -185,4 +184,4 @@ def train_detector(cfg: DetectorTrainConfig, out: Path, progress: bool = True) -
     return summary
 
 
-__all__ = ["DetectorTrainConfig", "auroc", "decode", "evaluate", "pixel_pitch_mm", "train_detector"]
+__all__ = ["DetectorTrainConfig", "auroc", "evaluate", "pixel_pitch_mm", "train_detector"]

@@ -26,10 +26,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from dm_control import composer, mjcf
+from dm_control import composer
 from dm_control.composer.observation import observable
 
 from .control import cross3
+from .entity import FileEntity
 
 ASSET = Path(__file__).parent / "assets" / "ft_sensor.xml"
 
@@ -53,23 +54,17 @@ class FTSensorObservables(composer.Observables):
         return observable.Generic(lambda physics: physics.bind(self._entity.torque_sensor).sensordata.copy())
 
 
-class FTSensor(composer.Entity):
+class FTSensor(FileEntity):
     """Sensor housing with a ``tool`` site; ``attach_tool`` mounts a probe and adds the MuJoCo sensors."""
 
     def _build_observables(self):
         return FTSensorObservables(self)
 
-    def _build(self, name: str | None = None):
-        self._mjcf_root = mjcf.from_path(str(ASSET))
-        if name:
-            self._mjcf_root.model = name
+    ASSET = ASSET
+
+    def _find_elements(self):
         self._tool = self._mjcf_root.find("site", "tool")
         self._force = self._torque = None
-
-    @property
-    def mjcf_model(self):
-        """The entity's MJCF root."""
-        return self._mjcf_root
 
     @property
     def tool(self):

@@ -45,8 +45,6 @@ class SpineUltrasoundGymEnv(gym.Env):
     def __init__(self, task: str = "key_location", render_mode: str | None = None, scorer=None, **config):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode={render_mode!r} is not one of (None, 'rgb_array')")
-        if isinstance(scorer, str):  # a scorer by name is a TaskConfig field
-            config["scorer"], scorer = scorer, None
         # the TimeLimit wrapper ends key-location episodes; the task itself never truncates here
         self.task = SpineTask(TaskConfig(task=task, episode_frames=2 ** 31 - 1, **config), scorer)
         cfg = self.task.config

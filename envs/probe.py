@@ -16,8 +16,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from dm_control import composer, mjcf
+from dm_control import composer
 from dm_control.composer.observation import observable
+
+from .entity import FileEntity
 
 ASSET = Path(__file__).parent / "assets" / "probe.xml"
 
@@ -53,24 +55,18 @@ class ProbeObservables(composer.Observables):
         return observable.MJCFFeature("xmat", self._entity.face)
 
 
-class Probe(composer.Entity):
+class Probe(FileEntity):
     """The probe: ``mount`` site (sensor side) and ``face`` site (lens centre; z = beam, x = aperture)."""
 
     def _build_observables(self):
         return ProbeObservables(self)
 
-    def _build(self, name: str | None = None):
-        self._mjcf_root = mjcf.from_path(str(ASSET))
-        if name:
-            self._mjcf_root.model = name
+    ASSET = ASSET
+
+    def _find_elements(self):
         self._body = self._mjcf_root.find("body", "probe")
         self._mount = self._mjcf_root.find("site", "mount")
         self._face = self._mjcf_root.find("site", "face")
-
-    @property
-    def mjcf_model(self):
-        """The entity's MJCF root."""
-        return self._mjcf_root
 
     @property
     def body(self):

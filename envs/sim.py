@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
 from dm_control import mjcf
 
 from . import contact
+from .bmode import BModeImage, BModeSimulator
 from .control import (
     ForceShield,
     MotionGains,
@@ -41,9 +41,6 @@ from .phantom import KEY_LOCATIONS, Phantom
 from .probe import PROBE_MASS_KG
 from .tissue import DEFAULT_MEAN_STIFFNESS, TISSUE_DAMPING_NS_PER_M, TissueMechanics, calibrate_for_phantom
 from .world import PHANTOM_ORIGIN, build_scene
-
-if TYPE_CHECKING:
-    from .bmode import BModeImage
 
 FRAME_PERIOD_S = 0.04
 """One image every 40 ms: 25 frames/s, a B-mode frame rate of a USB linear probe."""
@@ -121,8 +118,6 @@ class UltrasoundSim:
         self.pi = PIForceController()
         self.bmode = None
         if self.imaging:
-            from .bmode import BModeSimulator
-
             self.bmode = BModeSimulator(self.phantom, image_shape=self.image_shape)
         self.planner = PathPlanner(y=0.0)
 

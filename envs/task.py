@@ -28,7 +28,7 @@ Examples:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -99,10 +99,13 @@ class SpineTask:
     """Episode logic over one ``UltrasoundSim``: reset, step, reward, cost, termination, recording."""
 
     config: TaskConfig = field(default_factory=TaskConfig)
-    scorer: object | None = None
-    """An image-quality scorer with ``score(bmode) -> float``; default: ``make_scorer(config.scorer)``."""
+    scorer: object | str | None = None
+    """An image-quality scorer with ``score(bmode) -> float``, or a scorer's name (it then replaces
+    ``config.scorer``); default: ``make_scorer(config.scorer)``."""
 
     def __post_init__(self):
+        if isinstance(self.scorer, str):
+            self.config, self.scorer = replace(self.config, scorer=self.scorer), None
         cfg = self.config
         self.phantom = Phantom(phantom_seed=cfg.phantom_seed)
         shield = ForceShield(max_setpoint=cfg.max_setpoint, hard_limit=cfg.hard_limit)

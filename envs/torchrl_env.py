@@ -44,8 +44,6 @@ class SpineUltrasoundEnv(EnvBase):
     batch_locked = True
 
     def __init__(self, config: TaskConfig | None = None, scorer=None, device: str | torch.device = "cpu", **overrides):
-        if isinstance(scorer, str):  # a scorer by name is a TaskConfig field
-            overrides["scorer"], scorer = scorer, None
         config = replace(config or TaskConfig(), **overrides)
         super().__init__(device=device, batch_size=torch.Size([]))
         self.task = SpineTask(config, scorer)

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 from dm_control import composer, mjcf
 
+from .entity import FileEntity
 from .ft_sensor import FTSensor
 from .phantom import LEVELS, LUMBAR_SHAPE, THORACIC_SHAPE, Phantom
 from .probe import Probe
@@ -37,17 +38,13 @@ SKIN_HALF_WIDTH_M = 0.16
 """Half width of the drawn back."""
 
 
-class Arena(composer.Entity):
+class Arena(FileEntity):
     """Floor, light, table and a camera on the scene (``assets/arena.xml``): the root entity."""
 
-    def _build(self, name: str = "arena"):
-        self._mjcf_root = mjcf.from_path(str(ARENA_ASSET))
-        self._mjcf_root.model = name
+    ASSET = ARENA_ASSET
 
-    @property
-    def mjcf_model(self):
-        """The arena's MJCF root."""
-        return self._mjcf_root
+    def _build(self, name: str = "arena"):
+        super()._build(name)
 
 
 class PhantomBody(composer.Entity):

@@ -16,8 +16,10 @@ import math
 from pathlib import Path
 
 import numpy as np
-from dm_control import composer, mjcf
+from dm_control import composer
 from dm_control.composer.observation import observable
+
+from .entity import FileEntity
 
 ASSET = Path(__file__).parent / "assets" / "xarm6.xml"
 
@@ -88,24 +90,18 @@ class XArm6Observables(composer.Observables):
         return observable.MJCFFeature("xpos", self._entity.flange)
 
 
-class XArm6(composer.Entity):
+class XArm6(FileEntity):
     """The arm: six hinge joints, six torque motors (efforts as ctrlrange), a ``flange`` site."""
 
     def _build_observables(self):
         return XArm6Observables(self)
 
-    def _build(self, name: str | None = None):
-        self._mjcf_root = mjcf.from_path(str(ASSET))
-        if name:
-            self._mjcf_root.model = name
+    ASSET = ASSET
+
+    def _find_elements(self):
         self._joints = tuple(self._mjcf_root.find("joint", n) for n in JOINT_NAMES)
         self._actuators = tuple(self._mjcf_root.find("actuator", n) for n in JOINT_NAMES)
         self._flange = self._mjcf_root.find("site", "flange")
-
-    @property
-    def mjcf_model(self):
-        """The entity's MJCF root."""
-        return self._mjcf_root
 
     @property
     def joints(self) -> tuple:
