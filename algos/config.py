@@ -18,6 +18,7 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
+import json
 import types
 import typing
 from collections.abc import Iterable, Mapping
@@ -68,6 +69,15 @@ class TrainConfig:
         overwrite: allow writing into an existing non-empty run directory.
         loggers: metric sinks from :data:`LOGGERS` (``wandb`` runs offline unless ``WANDB_MODE`` is set).
         observation_key: the env's observation the policy reads (``image`` for the ultrasound envs).
+        env_kwargs: keyword arguments for the env factory (or ``gym.make``), given as JSON on the
+            command line: ``env_kwargs='{"location": "lumbar_2"}'``.
+        stat_keys: per-step entries of ``"next"`` (e.g. ``force_magnitude``) summarized in every metric
+            row as ``<key>_mean``, ``<key>_max`` and ``<key>_sum`` over the batch's valid steps.
+        batch_reward: ``module:callable`` whose call (no arguments) returns a function applied to every
+            collected batch before the update, e.g. one that scores all of a batch's images in a
+            single network pass (``capo_rl.envs.torchrl_env:BatchDetectorReward``).
+        resume: continue an interrupted run in ``out`` from its last completed iteration (see
+            ``capo_rl.algos.trainer``); a finished run is returned as it is.
     """
 
     algo: str
@@ -90,6 +100,10 @@ class TrainConfig:
     overwrite: bool = False
     loggers: tuple[str, ...] = field(default=("csv",))
     observation_key: str = "observation"
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    stat_keys: tuple[str, ...] = ()
+    batch_reward: str | None = None
+    resume: bool = False
 
     def __post_init__(self) -> None:
         _check_choice("algo", self.algo, ALGOS)
@@ -104,6 +118,10 @@ class TrainConfig:
             raise ValueError(f"max_episode_steps={self.max_episode_steps!r} must be >= 1 or None")
         if not self.env:
             raise ValueError("env must be a Gymnasium id or a 'module:function' TorchRL env factory")
+        if not isinstance(self.env_kwargs, Mapping):
+            raise ValueError(f"env_kwargs={self.env_kwargs!r} must be a mapping of keyword arguments")
+        if self.batch_reward is not None and ":" not in self.batch_reward:
+            raise ValueError(f"batch_reward={self.batch_reward!r} must be 'module:callable'")
 
     @property
     def run_dir(self) -> str:
@@ -117,6 +135,7 @@ class TrainConfig:
         """The resolved config as JSON-ready values (``out`` filled in)."""
         d = dataclasses.asdict(self)
         d["out"] = self.run_dir
+        d["env_kwargs"] = dict(self.env_kwargs)
         return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
 
@@ -144,6 +163,14 @@ def _field_types() -> dict[str, Any]:
 def _parse(name: str, text: str, tp: Any) -> Any:
     """``text`` as a value of the annotation ``tp`` (int, float, bool, str, ``X | None``, ``tuple[X, ...]``)."""
     origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is Mapping:
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = None
+        if not isinstance(value, dict):
+            raise ValueError(f"bad value for {name}: {text!r} is not a JSON object such as '{{\"location\": \"lumbar_2\"}}'")
+        return value
     if origin in (Union, types.UnionType):
         if text.strip().lower() in _NONE and type(None) in args:
             return None

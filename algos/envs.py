@@ -23,6 +23,7 @@ Examples:
 from __future__ import annotations
 
 import importlib
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -90,12 +91,18 @@ def _factory(env_id: str):
     return fn if callable(fn) else None
 
 
-def make_gym_env(env_id: str, max_episode_steps: int | None = None) -> tuple[EnvBase, int]:
+def make_gym_env(env_id: str, max_episode_steps: int | None = None,
+                 env_kwargs: Mapping[str, Any] | None = None) -> tuple[EnvBase, int]:
     """A Gymnasium env wrapped for TorchRL with ``("next", "cost")``; returns it and its episode length."""
     import capo_rl.algos  # noqa: F401  (registers capo_rl/PendulumCost-v0)
 
-    kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
-    genv = gym.make(env_id, **kwargs)
+    kwargs = dict(env_kwargs or {})
+    if max_episode_steps is not None:
+        kwargs["max_episode_steps"] = max_episode_steps
+    try:
+        genv = gym.make(env_id, **kwargs)
+    except TypeError as err:
+        raise ValueError(f"env_kwargs={dict(env_kwargs or {})!r} not accepted by {env_id!r}: {err}") from None
     horizon = genv.spec.max_episode_steps if genv.spec is not None else None
     if horizon is None:
         genv.close()
@@ -105,7 +112,8 @@ def make_gym_env(env_id: str, max_episode_steps: int | None = None) -> tuple[Env
     return env, horizon
 
 
-def make_env(env_id: str, max_episode_steps: int | None = None, seed: int | None = None) -> tuple[EnvBase, int]:
+def make_env(env_id: str, max_episode_steps: int | None = None, seed: int | None = None,
+             env_kwargs: Mapping[str, Any] | None = None) -> tuple[EnvBase, int]:
     """A seeded TorchRL env writing ``("next", "cost")`` and its episode length ``T``.
 
     Args:
@@ -113,15 +121,19 @@ def make_env(env_id: str, max_episode_steps: int | None = None, seed: int | None
         max_episode_steps: time limit ``T``; ``None`` = the Gymnasium registration's. A factory env
             needs it (a :class:`~torchrl.envs.StepCounter` enforces it as truncation).
         seed: passed to ``env.set_seed``.
+        env_kwargs: keyword arguments of the factory (or of ``gym.make``).
 
     Raises:
         ValueError: no episode length is known, or the env writes no ``("next", "cost")``.
     """
     fn = _factory(env_id)
     if fn is None:
-        env, horizon = make_gym_env(env_id, max_episode_steps)
+        env, horizon = make_gym_env(env_id, max_episode_steps, env_kwargs)
     else:
-        env = fn()
+        try:
+            env = fn(**dict(env_kwargs or {}))
+        except TypeError as err:  # an unknown keyword: name it instead of a traceback
+            raise ValueError(f"env_kwargs={dict(env_kwargs or {})!r} not accepted by {env_id!r}: {err}") from None
         if not isinstance(env, EnvBase):
             raise ValueError(f"{env_id!r} returned {type(env).__name__}, not a torchrl EnvBase")
         if max_episode_steps is None:

@@ -13,6 +13,15 @@ Run directory ``cfg.run_dir``:
 * ``summary.json``: final return and cost (the last batch), the best feasible return, total
   frames and wall time.
 
+Resuming (``resume=true``): after every iteration the trainer writes ``checkpoint.pt`` (the loss
+module's state, its optimizers' states and the torch / numpy / Python RNG states), atomically,
+after that iteration's metric row. A run interrupted at any point (Ctrl-C, a kill) and started
+again with the same config and ``resume=true`` drops any row newer than the checkpoint, restores
+the state and continues with the next iteration; because every iteration's batch is collected
+with its own env seed (:func:`iteration_seed`), the resumed run's rows equal those of an
+uninterrupted run. A finished run (``summary.json`` covering all iterations) is returned as it is.
+``iterations`` may be raised on resume, to train a finished run further.
+
 Time-limit truncation is not termination: every episode that ends (by either) counts as complete,
 the ``[I, T]`` mask covers exactly its steps, and ``terminated_frac`` reports how many really
 terminated. The Monte-Carlo losses here never bootstrap, so truncation needs no value correction.
@@ -61,6 +70,10 @@ OPTIONAL_LOGGER_PACKAGES = {"wandb": "wandb", "tensorboard": "tensorboard"}
 """logger -> the package it needs (``csv`` needs none)."""
 ALGO_PREFIX = "algo/"
 """Prefix of the loss diagnostics in the metric rows."""
+CHECKPOINT = "checkpoint.pt"
+"""The resumable state of a run, rewritten after every iteration."""
+RESUMABLE_CHANGES = ("resume", "overwrite", "iterations")
+"""Config fields a resumed run may change; any other difference refuses to resume."""
 
 
 # ---------------------------------------------------------------------------- setup
@@ -79,7 +92,7 @@ def check_run_dir(cfg: TrainConfig) -> Path:
 def create_run_dir(run_dir: Path, cfg: TrainConfig) -> None:
     """Create ``run_dir`` with ``config.json``, clearing a reused one's metric files (no mixing of two runs' rows)."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    for name in ("metrics.jsonl", "metrics.csv", "summary.json"):
+    for name in ("metrics.jsonl", "metrics.csv", "summary.json", CHECKPOINT):
         (run_dir / name).unlink(missing_ok=True)
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
 
@@ -117,6 +130,85 @@ def make_loss(cfg: TrainConfig, actor: GaussianPolicy) -> Any:
     return cls(actor, **{name: getattr(cfg, name) for name in LOSS_OPTIONS if name in accepted})
 
 
+def load_batch_reward(spec: str | None):
+    """The batch transform named by ``cfg.batch_reward`` (``module:callable``, called with no arguments), or None."""
+    if spec is None:
+        return None
+    module_name, _, attr = spec.partition(":")
+    factory = getattr(importlib.import_module(module_name), attr, None)
+    if not callable(factory):
+        raise ValueError(f"batch_reward={spec!r}: {module_name} has no callable {attr!r}")
+    return factory()
+
+
+def check_stat_keys(cfg: TrainConfig, env) -> None:
+    """Refuse (one line) a ``stat_keys`` entry the env does not write under ``"next"``."""
+    known = set(env.observation_spec.keys(True)) | set(env.full_reward_spec.keys(True))
+    missing = [k for k in cfg.stat_keys if k not in known]
+    if missing:
+        raise ValueError(f"stat_keys {missing} are not written by {cfg.env!r}; it has {sorted(str(k) for k in known)}")
+
+
+# ---------------------------------------------------------------------------- checkpoints
+def _resumable_config(cfg: TrainConfig) -> dict[str, Any]:
+    d = cfg.to_dict()
+    for name in (*RESUMABLE_CHANGES, "out"):
+        d.pop(name, None)
+    return d
+
+
+def optimizers_of(loss: Any) -> dict[str, torch.optim.Optimizer]:
+    """The optimizers a loss owns (PPO-Lag's actor Adam, the critics' Adam), by attribute name."""
+    return {name: value for name, value in vars(loss).items() if isinstance(value, torch.optim.Optimizer)}
+
+
+def save_checkpoint(run_dir: Path, cfg: TrainConfig, loss: Any, iteration: int) -> None:
+    """Write ``checkpoint.pt`` for a completed ``iteration`` (atomically: a kill never leaves half a file)."""
+    state = {"iteration": iteration, "config": _resumable_config(cfg), "loss": loss.state_dict(),
+             "optimizers": {name: opt.state_dict() for name, opt in optimizers_of(loss).items()},
+             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}}
+    tmp = run_dir / (CHECKPOINT + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, run_dir / CHECKPOINT)
+
+
+def load_checkpoint(run_dir: Path, cfg: TrainConfig) -> dict[str, Any] | None:
+    """The checkpoint in ``run_dir``, or None; refuses (one line) one written by a different config."""
+    path = run_dir / CHECKPOINT
+    if not path.exists():
+        if (run_dir / "summary.json").exists():
+            raise ValueError(f"cannot resume {str(run_dir)!r}: it holds a finished run without {CHECKPOINT}; "
+                             "pass overwrite=true (and resume=false) to train it again")
+        return None
+    state = torch.load(path, weights_only=False)  # our own file: it holds numpy RNG state, not only tensors
+    saved, current = state["config"], _resumable_config(cfg)
+    differ = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
+    if differ:
+        raise ValueError(f"cannot resume {str(run_dir)!r}: its config differs in {differ}; "
+                         f"only {list(RESUMABLE_CHANGES)} may change on resume")
+    return state
+
+
+def restore_checkpoint(state: dict[str, Any], loss: Any) -> None:
+    """Load the loss (actor included), its optimizers and the RNG states saved by :func:`save_checkpoint`."""
+    loss.load_state_dict(state["loss"])
+    for name, opt in optimizers_of(loss).items():
+        opt.load_state_dict(state["optimizers"][name])
+    torch.set_rng_state(state["rng"]["torch"])
+    np.random.set_state(state["rng"]["numpy"])
+    random.setstate(state["rng"]["python"])
+
+
+def completed_rows(run_dir: Path, done: int) -> list[dict[str, Any]]:
+    """The metric rows of iterations ``0 .. done-1`` (a row newer than the checkpoint is dropped: it is redone)."""
+    path = run_dir / "metrics.jsonl"
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+    rows = [r for r in rows if r["iteration"] < done]
+    if len(rows) != done:
+        raise ValueError(f"cannot resume {str(run_dir)!r}: metrics.jsonl has {len(rows)} rows before iteration {done}")
+    return rows
+
+
 # ---------------------------------------------------------------------------- per iteration
 def take_episodes(rollout: TensorDictBase, count: int) -> TensorDictBase:
     """The first ``count`` episodes of a rollout as a ``[count, T]`` batch with ``("collector", "mask")``.
@@ -147,6 +239,28 @@ def episode_stats(batch: TensorDictBase, gamma: float) -> dict[str, float]:
             "terminated_frac": terminated.float().mean().item()}
 
 
+def iteration_seed(seed: int, iteration: int, trajectories: int) -> int:
+    """The env seed of iteration ``n``'s batch, ``seed + n * I``: an env that seeds its ``k``-th episode
+    with ``seed + k`` (the ultrasound env does) sees each episode seed once, and a resumed run
+    collects exactly the batches an uninterrupted one would."""
+    return seed + iteration * trajectories
+
+
+def step_stats(batch: TensorDictBase, keys: tuple[str, ...]) -> dict[str, float]:
+    """Policy mean (``policy_loc_mean`` / ``_max``) and ``<key>_mean`` / ``_max`` / ``_sum`` of ``("next", key)``
+    over the batch's valid steps."""
+    mask = batch.get(("collector", "mask"))
+    out: dict[str, float] = {}
+    if "loc" in batch:
+        loc = batch.get("loc")[mask].float()
+        out.update(policy_loc_mean=loc.mean().item(), policy_loc_max=loc.max().item())
+    for key in keys:
+        value = batch.get(("next", key))[mask].float()
+        out.update({f"{key}_mean": value.mean().item(), f"{key}_max": value.max().item(),
+                    f"{key}_sum": value.sum().item()})
+    return out
+
+
 def flatten_diagnostics(diag: TensorDictBase, prefix: str = ALGO_PREFIX) -> dict[str, Any]:
     """``loss.step``'s TensorDict as flat JSON-ready values: scalars, ``name_i`` per vector entry, strings."""
     out: dict[str, Any] = {}
@@ -174,10 +288,13 @@ def _leaves(d: Mapping[str, Any], stem: str):
 class MetricWriter:
     """``metrics.jsonl`` (always) plus the configured loggers: ``csv``, ``wandb`` (offline by default), ``tensorboard``."""
 
-    def __init__(self, run_dir: Path, cfg: TrainConfig):
+    def __init__(self, run_dir: Path, cfg: TrainConfig, rows: list[dict[str, Any]] | None = None):
+        """``rows``: the rows of a resumed run, kept (``metrics.jsonl`` is rewritten with exactly them)."""
         self.run_dir = run_dir
-        self.rows: list[dict[str, Any]] = []
+        self.rows: list[dict[str, Any]] = list(rows or [])
         self._jsonl = (run_dir / "metrics.jsonl").open("w")
+        for row in self.rows:
+            self._jsonl.write(json.dumps(row) + "\n")
         self._csv = "csv" in cfg.loggers
         self._wandb = self._tb = None
         if "wandb" in cfg.loggers:
@@ -233,36 +350,56 @@ def summarize(rows: list[dict[str, Any]], wall_time_s: float) -> dict[str, Any]:
 # ---------------------------------------------------------------------------- the loop
 def train(cfg: TrainConfig) -> dict[str, Any]:
     """Train ``cfg.algo`` on ``cfg.env`` for ``cfg.iterations`` updates; returns ``summary.json``'s content."""
-    run_dir = check_run_dir(cfg)  # fail fast, before any work
+    run_dir = Path(cfg.run_dir)
+    state = load_checkpoint(run_dir, cfg) if cfg.resume else None  # fail fast, before any work
+    done = 0 if state is None else state["iteration"] + 1
+    if state is None and not cfg.resume:
+        check_run_dir(cfg)
+    if done >= cfg.iterations and (run_dir / "summary.json").exists():
+        return json.loads((run_dir / "summary.json").read_text())  # a finished run: nothing to redo
     check_loggers(cfg)
     seed_everything(cfg.seed)
 
-    env, horizon = make_env(cfg.env, cfg.max_episode_steps, seed=cfg.seed)
+    env, horizon = make_env(cfg.env, cfg.max_episode_steps, seed=cfg.seed, env_kwargs=cfg.env_kwargs)
     if cfg.observation_key not in env.observation_spec.keys(True):
         raise ValueError(f"observation_key={cfg.observation_key!r} is not an observation of {cfg.env!r}; it has "
                          f"{sorted(str(k) for k in env.observation_spec.keys(True))}")
+    check_stat_keys(cfg, env)
+    batch_reward = load_batch_reward(cfg.batch_reward)
     obs_dim = tuple(env.observation_spec[cfg.observation_key].shape)  # a vector or an image: the policy flattens
     action_dim = env.action_spec.shape[-1]
     actor = GaussianPolicy(obs_dim, action_dim, hidden=cfg.hidden, init_mean=cfg.init_mean, init_std=cfg.init_std,
                            obs_key=cfg.observation_key)
     loss = make_loss(cfg, actor)
-    create_run_dir(run_dir, cfg)  # only once the env and the loss exist: a bad config leaves no directory
+    if state is None:
+        create_run_dir(run_dir, cfg)  # only once the env and the loss exist: a bad config leaves no directory
+        rows: list[dict[str, Any]] = []
+    else:
+        (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+        rows = completed_rows(run_dir, done)
 
     # I full episodes per batch: a reset at each batch, I*T frames, episodes capped at T steps
     frames_per_batch = cfg.trajectories_per_iteration * horizon
     # a factory env's StepCounter (make_env) already enforces T; torchrl refuses a second limit
     has_step_counter = "step_count" in env.observation_spec.keys(True)
-    collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=cfg.iterations * frames_per_batch,
-                          reset_at_each_iter=True, max_frames_per_traj=0 if has_step_counter else horizon,
+    remaining = max(cfg.iterations - done, 0)
+    collector = Collector(env, actor, frames_per_batch=frames_per_batch,
+                          total_frames=max(remaining, 1) * frames_per_batch, reset_at_each_iter=True,
+                          max_frames_per_traj=0 if has_step_counter else horizon, postproc=batch_reward,
                           auto_register_policy_transforms=False)  # the actor needs no env transforms
-    writer = MetricWriter(run_dir, cfg)
+    if state is not None:
+        restore_checkpoint(state, loss)  # after building the collector, which draws random numbers
+    writer = MetricWriter(run_dir, cfg, rows)
     stopped: str | None = None  # why training ended early, if it did
-    start = time.perf_counter()
-    progress = tqdm(total=cfg.iterations, desc=f"{cfg.algo} {cfg.env}", unit="it")
+    elapsed = rows[-1]["wall_time_s"] if rows else 0.0  # a resumed run's clock continues
+    start = time.perf_counter() - elapsed
+    progress = tqdm(total=cfg.iterations, initial=done, desc=f"{cfg.algo} {cfg.env}", unit="it")
+    batches = iter(collector)
     try:
-        collect_start = time.perf_counter()
-        for iteration, rollout in enumerate(collector):
-            batch = take_episodes(rollout, cfg.trajectories_per_iteration)
+        for iteration in range(done, cfg.iterations):
+            collect_start = time.perf_counter()
+            env.set_seed(iteration_seed(cfg.seed, iteration, cfg.trajectories_per_iteration))
+            batch = take_episodes(next(batches), cfg.trajectories_per_iteration)
             collect_time = time.perf_counter() - collect_start
             stats = episode_stats(batch, cfg.gamma)
             if not math.isfinite(stats["return_mean"]) or not bool(torch.isfinite(batch["action"]).all()):
@@ -271,6 +408,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                            "(diverged parameters); see the last rows of metrics.jsonl")
                 print(f"capo-rl: {stopped}", file=sys.stderr)
                 break
+            stats.update(step_stats(batch, cfg.stat_keys))
 
             update_start = time.perf_counter()
             diagnostics = loss.step(batch)
@@ -281,9 +419,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                    "wall_time_s": time.perf_counter() - start, "collect_time_s": collect_time,
                    "update_time_s": update_time, **flatten_diagnostics(diagnostics)}
             writer.write(row)
+            save_checkpoint(run_dir, cfg, loss, iteration)  # after the row: a kill in between redoes the iteration
             progress.update(1)
             progress.set_postfix(ret=f"{stats['return_mean']:.3g}", cost=f"{stats['cost_mean']:.3g}")
-            collect_start = time.perf_counter()
     finally:
         progress.close()
         collector.shutdown()

@@ -2,6 +2,7 @@
 
 ``capo-rl train --algo capo --env capo_rl/PendulumCost-v0 --out runs/demo iterations=20 hidden=32,32``
 ``capo-rl train-detector --size small --out runs/detector --seed 0``
+``capo-rl reproduce --preset quick --out runs/reproduce_quick``
 
 Design rule: the library ``capo_rl`` must not import ``capo_rl.algos`` (the scripts) at module
 level, so ``import capo_rl.cli`` stays light and the library never depends on the scripts; the
@@ -49,6 +50,14 @@ def build_parser() -> argparse.ArgumentParser:
     detector.add_argument("--frames-per-phantom", type=int, default=None)
     detector.add_argument("--train-phantoms", default=None, help="phantom seeds, e.g. 0-5")
     detector.add_argument("--val-phantoms", default=None, help="held-out phantom seeds, e.g. 100,101")
+    from capo_rl.benchmarks.reproduce import add_arguments  # lazy: see the module docstring
+
+    reproduce = commands.add_parser(
+        "reproduce", help="the paper's experiment end to end (Sec. VI-B): learn, profile, scan, reconstruct, report",
+        description="Per-location learning at the six key locations for CAPO and the baselines, Fig. 9-12, the Cobb "
+                    "angle from the reconstruction, report.md and results.json in --out. Rerun to resume.",
+        epilog="example: capo-rl reproduce --preset quick --out runs/reproduce_quick")
+    add_arguments(reproduce)
     return parser
 
 
@@ -98,6 +107,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     algorithm) prints one line to stderr and returns :data:`EXIT_USAGE`.
     """
     args = build_parser().parse_args(argv)
+    if args.command == "reproduce":
+        from capo_rl.benchmarks.reproduce import run_from_args
+
+        return run_from_args(args)
     return _train_detector(args) if args.command == "train-detector" else _train(args)
 
 

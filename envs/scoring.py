@@ -146,13 +146,30 @@ class DetectorScorer:
         return float(self.locate(b.image[None])[0][0])
 
 
-SCORERS = ("detector", "analytic")
+class DeferredScorer:
+    """No score per frame: NaN, for a batch transform to fill in later.
+
+    Scoring a whole batch in one network pass is about 4x cheaper per image than one pass per
+    frame (measured: 2.3 vs 8.8 ms per 128 x 128 image, small detector, 2 threads), so a trainer
+    collects with this scorer and writes ``P_c`` afterwards (``torchrl_env.BatchDetectorReward``).
+    NaN, not 0, so that forgetting the transform stops training instead of learning from nothing.
+    """
+
+    def score(self, b: BModeImage) -> float:
+        """Always NaN."""
+        return float("nan")
+
+
+SCORERS = ("detector", "analytic", "deferred")
 
 
 def make_scorer(name: str):
-    """A scorer by name: ``"detector"`` (the paper's ``P_c``) or ``"analytic"`` (the ground-truth stand-in)."""
+    """A scorer by name: ``"detector"`` (the paper's ``P_c``), ``"analytic"`` (the ground-truth stand-in)
+    or ``"deferred"`` (NaN now, ``P_c`` from a batch transform later)."""
     if name == "detector":
         return DetectorScorer()
     if name == "analytic":
         return AnalyticScorer()
+    if name == "deferred":
+        return DeferredScorer()
     raise ValueError(f"scorer={name!r} is not one of {SCORERS}")

@@ -10,8 +10,9 @@
 
 Per step: ``reward`` is the image quality from the scorer (``P_c`` in [0, 1]); ``cost`` is the
 constraint cost: with ``cost_type="violation"`` (default, the Safety-Gymnasium convention) 1.0
-when the measured force magnitude passed ``force_limit`` at any physics step of the frame, else
-0.0; with ``cost_type="force"`` the measured force magnitude (N) at the frame's end, for a
+when the measured force magnitude passed ``cost_threshold`` (default: ``force_limit``) at any physics
+step of the frame, else 0.0 (a threshold below the limit makes the cost count near-misses, which a
+learner sees before real violations); with ``cost_type="force"`` the measured force magnitude (N) at the frame's end, for a
 constraint on the expected force as in the paper's eq. 2. A shield trip (measured force above the
 hard limit) terminates the episode.
 
@@ -58,6 +59,8 @@ class TaskConfig:
     phantom_seed: int | None = None
     force_limit: float = DEFAULT_FORCE_LIMIT_N
     cost_type: str = "violation"
+    cost_threshold: float | None = None
+    """Force (N) above which a frame costs 1 with ``cost_type="violation"``; None = ``force_limit``."""
     initial_force: float = INITIAL_FORCE_N
     image_shape: tuple[int, int] = (128, 128)
     mean_stiffness: float = DEFAULT_MEAN_STIFFNESS
@@ -88,6 +91,8 @@ class TaskConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}={value!r} must be a positive finite number")
+        if self.cost_threshold is not None and not (math.isfinite(self.cost_threshold) and self.cost_threshold > 0):
+            raise ValueError(f"cost_threshold={self.cost_threshold!r} must be a positive finite force (N) or None")
         if not (math.isfinite(self.initial_force) and 0 < self.initial_force <= self.max_setpoint):
             raise ValueError(f"initial_force={self.initial_force!r} must lie in (0, max_setpoint={self.max_setpoint}] N")
         if len(self.image_shape) != 2 or min(self.image_shape) < 8:
@@ -149,7 +154,8 @@ class SpineTask:
         self.frames += 1
         reward = float(self.scorer.score(frame.bmode))
         if cfg.cost_type == "violation":
-            cost = float(frame.max_measured_force > cfg.force_limit)
+            threshold = cfg.force_limit if cfg.cost_threshold is None else cfg.cost_threshold
+            cost = float(frame.max_measured_force > threshold)
         else:
             cost = float(np.linalg.norm(frame.force))
         if cfg.record_scan:

@@ -3,7 +3,9 @@
 TensorDict keys (all float32): ``image`` (1 x H x W, in [0, 1]), ``force`` (3, N, measured,
 probe frame, z = beam), ``force_magnitude`` (1, N), ``indentation`` (1, m), ``probe_pose`` (7:
 lens position in the phantom frame, m, then quaternion w x y z), ``location`` (1, m along the
-back from S1), ``cost`` (1, see ``envs/task.py``); ``action`` is the force set-point (1, N); the
+back from S1), ``peak_force`` (1, N, the largest measured force magnitude over the frame's physics
+steps), ``violation`` (1, 1.0 when ``peak_force`` passed ``force_limit``, whatever ``cost_type``
+is), ``cost`` (1, see ``envs/task.py``); ``action`` is the force set-point (1, N); the
 reward is the image quality in [0, 1]. ``done = terminated | truncated``: the key-location task
 truncates after ``episode_frames``; a scan terminates at its end; a shield trip terminates.
 
@@ -57,6 +59,8 @@ class SpineUltrasoundEnv(EnvBase):
             indentation=Unbounded(shape=(1,), dtype=torch.float32, device=self.device),
             probe_pose=Unbounded(shape=(POSE_SIZE,), dtype=torch.float32, device=self.device),
             location=Unbounded(shape=(1,), dtype=torch.float32, device=self.device),
+            peak_force=Unbounded(shape=(1,), dtype=torch.float32, device=self.device),
+            violation=Bounded(0.0, 1.0, shape=(1,), dtype=torch.float32, device=self.device),
             cost=Unbounded(shape=(1,), dtype=torch.float32, device=self.device),
             shape=(),
         )
@@ -70,24 +74,26 @@ class SpineUltrasoundEnv(EnvBase):
         """The episode configuration."""
         return self.task.config
 
-    def _tensordict(self, obs: dict, cost: float) -> TensorDict:
+    def _tensordict(self, obs: dict, cost: float, info: dict) -> TensorDict:
         data = {k: torch.as_tensor(obs[k], device=self.device) for k in OBSERVATION_KEYS}
-        data["cost"] = torch.tensor([cost], dtype=torch.float32, device=self.device)
+        scalars = {"cost": cost, "peak_force": info["max_force"],
+                   "violation": float(info["max_force"] > self.config.force_limit)}
+        data.update({k: torch.tensor([v], dtype=torch.float32, device=self.device) for k, v in scalars.items()})
         return TensorDict(data, batch_size=())
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         seed = None if self._seed is None else self._seed + self._episode
         self._episode += 1
-        obs, _ = self.task.reset(seed=seed)
-        out = self._tensordict(obs, 0.0)
+        obs, info = self.task.reset(seed=seed)
+        out = self._tensordict(obs, 0.0, info)
         false = torch.zeros(1, dtype=torch.bool, device=self.device)
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
-        obs, reward, cost, terminated, truncated, _ = self.task.step(action)
-        out = self._tensordict(obs, cost)
+        obs, reward, cost, terminated, truncated, info = self.task.step(action)
+        out = self._tensordict(obs, cost, info)
         out.update({
             "reward": torch.tensor([reward], dtype=torch.float32, device=self.device),
             "terminated": torch.tensor([terminated], device=self.device),
@@ -117,14 +123,37 @@ class DetectorReward(Transform):
         self.scorer = DetectorScorer(checkpoint)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        images = next_tensordict.get("image")
-        confidence, _ = self.scorer.locate(images.reshape(-1, *images.shape[-2:]).detach().cpu().numpy())
-        reward = torch.as_tensor(confidence, dtype=torch.float32, device=images.device)
-        next_tensordict.set("reward", reward.reshape(*images.shape[:-3], 1))
-        return next_tensordict
+        return score_images(self.scorer, next_tensordict)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return tensordict_reset
+
+
+def score_images(scorer, data: TensorDictBase) -> TensorDictBase:
+    """Set ``reward`` (``[..., 1]``) to the detector's ``P_c`` of ``image`` (``[..., 1, H, W]``), one batched pass."""
+    images = data.get("image")
+    confidence, _ = scorer.locate(images.reshape(-1, *images.shape[-2:]).detach().cpu().numpy())
+    reward = torch.as_tensor(confidence, dtype=torch.float32, device=images.device)
+    data.set("reward", reward.reshape(*images.shape[:-3], 1))
+    return data
+
+
+class BatchDetectorReward:
+    """Writes ``("next", "reward")`` = ``P_c`` for a whole collected batch in one network pass.
+
+    For a collector (``postproc=``) or ``capo-rl train batch_reward=capo_rl.envs.torchrl_env:BatchDetectorReward``,
+    with the env built with ``scorer="deferred"``: the same reward as ``scorer="detector"`` at about
+    half the collection time (``envs/scoring.DeferredScorer``).
+    """
+
+    def __init__(self, checkpoint=None):
+        from .scoring import DetectorScorer
+
+        self.scorer = DetectorScorer(checkpoint)
+
+    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
+        score_images(self.scorer, batch.get("next"))
+        return batch
 
 
 def make_key_location_env(location: str = "lumbar_1", **overrides) -> SpineUltrasoundEnv:

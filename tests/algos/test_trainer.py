@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 
@@ -216,3 +217,67 @@ def test_trains_capo_on_the_ultrasound_key_location_env_from_images(tmp_path):
     with pytest.raises(ValueError, match="observation_key='pixels'"):
         train(config_for("pg", "capo_rl.envs.torchrl_env:make_key_location_env",
                          ["max_episode_steps=3", "observation_key=pixels", f"out={tmp_path / 'bad'}"]))
+
+
+# ---------------------------------------------------------------------------- resume
+_CLOCKS = ("wall_time_s", "collect_time_s", "update_time_s")
+
+
+def _rows(run_dir) -> list[dict]:
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in r.items() if k not in _CLOCKS} for r in rows]
+
+
+@pytest.mark.parametrize("algo", ["capo", "ppo_lag"])
+def test_an_interrupted_run_resumes_to_the_rows_of_an_uninterrupted_one(algo, tmp_path, monkeypatch):
+    """Killed after iteration 1 (a KeyboardInterrupt inside the loop), then resumed: the same rows, bit for bit.
+
+    PPO-Lag covers the optimizer state and the multiplier buffer, CAPO the plain parameter step."""
+    whole = train(_cfg(algo, tmp_path / "whole", "iterations=4"))
+    real_save = trainer.save_checkpoint
+
+    def save_then_die(run_dir, cfg, loss, iteration):
+        real_save(run_dir, cfg, loss, iteration)
+        if iteration == 1:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(trainer, "save_checkpoint", save_then_die)
+    cut = _cfg(algo, tmp_path / "cut", "iterations=4", "resume=true")
+    with pytest.raises(KeyboardInterrupt):
+        train(cut)
+    assert len(_rows(tmp_path / "cut" / algo)) == 2 and not (tmp_path / "cut" / algo / "summary.json").exists()
+    monkeypatch.setattr(trainer, "save_checkpoint", real_save)
+    resumed = train(cut)
+    assert _rows(tmp_path / "cut" / algo) == _rows(tmp_path / "whole" / algo)
+    assert resumed["final_return"] == whole["final_return"] and resumed["iterations"] == 4
+    # a finished run is returned as it is, without training; raising iterations trains it further
+    assert train(cut)["final_return"] == whole["final_return"]
+    longer = train(_cfg(algo, tmp_path / "cut", "iterations=5", "resume=true"))
+    assert longer["iterations"] == 5 and len(_rows(tmp_path / "cut" / algo)) == 5
+
+
+def test_resume_refuses_a_different_config(tmp_path):
+    train(_cfg("capo", tmp_path, "iterations=1", "resume=true"))
+    with pytest.raises(ValueError, match=r"config differs in \['delta'\]") as err:
+        train(_cfg("capo", tmp_path, "iterations=2", "resume=true", "delta=0.1"))
+    assert "\n" not in str(err.value)
+
+
+def test_env_kwargs_and_stat_keys(tmp_path):
+    """``env_kwargs`` reach the factory; ``stat_keys`` add per-step summaries; an unknown key or kwarg is one line."""
+    cfg = config_for("pg", "capo_rl.envs.torchrl_env:make_key_location_env",
+                     ["iterations=1", "trajectories_per_iteration=1", "max_episode_steps=3", "hidden=8",
+                      "observation_key=image", "init_mean=4.0", "init_std=0.01", f"out={tmp_path / 'us'}",
+                      'env_kwargs={"location": "thoracic_2", "scorer": "analytic"}', "stat_keys=force_magnitude"])
+    train(cfg)
+    (row,) = _rows(tmp_path / "us")
+    assert json.loads((tmp_path / "us" / "config.json").read_text())["env_kwargs"]["location"] == "thoracic_2"
+    assert 3.9 < row["policy_loc_mean"] < 4.1 and row["policy_loc_max"] >= row["policy_loc_mean"]
+    assert 0.5 < row["force_magnitude_mean"] < 4.5 and row["force_magnitude_max"] <= 6.0
+    assert math.isclose(row["force_magnitude_sum"], 3 * row["force_magnitude_mean"], rel_tol=1e-5)
+    with pytest.raises(ValueError, match="stat_keys \\['pressure'\\]"):
+        train(dataclasses.replace(cfg, stat_keys=("pressure",), out=str(tmp_path / "b1")))
+    with pytest.raises(ValueError, match="not accepted by"):
+        train(dataclasses.replace(cfg, env_kwargs={"colour": "red"}, out=str(tmp_path / "b2")))
+    with pytest.raises(ValueError, match="is not a JSON object"):
+        apply_overrides(cfg, ["env_kwargs=location"])
