@@ -48,6 +48,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -346,10 +347,7 @@ def scan_cached(out: Path, name: str, profile: ForceProfile, preset: Preset, pha
 
 # ---------------------------------------------------------------------------- the sweep
 def _init_worker() -> None:
-    """A sweep worker: one torch thread (the workers share the cores), no per-run progress bars."""
-    import os
-
-    os.environ["TQDM_DISABLE"] = "1"
+    """A sweep worker: one torch thread (the workers share the cores)."""
     torch.set_num_threads(1)
 
 
@@ -379,11 +377,22 @@ def train_all(preset: Preset, out: Path, workers: int = 1) -> list[dict[str, Any
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker) as pool:
-            futures = [pool.submit(_train_job, cfg) for cfg in configs]
-            for future in futures:
-                future.add_done_callback(lambda _: bar.update(1))
-            stopped = [f.result() for f in futures]
+        # no per-run progress bars from the workers: tqdm reads TQDM_DISABLE when it is imported, which in a
+        # spawned worker happens before any initializer runs, so the workers inherit it from this process
+        previous = os.environ.get("TQDM_DISABLE")
+        os.environ["TQDM_DISABLE"] = "1"
+        try:
+            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                     initializer=_init_worker) as pool:
+                futures = [pool.submit(_train_job, cfg) for cfg in configs]
+                for future in futures:
+                    future.add_done_callback(lambda _: bar.update(1))
+                stopped = [f.result() for f in futures]
+        finally:
+            if previous is None:
+                os.environ.pop("TQDM_DISABLE", None)
+            else:
+                os.environ["TQDM_DISABLE"] = previous
     bar.close()
     runs = []
     for (seed, variant, location), cfg, why in zip(jobs, configs, stopped, strict=True):
