@@ -81,8 +81,8 @@ class CostInfoWrapper(gym.Wrapper):
         return obs, reward, terminated, truncated, {**info, COST_KEY: cost}
 
 
-def _factory(env_id: str):
-    """The callable named by ``module:function``, or ``None`` when ``env_id`` is a Gymnasium id."""
+def import_callable(env_id: str):
+    """The callable named by ``module:function``, or ``None`` when ``env_id`` is a Gymnasium id (or names no callable)."""
     module_name, sep, attr = env_id.partition(":")
     if not sep:
         return None
@@ -126,7 +126,7 @@ def make_env(env_id: str, max_episode_steps: int | None = None, seed: int | None
     Raises:
         ValueError: no episode length is known, or the env writes no ``("next", "cost")``.
     """
-    fn = _factory(env_id)
+    fn = import_callable(env_id)
     if fn is None:
         env, horizon = make_gym_env(env_id, max_episode_steps, env_kwargs)
     else:

@@ -51,7 +51,7 @@ from torchrl.collectors.utils import split_trajectories
 from tqdm.auto import tqdm
 
 from capo_rl.algos.config import TrainConfig
-from capo_rl.algos.envs import COST_KEY, make_env
+from capo_rl.algos.envs import COST_KEY, import_callable, make_env
 from capo_rl.objectives import GaussianPolicy
 
 LOSS_REGISTRY: Mapping[str, tuple[str, str]] = {
@@ -134,10 +134,9 @@ def load_batch_reward(spec: str | None):
     """The batch transform named by ``cfg.batch_reward`` (``module:callable``, called with no arguments), or None."""
     if spec is None:
         return None
-    module_name, _, attr = spec.partition(":")
-    factory = getattr(importlib.import_module(module_name), attr, None)
-    if not callable(factory):
-        raise ValueError(f"batch_reward={spec!r}: {module_name} has no callable {attr!r}")
+    factory = import_callable(spec)
+    if factory is None:
+        raise ValueError(f"batch_reward={spec!r} names no callable ('module:callable')")
     return factory()
 
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from scipy.interpolate import PchipInterpolator
@@ -50,11 +51,15 @@ class ForceProfile:
         if any(b <= a for a, b in zip(self.ys, self.ys[1:], strict=False)):
             raise ValueError(f"profile positions {self.ys} must increase strictly")
 
-    def __call__(self, y):
-        y = np.clip(np.asarray(y, dtype=float), self.ys[0], self.ys[-1])
+    @cached_property
+    def _interpolator(self):
+        """Built once: a scan calls the profile at every frame."""
         if len(self.ys) == 1:
-            return np.full_like(y, self.forces[0])
-        return PchipInterpolator(self.ys, self.forces)(y)
+            return lambda y: np.full_like(y, self.forces[0])
+        return PchipInterpolator(self.ys, self.forces)
+
+    def __call__(self, y):
+        return self._interpolator(np.clip(np.asarray(y, dtype=float), self.ys[0], self.ys[-1]))
 
     def to_dict(self) -> dict[str, list[float]]:
         return {"y_m": list(self.ys), "force_n": list(self.forces)}
