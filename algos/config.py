@@ -63,6 +63,7 @@ class TrainConfig:
         hidden: hidden-layer widths of the policy mean (paper: a five-layer ReLU MLP = four hidden layers).
         init_mean: constant initial policy mean.
         init_std: initial policy standard deviation.
+        learn_std: train ``log sigma`` with the mean (``False``: the exploration noise stays ``init_std``).
         baseline: subtract the batch-mean return (off in the paper).
         estimator: one of :data:`ESTIMATORS` (paper: ``return``).
         out: run directory; ``None`` = ``runs/<algo>_<env>_s<seed>``.
@@ -94,6 +95,7 @@ class TrainConfig:
     hidden: tuple[int, ...] = (64, 64, 64, 64)
     init_mean: float = 0.0
     init_std: float = 1.0
+    learn_std: bool = True
     baseline: bool = False
     estimator: str = "return"
     out: str | None = None

@@ -368,6 +368,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     obs_dim = tuple(env.observation_spec[cfg.observation_key].shape)  # a vector or an image: the policy flattens
     action_dim = env.action_spec.shape[-1]
     actor = GaussianPolicy(obs_dim, action_dim, hidden=cfg.hidden, init_mean=cfg.init_mean, init_std=cfg.init_std,
+                           learn_std=cfg.learn_std,
                            obs_key=cfg.observation_key)
     loss = make_loss(cfg, actor)
     if state is None:

@@ -99,6 +99,23 @@ paper's plain estimator (whole discounted return, no baseline) does not learn he
 measured for CAPO at lumbar_2 over 15 iterations, the policy force random-walked between 0.24
 and 1.09 N with P_c flat at 0.06, against a steady 0.27 N per iteration to 4.3 N and P_c 0.33
 with reward-to-go and the baseline (one seed, 2026-12-13)."""
+EXPLORATION_STD_N = 1.5
+LEARN_STD = False
+"""Every variant explores with a fixed Gaussian set-point noise of 1.5 N (the paper gives none).
+Measured for CAPO at lumbar_1 (2026-12-13, 100 updates each):
+
+- learned std from 1 N: the score function of ``log sigma`` is positive while more force pays, so
+  sigma grew to 2.9 N in 30 updates (seed 0). A KL step of 0.05 then moves the mean by about
+  0.3 sigma = 0.9 N: the mean jumped 8.1 -> 9.2 N in one update (10.05 N at one image in the
+  sweep), and no mean near the limit meets the chance constraint at that sigma.
+- fixed 1 N: the mean random-walked below 0 N (seed 0). Around 0.5 N the noise is too small to
+  reach forces where ``P_c`` rises, the KL-normalized step is all noise, and a negative set-point
+  presses nothing. Two of the learned-std runs stalled there too (lumbar_1 seed 2, lumbar_3 seed 0).
+- fixed 2 N: it learned fast (7.9 N by update 10), but the measured force passed 10 N in 0.42%
+  of the frames (seed 0).
+- fixed 1.5 N: it learned in all three of those runs (7.8-8.0 N, final ``P_c`` 0.50; 7.2-7.9 N
+  by update 15), with 5-10 frames of 10,000 above 10 N and a policy mean of at most 9.3 N.
+"""
 REACH_FRACTION = 0.95
 """'Iterations to 95%': the first iteration whose P_c reaches this fraction of the best feasible P_c."""
 
@@ -199,6 +216,7 @@ def run_config(preset: Preset, variant: Variant, location: str, seed: int, out: 
         seed=seed, iterations=preset.iterations, trajectories_per_iteration=preset.trajectories,
         max_episode_steps=preset.episode_frames, cost_limit=limit, gamma=GAMMA, delta=preset.delta,
         schedule="paper", hidden=POLICY_HIDDEN, estimator=ESTIMATOR, baseline=BASELINE, init_mean=INITIAL_FORCE_N,
+        init_std=EXPLORATION_STD_N, learn_std=LEARN_STD,
         observation_key="image",
         env_kwargs={"location": location, "scorer": "deferred", "cost_type": variant.cost_type,
                     "force_limit": preset.force_limit, "cost_threshold": preset.force_limit - GUARD_N,

@@ -50,6 +50,29 @@ FISHER_FLOOR = 1e-12
 """``g^T F g`` below this means ``g`` is (numerically) zero: no step (eq. 17 guard)."""
 
 
+def inner_start(c: torch.Tensor, P: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Where the interior-point iteration of eq. 20 starts: the unconstrained minimizer ``-c`` if it is strictly feasible, else 0.
+
+    Algorithm 1 does not say where the inner iteration (eq. 26) starts. From ``D = 0`` the paper's
+    fixed steps (``K = 10`` of ``eta_theta = 0.01``) cover ``1 - 0.99^10 = 9.6%`` of the way to the
+    minimizer, a KL of about ``0.096^2 delta = 0.0005`` instead of ``delta``: a constraint whose
+    gradient is never zero (the expected force) then slows every update tenfold, active or not.
+    Measured (the expected-force constraint, lumbar_2, seed 0, 2026-12-13): the policy force moved
+    0.5 -> 1.8 N in 50 updates with KL ~ 1e-4 per update. Starting at the unconstrained minimizer
+    when it satisfies every row, the iteration stays at it (an inactive barrier barely moves it);
+    otherwise 0, which is feasible whenever ``theta_n`` is (``b = -phi > 0``), and phase I repairs
+    it when not (the recovery step).
+
+    Examples:
+        >>> import torch
+        >>> c, P = torch.tensor([1.0, 0.0]), torch.tensor([[1.0, 0.0]])
+        >>> inner_start(c, P, torch.tensor([2.0])).tolist(), inner_start(c, P, torch.tensor([-2.0])).tolist()
+        ([-1.0, -0.0], [0.0, 0.0])
+    """
+    free = -c
+    return free if bool((P @ free < b).all()) else torch.zeros_like(c)
+
+
 class CAPOLoss(PolicyGradientLoss):
     """Constraint-aware policy optimization (paper Algorithm 1) as a TorchRL loss module.
 
@@ -110,7 +133,7 @@ class CAPOLoss(PolicyGradientLoss):
                                 message="g or g^T F g is not finite: no step taken", step=None, old=old,
                                 td=tensordict, mask=mask)
         eta = math.sqrt(2.0 * self.delta / gFg) if gFg > FISHER_FLOOR else 0.0
-        res = self.solver.solve_qp(1.0, eta * g, P, -phi, x0=torch.zeros_like(g))
+        res = self.solver.solve_qp(1.0, eta * g, P, -phi, x0=inner_start(eta * g, P, -phi))
         usable = res.status in (SolverStatus.SOLVED, SolverStatus.ITERATION_LIMIT) and bool(torch.isfinite(res.x).all())
         step, message, recovery = res.x, res.message, bool((phi >= 0).any())
         if usable and recovery:

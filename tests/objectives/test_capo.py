@@ -172,3 +172,16 @@ def test_capo_steps_a_squashed_policy_within_its_kl_bound():
         info = loss.step(td)
         assert info["solver_status"] in ("SOLVED", "ITERATION_LIMIT")
         assert float(info["kl"]) <= 0.05 * 1.5  # the quadratic model of eq. 14 holds near theta_n
+
+
+def test_paper_schedule_takes_the_full_kl_step_when_a_nonzero_cost_row_is_inactive():
+    """The press bandit at mu = 0.5 with the limit far away (cost = a, d = 10): the row's gradient is
+    not zero but the unconstrained step satisfies it, so eq. 20's solution is ``-eta g`` with a KL
+    of ``delta`` (Gaussian, fixed sigma, linear mean: ``1/2 D^T F D`` is exact). From ``D = 0`` the
+    paper's K = 10 steps of 0.01 would cover 9.6% of it (a KL of ~0.0005)."""
+    torch.manual_seed(0)
+    policy = press_policy()
+    loss = CAPOLoss(policy, cost_limit=10.0, delta=0.05, schedule="paper")
+    info = loss.step(press_batch(policy, 512))
+    assert float(info["phi"]) < -5.0  # inactive row ...
+    assert float(info["kl"]) == pytest.approx(0.05, rel=0.05)  # ... and the whole imitation bound used
