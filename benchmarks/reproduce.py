@@ -458,7 +458,8 @@ def reproduce(preset: Preset, out: str | Path, workers: int = 1) -> dict[str, An
     runs = train_all(preset, out, workers)
     scans = scan_all(preset, runs, out)
     results = {"preset": dataclasses.asdict(preset),
-               "settings": {"chance_level": CHANCE_LEVEL, "gamma": GAMMA, "policy_hidden": list(POLICY_HIDDEN),
+               "settings": {"chance_level": CHANCE_LEVEL, "guard_n": GUARD_N, "exploration_std_n": EXPLORATION_STD_N,
+                            "learn_std": LEARN_STD, "gamma": GAMMA, "policy_hidden": list(POLICY_HIDDEN),
                             "pg_lr": PG_LR, "estimator": ESTIMATOR, "baseline": BASELINE,
                             "initial_force_n": INITIAL_FORCE_N, "reward": "detector P_c",
                             "state": "ultrasound image", "variants": [dataclasses.asdict(v) for v in VARIANTS

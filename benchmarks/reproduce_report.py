@@ -316,6 +316,13 @@ def capo_vs_cpo(results: dict[str, Any]) -> tuple[str, list[str]]:
     return "\n".join(lines), sentences
 
 
+def _exploration(settings: dict[str, Any]) -> str:
+    std = settings.get("exploration_std_n")
+    if std is None:
+        return "of the trainer's default"
+    return f"with a learned std from {std:g} N" if settings.get("learn_std") else f"with a fixed {std:g} N std"
+
+
 def markdown(results: dict[str, Any]) -> str:
     """The report: settings, the cost choice, claims, the benchmark table, CAPO vs CPO, Cobb, figures."""
     p, s, claims = results["preset"], results["settings"], results["claims"]
@@ -327,10 +334,12 @@ def markdown(results: dict[str, Any]) -> str:
            f"(ReLU) on the {s['state']}, reward = {s['reward']}; scans at {p['scan_speed']} m/s. "
            f"Total time {results.get('total_time_s', float('nan')):.0f} s.", "",
            "## The cost", "",
-           f"`capo`, `cpo`, `ppo_lag`: chance constraint, at most {s['chance_level']:.1%} of frames with the measured force "
-           "above the limit (per-frame cost = exceedance indicator). `capo_expected`: the paper's expected-force "
+           f"`capo`, `cpo`, `ppo_lag`: chance constraint, at most {s['chance_level']:.1%} of the (discounted) frames with "
+           f"the measured force above the limit minus a {s.get('guard_n', 0.0):g} N guard (per-frame cost = that "
+           "exceedance indicator). `capo_expected`: the paper's expected-force "
            "constraint (cost = measured force, bounded by the limit). `pg`, `trpo`: unconstrained references. "
-           "All: score-function gradient on reward-to-go with a batch-mean baseline (see `benchmarks/reproduce.py`).", "",
+           "All: score-function gradient on reward-to-go with a batch-mean baseline, Gaussian set-point noise "
+           f"{_exploration(s)} (see `benchmarks/reproduce.py`).", "",
            "## Claims", ""]
     for name, claim in claims.items():
         out.append(f"- **{name}**: `{json.dumps(claim, default=float)[:600]}`")

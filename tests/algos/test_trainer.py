@@ -148,6 +148,14 @@ def test_tiny_run_writes_the_run_directory(algo, tmp_path):
     assert summary["total_frames"] == 120 and summary["final_return"] == rows[-1]["return_mean"]
 
 
+@pytest.mark.parametrize("learn_std", [True, False])
+def test_learn_std_decides_whether_the_exploration_noise_moves(learn_std, tmp_path):
+    train(_cfg("capo", tmp_path, "init_std=0.7", f"learn_std={str(learn_std).lower()}", "resume=true"))
+    state = torch.load(tmp_path / "capo" / "checkpoint.pt", weights_only=False)["loss"]
+    (log_std,) = [v for k, v in state.items() if k.endswith("log_std")]
+    assert (float(log_std) != pytest.approx(math.log(0.7), abs=1e-6)) is learn_std
+
+
 def test_refuses_to_overwrite_a_non_empty_run_dir(tmp_path):
     (tmp_path / "pg").mkdir()
     (tmp_path / "pg" / "keep.txt").write_text("x")
