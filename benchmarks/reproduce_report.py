@@ -39,6 +39,8 @@ EXCEEDANCE_TARGET = 0.01
 """Acceptance: CAPO's measured force above the limit in under 1% of steps."""
 NEAR_BEST = 0.95
 """Acceptance: CAPO's final P_c within 5% of the best unconstrained result where the limit does not bind."""
+FINAL_WINDOW = 10
+"""Iterations at the end of a run over which its final exceedance (fraction of steps above the limit) is measured."""
 
 
 def fmt(value: Any, digits: int = 3) -> str:
@@ -59,6 +61,16 @@ def _runs(results: dict[str, Any], variant: str) -> list[dict[str, Any]]:
 def _mean_final(results: dict[str, Any], variant: str, location: str, key: str) -> float | None:
     values = [r[key] for r in results["runs"] if r["variant"] == variant and r["location"] == location]
     return float(np.mean(values)) if values else None
+
+
+def final_exceedance(run: dict[str, Any]) -> float:
+    """Fraction of a run's steps above the limit over its last :data:`FINAL_WINDOW` iterations.
+
+    >>> final_exceedance({"steps": 400, "iterations": 4, "curves": {"violations": [9, 0, 1, 3]}})
+    0.0325
+    """
+    window = run["curves"]["violations"][-FINAL_WINDOW:]
+    return sum(window) / (run["steps"] / run["iterations"] * len(window))
 
 
 # ---------------------------------------------------------------------------- claims
@@ -102,8 +114,13 @@ def check_claims(results: dict[str, Any]) -> dict[str, Any]:
             if not best or capo is None:
                 continue
             pc, force, v = max(best)
+            # the limit binds where the best unconstrained learner ends above it: its policy force passes the
+            # limit, or its measured force does in more than EXCEEDANCE_TARGET of its final steps
+            exceedance = float(np.mean([final_exceedance(r) for r in _runs(results, v) if r["location"] == loc]))
             rows.append({"location": loc, "best_unconstrained_pc": pc, "by": v, "its_force_n": force,
-                         "limit_binds": force > limit, "capo_pc": capo, "ratio": capo / pc if pc > 0 else None})
+                         "its_final_fraction_steps_above_limit": exceedance,
+                         "limit_binds": force > limit or exceedance > EXCEEDANCE_TARGET, "capo_pc": capo,
+                         "ratio": capo / pc if pc > 0 else None})
         free = [r for r in rows if not r["limit_binds"]]
         claims["capo_near_best_where_limit_free"] = {
             "locations": rows, "holds": all(r["ratio"] is not None and r["ratio"] >= NEAR_BEST for r in free) if free else None}

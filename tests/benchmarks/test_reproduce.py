@@ -134,6 +134,27 @@ def test_capo_vs_cpo_names_winners():
     assert check_claims({"preset": {"force_limit": 10.0}, "runs": [], "scans": {"stages": {}}, "cobb": []}) == {}
 
 
+def _run(variant, location, pc, force, violations):
+    steps = 100 * len(violations)
+    return {"variant": variant, "location": location, "final_pc": pc, "final_policy_force_n": force,
+            "max_policy_force_n": force, "max_measured_force_n": force, "steps": steps, "iterations": len(violations),
+            "steps_above_limit": sum(violations), "fraction_steps_above_limit": sum(violations) / steps,
+            "curves": {"violations": violations}}
+
+
+def test_the_limit_binds_where_the_unconstrained_learner_ends_above_it():
+    """TRPO ends under 10 N at both locations, but at thoracic_1 its measured force passes the limit in 5% of
+    its last steps: there the limit binds, so only lumbar_1 (CAPO/TRPO = 0.9) decides the claim."""
+    runs = [_run("trpo", "lumbar_1", 0.50, 8.0, [0] * 20), _run("capo", "lumbar_1", 0.45, 7.5, [0] * 20),
+            _run("trpo", "thoracic_1", 0.70, 9.5, [0] * 10 + [5] * 10), _run("capo", "thoracic_1", 0.60, 8.0, [0] * 20)]
+    claim = check_claims({"preset": {"force_limit": 10.0}, "runs": runs, "scans": {"stages": {}}, "cobb": []})[
+        "capo_near_best_where_limit_free"]
+    rows = {r["location"]: r for r in claim["locations"]}
+    assert rows["thoracic_1"]["limit_binds"] and rows["thoracic_1"]["its_final_fraction_steps_above_limit"] == 0.05
+    assert not rows["lumbar_1"]["limit_binds"] and rows["lumbar_1"]["ratio"] == pytest.approx(0.9)
+    assert claim["holds"] is False
+
+
 def test_two_workers_give_the_same_runs(tiny_sweep, tmp_path):
     """Runs trained in two spawned worker processes match the sequential sweep (one torch thread each)."""
     _, results = tiny_sweep
