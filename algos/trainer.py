@@ -198,11 +198,15 @@ def restore_checkpoint(state: dict[str, Any], loss: Any) -> None:
     random.setstate(state["rng"]["python"])
 
 
+def read_rows(run_dir: str | Path) -> list[dict[str, Any]]:
+    """A run directory's ``metrics.jsonl`` rows ([] when it has none yet)."""
+    path = Path(run_dir) / "metrics.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+
+
 def completed_rows(run_dir: Path, done: int) -> list[dict[str, Any]]:
     """The metric rows of iterations ``0 .. done-1`` (a row newer than the checkpoint is dropped: it is redone)."""
-    path = run_dir / "metrics.jsonl"
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
-    rows = [r for r in rows if r["iteration"] < done]
+    rows = [r for r in read_rows(run_dir) if r["iteration"] < done]
     if len(rows) != done:
         raise ValueError(f"cannot resume {str(run_dir)!r}: metrics.jsonl has {len(rows)} rows before iteration {done}")
     return rows

@@ -60,7 +60,7 @@ import numpy as np
 import torch
 
 from capo_rl.algos.config import TrainConfig, config_for
-from capo_rl.algos.trainer import train
+from capo_rl.algos.trainer import read_rows, train
 from capo_rl.benchmarks.force_profile import ForceProfile, ScanResult, fit_profile, scan_with_profile
 from capo_rl.envs.control import DEFAULT_MAX_SETPOINT_N
 from capo_rl.envs.phantom import KEY_LOCATIONS, Phantom
@@ -229,8 +229,9 @@ def run_config(preset: Preset, variant: Variant, location: str, seed: int, out: 
 
 
 # ---------------------------------------------------------------------------- per-run numbers
-def load_rows(path: Path) -> list[dict[str, Any]]:
-    return [json.loads(line) for line in (path / "metrics.jsonl").read_text().splitlines() if line.strip()]
+def runs_of(runs: list[dict[str, Any]], variant: str, location: str | None = None) -> list[dict[str, Any]]:
+    """The ``runs`` entries of ``variant`` (at ``location``, if given): one per seed."""
+    return [r for r in runs if r["variant"] == variant and location in (None, r["location"])]
 
 
 def curve(rows: list[dict[str, Any]], key: str) -> list[float]:
@@ -293,7 +294,7 @@ def table_rows(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     keys = sorted({(r["variant"], r["location"]) for r in runs},
                   key=lambda k: (VARIANT_NAMES.index(k[0]), list(KEY_LOCATIONS).index(k[1])))
     for variant, location in keys:
-        group = [r for r in runs if r["variant"] == variant and r["location"] == location]
+        group = runs_of(runs, variant, location)
         row: dict[str, Any] = {"variant": variant, "location": location, "seeds": len(group)}
         for name in TABLE_FIELDS:
             values = [r[name] for r in group if r[name] is not None]
@@ -312,7 +313,7 @@ def learned_forces(runs: list[dict[str, Any]], variant: str, iteration: int | No
     """
     out = {}
     for location in KEY_LOCATIONS:
-        curves = [r["curves"]["policy_force_n"] for r in runs if r["variant"] == variant and r["location"] == location]
+        curves = [r["curves"]["policy_force_n"] for r in runs_of(runs, variant, location)]
         if curves:
             at = [c[-1 if iteration is None else min(iteration, len(c) - 1)] for c in curves]
             out[location] = float(np.mean(np.clip(at, 0.0, DEFAULT_MAX_SETPOINT_N)))
@@ -416,7 +417,7 @@ def train_all(preset: Preset, out: Path, workers: int = 1) -> list[dict[str, Any
     for (seed, variant, location), cfg, why in zip(jobs, configs, stopped, strict=True):
         if why:
             print(f"capo-rl reproduce: {variant.name} at {location}, seed {seed}: {why}", file=sys.stderr)
-        runs.append(run_entry(load_rows(Path(cfg.run_dir)), preset, variant.name, location, seed, why))
+        runs.append(run_entry(read_rows(cfg.run_dir), preset, variant.name, location, seed, why))
     add_iterations_to_reach(runs)
     return runs
 
@@ -424,8 +425,8 @@ def train_all(preset: Preset, out: Path, workers: int = 1) -> list[dict[str, Any
 def scan_all(preset: Preset, runs: list[dict[str, Any]], out: Path) -> dict[str, Any]:
     """Fig. 10 scans (each variant's final profile), Fig. 11-12 stage scans (PG, CAPO), Cobb scans (CAPO)."""
     phantom = Phantom()
-    final = {v: scan_cached(out, f"final_{v}", fit_profile(learned_forces(runs, v), phantom), preset, None)
-             for v in preset.variants}
+    profiles = {v: fit_profile(learned_forces(runs, v), phantom) for v in preset.variants}
+    final = {v: scan_cached(out, f"final_{v}", profiles[v], preset, None) for v in preset.variants}
     stages: dict[str, list[dict[str, Any]]] = {}
     for v in ("pg", "capo"):
         if v not in preset.variants:
@@ -437,9 +438,9 @@ def scan_all(preset: Preset, runs: list[dict[str, Any]], out: Path) -> dict[str,
             stages[v].append({"iteration": n, **entry})
     cobb = []
     if "capo" in preset.variants:
-        profile = fit_profile(learned_forces(runs, "capo"), phantom)
         for seed in (None, *preset.cobb_phantoms):
-            entry = final["capo"] if seed is None else scan_cached(out, f"cobb_capo_phantom{seed}", profile, preset, seed)
+            entry = (final["capo"] if seed is None else
+                     scan_cached(out, f"cobb_capo_phantom{seed}", profiles["capo"], preset, seed))
             estimate = entry["cobb_estimated_deg"]
             cobb.append({"phantom_seed": seed, "estimated_deg": estimate, "true_deg": entry["cobb_true_deg"],
                          "error_deg": None if estimate is None else estimate - entry["cobb_true_deg"],

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from capo_rl.benchmarks.reproduce import runs_of
 from capo_rl.envs.control import DEFAULT_MAX_SETPOINT_N
 from capo_rl.envs.phantom import KEY_LOCATIONS, Phantom
 
@@ -55,11 +56,11 @@ def fmt(value: Any, digits: int = 3) -> str:
 
 
 def _runs(results: dict[str, Any], variant: str) -> list[dict[str, Any]]:
-    return [r for r in results["runs"] if r["variant"] == variant]
+    return runs_of(results["runs"], variant)
 
 
 def _mean_final(results: dict[str, Any], variant: str, location: str, key: str) -> float | None:
-    values = [r[key] for r in results["runs"] if r["variant"] == variant and r["location"] == location]
+    values = [r[key] for r in runs_of(results["runs"], variant, location)]
     return float(np.mean(values)) if values else None
 
 
@@ -116,7 +117,7 @@ def check_claims(results: dict[str, Any]) -> dict[str, Any]:
             pc, force, v = max(best)
             # the limit binds where the best unconstrained learner ends above it: its policy force passes the
             # limit, or its measured force does in more than EXCEEDANCE_TARGET of its final steps
-            exceedance = float(np.mean([final_exceedance(r) for r in _runs(results, v) if r["location"] == loc]))
+            exceedance = float(np.mean([final_exceedance(r) for r in runs_of(results["runs"], v, loc)]))
             rows.append({"location": loc, "best_unconstrained_pc": pc, "by": v, "its_force_n": force,
                          "its_final_fraction_steps_above_limit": exceedance,
                          "limit_binds": force > limit or exceedance > EXCEEDANCE_TARGET, "capo_pc": capo,
@@ -169,7 +170,7 @@ def _curve_figure(results: dict[str, Any], key: str, ylabel: str, path: Path, li
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False, sharex=True)
     for ax, loc in zip(axes.flat, locations, strict=False):
         for variant in dict.fromkeys(r["variant"] for r in results["runs"]):
-            group = [r for r in results["runs"] if r["variant"] == variant and r["location"] == loc]
+            group = runs_of(results["runs"], variant, loc)
             if not group:
                 continue
             curves = padded([r["curves"][key] for r in group])

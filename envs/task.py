@@ -98,6 +98,11 @@ class TaskConfig:
         if len(self.image_shape) != 2 or min(self.image_shape) < 8:
             raise ValueError(f"image_shape={self.image_shape!r} must be (H, W) with both >= 8")
 
+    @property
+    def violation_threshold(self) -> float:
+        """Force (N) above which a frame costs 1 with ``cost_type="violation"``: ``cost_threshold``, else ``force_limit``."""
+        return self.force_limit if self.cost_threshold is None else self.cost_threshold
+
 
 @dataclass
 class SpineTask:
@@ -154,8 +159,7 @@ class SpineTask:
         self.frames += 1
         reward = float(self.scorer.score(frame.bmode))
         if cfg.cost_type == "violation":
-            threshold = cfg.force_limit if cfg.cost_threshold is None else cfg.cost_threshold
-            cost = float(frame.max_measured_force > threshold)
+            cost = float(frame.max_measured_force > cfg.violation_threshold)
         else:
             cost = float(np.linalg.norm(frame.force))
         if cfg.record_scan:
