@@ -51,8 +51,8 @@ from torchrl.collectors.utils import split_trajectories
 from tqdm.auto import tqdm
 
 from capo_rl.algos.config import TrainConfig
-from capo_rl.algos.envs import COST_KEY, import_callable, make_env
-from capo_rl.objectives import GaussianPolicy
+from capo_rl.algos.env_factory import COST_KEY, import_callable, make_env
+from capo_rl.modules import GaussianPolicy
 
 LOSS_REGISTRY: Mapping[str, tuple[str, str]] = {
     "capo": ("capo_rl.objectives.capo", "CAPOLoss"),

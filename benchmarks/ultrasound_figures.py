@@ -27,11 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
-from capo_rl.envs.measure import force_sweep, hold_force
-from capo_rl.envs.phantom import KEY_LOCATIONS
-from capo_rl.envs.probe import APERTURE_M, IMAGING_DEPTH_M
-from capo_rl.envs.scoring import AnalyticScorer
-from capo_rl.envs.sim import UltrasoundSim
+from capo_rl.envs.entities.probe import APERTURE_M, IMAGING_DEPTH_M
+from capo_rl.envs.imaging.scoring import AnalyticScorer
+from capo_rl.envs.physics.measure import force_sweep, hold_force
+from capo_rl.envs.physics.phantom import KEY_LOCATIONS
+from capo_rl.envs.simulator import UltrasoundSim
 
 GALLERY_FORCES = (0.5, 2.0, 5.0)
 GALLERY_LOCATIONS = ("lumbar_2", "thoracic_2")

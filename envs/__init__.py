@@ -9,6 +9,6 @@ Layers, bottom up: ``phantom`` (geometry), ``tissue`` and ``contact`` (mechanics
 (episodes), then the interfaces ``torchrl_env``, ``gym_env`` and ``composer_env``.
 """
 
-from .gym_env import register as _register  # (capo_rl/__init__.py chose the headless MuJoCo GL backend)
+from capo_rl.envs.gym_env import register as _register  # (capo_rl/__init__.py chose the headless MuJoCo GL backend)
 
 _register()

@@ -8,7 +8,7 @@ Registered on ``import capo_rl.envs``:
   episode terminates at the end of the back.
 
 ``info`` carries ``cost`` (Safety-Gymnasium's key), ``force`` (measured magnitude, N) and
-``indentation`` (m), and more (see ``envs/task.py``). Keyword arguments of ``gymnasium.make``
+``indentation`` (m), and more (see ``SpineUltrasoundTask.info`` in ``envs/task.py``). Keyword arguments of ``gymnasium.make``
 are ``TaskConfig`` fields: ``location``, ``phantom_seed``, ``force_limit``, ``cost_type``, ...
 
 Examples:
@@ -27,7 +27,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .task import POSE_SIZE, SpineTask, TaskConfig
+from capo_rl.envs.task import POSE_SIZE, TaskConfig, TaskRunner
 
 KEY_LOCATION_ID = "capo_rl/SpineKeyLocation-v0"
 SCAN_ID = "capo_rl/SpineScan-v0"
@@ -38,7 +38,7 @@ SCAN_FRAME_LIMIT = 4200
 
 
 class SpineUltrasoundGymEnv(gym.Env):
-    """Gymnasium interface over ``SpineTask`` (episode length set by Gymnasium's ``TimeLimit``)."""
+    """Gymnasium interface over the composer task (``envs/task.py``; episode length set by Gymnasium's ``TimeLimit``)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
 
@@ -46,7 +46,7 @@ class SpineUltrasoundGymEnv(gym.Env):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode={render_mode!r} is not one of (None, 'rgb_array')")
         # the TimeLimit wrapper ends key-location episodes; the task itself never truncates here
-        self.task = SpineTask(TaskConfig(task=task, episode_frames=2 ** 31 - 1, **config), scorer)
+        self.task = TaskRunner(TaskConfig(task=task, episode_frames=2 ** 31 - 1, **config), scorer)
         cfg = self.task.config
         h, w = cfg.image_shape
         inf = np.inf

@@ -1,4 +1,9 @@
-"""The two tasks on the simulator, as one episode logic that every env interface shares.
+"""The ultrasound world as a dm_control composer task: the single source of episodes, reward and cost.
+
+:class:`SpineUltrasoundTask` (a ``composer.Task``) owns the simulator and defines both tasks; the
+dm_control environment is ``make_composer_env``; :class:`TaskRunner` runs that environment with a
+Gymnasium-style ``reset``/``step`` and is what the TorchRL env (``envs/torchrl_env.py``) and the
+Gymnasium ids (``envs/gym_env.py``) wrap, so every interface sees the same frames.
 
 - ``key_location``: the probe rests on one of six key locations (``lumbar_1..3``,
   ``thoracic_1..3``); each step the action is the force set-point (N) for one image frame; the
@@ -16,12 +21,28 @@ learner sees before real violations); with ``cost_type="force"`` the measured fo
 constraint on the expected force as in the paper's eq. 2. A shield trip (measured force above the
 hard limit) terminates the episode.
 
+The composer timestep's observation carries the cost too (``cost``, and ``peak_force`` and
+``violation``), and the task's ``get_cost`` returns it, beside composer's ``get_reward``. A frame that
+ends an episode by its length is a truncation (discount 1), a shield trip or the end of a scan a
+termination (discount 0).
+
 Examples:
-    >>> task = SpineTask(TaskConfig(location="thoracic_2", episode_frames=3, image_shape=(32, 32)))
-    >>> obs, info = task.reset(seed=0)
+    >>> env = make_composer_env(TaskConfig(location="thoracic_2", episode_frames=2, image_shape=(32, 32)))
+    >>> ts = env.reset()
+    >>> ts = env.step(np.array([2.0]))
+    >>> 0.0 <= ts.reward <= 1.0, float(ts.observation["cost"][0]), env.task.get_cost(env.physics)
+    (True, 0.0, 0.0)
+    >>> ts = env.step(np.array([2.0]))
+    >>> ts.last(), ts.discount  # two frames: the episode is truncated, not terminated
+    (True, 1.0)
+
+    The same world with Gymnasium-style tuples (what the TorchRL and Gymnasium envs wrap):
+
+    >>> runner = TaskRunner(TaskConfig(location="thoracic_2", episode_frames=3, image_shape=(32, 32)))
+    >>> obs, info = runner.reset(seed=0)
     >>> obs["image"].shape, round(info["force"], 1)
     ((1, 32, 32), 0.5)
-    >>> obs, reward, cost, terminated, truncated, info = task.step(2.0)
+    >>> obs, reward, cost, terminated, truncated, info = runner.step(2.0)
     >>> 0.0 <= reward <= 1.0, cost, terminated, truncated
     (True, 0.0, False, False)
 """
@@ -29,15 +50,18 @@ Examples:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
+from dm_control import composer
+from dm_control.composer.observation import observable
+from dm_env import specs
 
-from .control import DEFAULT_HARD_LIMIT_N, DEFAULT_MAX_SETPOINT_N, SCAN_SPEED_M_PER_S, ForceShield
-from .phantom import KEY_LOCATIONS, Phantom
-from .scoring import SCORERS, make_scorer
-from .sim import Frame, UltrasoundSim
-from .tissue import DEFAULT_MEAN_STIFFNESS
+from capo_rl.envs.imaging.scoring import SCORERS, make_scorer
+from capo_rl.envs.physics.control import DEFAULT_HARD_LIMIT_N, DEFAULT_MAX_SETPOINT_N, SCAN_SPEED_M_PER_S, ForceShield
+from capo_rl.envs.physics.phantom import KEY_LOCATIONS, Phantom
+from capo_rl.envs.physics.tissue import DEFAULT_MEAN_STIFFNESS
+from capo_rl.envs.simulator import Frame, UltrasoundSim
 
 TASKS = ("key_location", "scan")
 COST_TYPES = ("violation", "force")
@@ -74,7 +98,7 @@ class TaskConfig:
     record_scan: bool = False
     scorer: str = "detector"
     """Reward: ``"detector"``, the trained detector's confidence P_c (the paper's reward), or
-    ``"analytic"``, the ground-truth echo-contrast stand-in (``envs/scoring.py``)."""
+    ``"analytic"``, the ground-truth echo-contrast stand-in (``envs/imaging/scoring.py``)."""
 
     def __post_init__(self):
         if self.task not in TASKS:
@@ -104,28 +128,110 @@ class TaskConfig:
         return self.force_limit if self.cost_threshold is None else self.cost_threshold
 
 
-@dataclass
-class SpineTask:
-    """Episode logic over one ``UltrasoundSim``: reset, step, reward, cost, termination, recording."""
+OBSERVATION_KEYS = ("image", "force", "force_magnitude", "indentation", "probe_pose", "location")
+"""What a policy may observe, in every interface: the image and the robot's own readings."""
+SAFETY_KEYS = ("peak_force", "violation", "cost")
+"""Per-frame safety signals, observables too: the largest measured force over the frame's physics
+steps (N), 1.0 when it passed ``force_limit``, and the constraint cost (``TaskConfig.cost_type``)."""
+_DRAW_SEED = object()
+"""No noise seed was given for the next episode: draw one from composer's ``random_state``."""
 
-    config: TaskConfig = field(default_factory=TaskConfig)
-    scorer: object | str | None = None
-    """An image-quality scorer with ``score(bmode) -> float``, or a scorer's name (it then replaces
-    ``config.scorer``); default: ``make_scorer(config.scorer)``."""
 
-    def __post_init__(self):
-        if isinstance(self.scorer, str):
-            self.config, self.scorer = replace(self.config, scorer=self.scorer), None
-        cfg = self.config
-        self.phantom = Phantom(phantom_seed=cfg.phantom_seed)
-        shield = ForceShield(max_setpoint=cfg.max_setpoint, hard_limit=cfg.hard_limit)
-        self.sim = UltrasoundSim(self.phantom, mean_stiffness=cfg.mean_stiffness, image_shape=cfg.image_shape,
+class SpineUltrasoundTask(composer.Task):
+    """Key-location or scan episodes (``TaskConfig``) as a composer task; the action is the force set-point (N).
+
+    Args:
+        config: the episode definition.
+        scorer: an image-quality scorer with ``score(bmode) -> float``, or a scorer's name (it then
+            replaces ``config.scorer``); default ``make_scorer(config.scorer)``.
+    """
+
+    def __init__(self, config: TaskConfig | None = None, scorer=None):
+        config = config or TaskConfig()
+        if isinstance(scorer, str):
+            config, scorer = replace(config, scorer=scorer), None
+        self.config = config
+        self.phantom = Phantom(phantom_seed=config.phantom_seed)
+        shield = ForceShield(max_setpoint=config.max_setpoint, hard_limit=config.hard_limit)
+        self.sim = UltrasoundSim(self.phantom, mean_stiffness=config.mean_stiffness, image_shape=config.image_shape,
                                  shield=shield)
-        if self.scorer is None:
-            self.scorer = make_scorer(cfg.scorer)
-        self.frames = 0
+        self.scorer = make_scorer(config.scorer) if scorer is None else scorer
+        self.set_timesteps(control_timestep=self.sim.frame_period, physics_timestep=self.sim.dt)
         self.record: dict[str, list] = {"image": [], "probe_position": [], "probe_quaternion": [], "force": [],
                                         "setpoint": [], "location": []}
+        self._next_seed = _DRAW_SEED
+        self._frame = self._reset_sim(seed=None)  # composer reads every observable once while it compiles
+        self._reward, self._cost = 0.0, 0.0
+        self._observables = {name: observable.Generic(getter) for name, getter in self._observable_getters().items()}
+        for obs in self._observables.values():
+            obs.enabled = True
+
+    # ----- composer.Task --------------------------------------------------------------------------
+    @property
+    def root_entity(self):
+        return self.sim.arena
+
+    @property
+    def task_observables(self):
+        return self._observables
+
+    def action_spec(self, physics):
+        return specs.BoundedArray((1,), np.float64, 0.0, self.config.max_setpoint, name="force_setpoint")
+
+    def initialize_episode(self, physics, random_state):
+        self.sim.bind(physics)  # composer's own compiled copy of the arena (a few name lookups)
+        seed = self._next_seed
+        if seed is _DRAW_SEED:
+            seed = int(random_state.randint(2 ** 31))
+        self._next_seed = _DRAW_SEED
+        self._frame = self._reset_sim(seed)
+        self._reward, self._cost = 0.0, 0.0
+        for values in self.record.values():
+            values.clear()
+
+    def before_step(self, physics, action, random_state):
+        self.sim.begin_frame(float(np.asarray(action, dtype=float).reshape(-1)[0]))
+
+    def before_substep(self, physics, action, random_state):
+        self.sim.control()
+
+    def after_step(self, physics, random_state):
+        frame = self._frame = self.sim.end_frame()
+        self.frames += 1
+        self._reward = float(self.scorer.score(frame.bmode))
+        self._cost = frame_cost(frame, self.config)
+        if self.config.record_scan:
+            self._record(frame)
+
+    def get_reward(self, physics) -> float:
+        """The image quality of the last frame (the scorer's ``P_c`` in [0, 1])."""
+        return self._reward
+
+    def get_cost(self, physics) -> float:
+        """The constraint cost of the last frame (the Safety-Gymnasium ``cost``; see ``TaskConfig.cost_type``)."""
+        return self._cost
+
+    def should_terminate_episode(self, physics) -> bool:
+        return self.terminated or self.truncated
+
+    def get_discount(self, physics) -> float:
+        return 0.0 if self.terminated else 1.0
+
+    # ----- episode state ------------------------------------------------------------------------------
+    def set_episode_seed(self, seed: int | None) -> None:
+        """Seed the sensor and image noise of the next episode (``None``: continue the current noise
+        stream); without a call, the next reset draws a seed from composer's ``random_state``."""
+        self._next_seed = seed
+
+    @property
+    def terminated(self) -> bool:
+        """The episode reached a terminal state: a shield trip, or the end of a scan."""
+        return bool(self._frame.shield_tripped) or (self.config.task == "scan" and self.sim.planner.finished)
+
+    @property
+    def truncated(self) -> bool:
+        """A key-location episode reached ``episode_frames`` (a time limit, not a terminal state)."""
+        return (not self.terminated) and self.config.task == "key_location" and self.frames >= self.config.episode_frames
 
     @property
     def scan_range(self) -> tuple[float, float]:
@@ -137,66 +243,11 @@ class SpineTask:
             raise ValueError(f"scan range [{start}, {end}] m must lie inside [0, {self.phantom.length:.3f}] m, start < end")
         return start, end
 
-    def reset(self, seed: int | None = None) -> tuple[dict, dict]:
-        """Start an episode; ``seed`` reseeds the sensor and image noise."""
-        cfg = self.config
-        if cfg.task == "key_location":
-            frame = self.sim.reset(location=cfg.location, force=cfg.initial_force, seed=seed)
-        else:
-            start, end = self.scan_range
-            frame = self.sim.reset(y=start, force=cfg.initial_force, speed=cfg.scan_speed, y_end=end, seed=seed)
-        self.frames = 0
-        for values in self.record.values():
-            values.clear()
-        if frame.bmode is None:  # reset observes without advancing: form its image now
-            raise RuntimeError("the simulator was built without imaging")
-        return self._observation(frame), self._info(frame, cost=0.0)
-
-    def step(self, setpoint: float) -> tuple[dict, float, float, bool, bool, dict]:
-        """One frame at force ``setpoint`` (N): observation, reward, cost, terminated, truncated, info."""
-        cfg = self.config
-        frame = self.sim.step(float(np.asarray(setpoint, dtype=float).reshape(-1)[0]))
-        self.frames += 1
-        reward = float(self.scorer.score(frame.bmode))
-        if cfg.cost_type == "violation":
-            cost = float(frame.max_measured_force > cfg.violation_threshold)
-        else:
-            cost = float(np.linalg.norm(frame.force))
-        if cfg.record_scan:
-            self._record(frame)
-        terminated = frame.shield_tripped or (cfg.task == "scan" and self.sim.planner.finished)
-        truncated = (not terminated) and cfg.task == "key_location" and self.frames >= cfg.episode_frames
-        info = self._info(frame, cost)
-        info["score"] = reward
-        return self._observation(frame), reward, cost, bool(terminated), bool(truncated), info
-
-    def _record(self, frame: Frame) -> None:
-        self.record["image"].append(frame.image)
-        self.record["probe_position"].append(frame.probe_position)
-        self.record["probe_quaternion"].append(frame.probe_quaternion)
-        self.record["force"].append(float(np.linalg.norm(frame.force)))
-        self.record["setpoint"].append(frame.setpoint)
-        self.record["location"].append(frame.location)
-
-    def scan_record(self) -> dict[str, np.ndarray]:
-        """The recorded frames as arrays: images (N, H, W), probe poses, forces, set-points, locations."""
-        return {k: np.asarray(v) for k, v in self.record.items()}
-
-    def _observation(self, frame: Frame) -> dict[str, np.ndarray]:
-        force = frame.force.astype(np.float32)
+    def info(self) -> dict:
+        """The last frame's diagnostics (Safety-Gymnasium's ``info``: ``cost`` and more)."""
+        frame, b = self._frame, self._frame.bmode
         return {
-            "image": frame.image[None].astype(np.float32),
-            "force": force,
-            "force_magnitude": np.array([np.linalg.norm(force)], dtype=np.float32),
-            "indentation": np.array([frame.indentation], dtype=np.float32),
-            "probe_pose": np.concatenate([frame.probe_position, frame.probe_quaternion]).astype(np.float32),
-            "location": np.array([frame.location], dtype=np.float32),
-        }
-
-    def _info(self, frame: Frame, cost: float) -> dict:
-        b = frame.bmode
-        return {
-            "cost": cost,
+            "cost": self._cost,
             "force": float(np.linalg.norm(frame.force)),
             "indentation": float(frame.indentation),
             "contact_force": float(frame.contact_force),
@@ -207,3 +258,115 @@ class SpineTask:
             "coupled_fraction": float(b.coupled_fraction) if b is not None else float("nan"),
             "level": self.phantom.nearest_level(frame.location),
         }
+
+    def scan_record(self) -> dict[str, np.ndarray]:
+        """The recorded frames as arrays: images (N, H, W), probe poses, forces, set-points, locations."""
+        return {k: np.asarray(v) for k, v in self.record.items()}
+
+    # ----- internals ----------------------------------------------------------------------------------
+    def _reset_sim(self, seed: int | None) -> Frame:
+        cfg = self.config
+        self.frames = 0
+        if cfg.task == "key_location":
+            frame = self.sim.reset(location=cfg.location, force=cfg.initial_force, seed=seed)
+        else:
+            start, end = self.scan_range
+            frame = self.sim.reset(y=start, force=cfg.initial_force, speed=cfg.scan_speed, y_end=end, seed=seed)
+        if frame.bmode is None:  # reset observes without advancing: form its image now
+            raise RuntimeError("the simulator was built without imaging")
+        return frame
+
+    def _observable_getters(self) -> dict:
+        limit = self.config.force_limit
+
+        def array(value) -> np.ndarray:
+            return np.array([value], dtype=np.float32)
+
+        return {
+            "image": lambda physics: self._frame.image[None].astype(np.float32),
+            "force": lambda physics: self._frame.force.astype(np.float32),
+            "force_magnitude": lambda physics: array(np.linalg.norm(self._frame.force.astype(np.float32))),
+            "indentation": lambda physics: array(self._frame.indentation),
+            "probe_pose": lambda physics: np.concatenate(
+                [self._frame.probe_position, self._frame.probe_quaternion]).astype(np.float32),
+            "location": lambda physics: array(self._frame.location),
+            "peak_force": lambda physics: array(self._frame.max_measured_force),
+            "violation": lambda physics: array(float(self._frame.max_measured_force > limit)),
+            "cost": lambda physics: array(self._cost),
+        }
+
+    def _record(self, frame: Frame) -> None:
+        self.record["image"].append(frame.image)
+        self.record["probe_position"].append(frame.probe_position)
+        self.record["probe_quaternion"].append(frame.probe_quaternion)
+        self.record["force"].append(float(np.linalg.norm(frame.force)))
+        self.record["setpoint"].append(frame.setpoint)
+        self.record["location"].append(frame.location)
+
+
+def frame_cost(frame: Frame, config: TaskConfig) -> float:
+    """A frame's constraint cost: 1.0 if its peak measured force passed the violation threshold
+    (``cost_type="violation"``), or the measured force magnitude at its end (``"force"``)."""
+    if config.cost_type == "violation":
+        return float(frame.max_measured_force > config.violation_threshold)
+    return float(np.linalg.norm(frame.force))
+
+
+def make_composer_env(config: TaskConfig | None = None, scorer=None, random_state: int | None = 0) -> composer.Environment:
+    """A ``composer.Environment`` over :class:`SpineUltrasoundTask` (observations without a buffer dimension)."""
+    return composer.Environment(SpineUltrasoundTask(config, scorer), random_state=random_state,
+                                strip_singleton_obs_buffer_dim=True)
+
+
+class TaskRunner:
+    """Runs the composer environment with Gymnasium-style tuples: the one path from the world to every interface.
+
+    Args:
+        config, scorer: as :class:`SpineUltrasoundTask`.
+    """
+
+    def __init__(self, config: TaskConfig | None = None, scorer=None):
+        self.env = make_composer_env(config, scorer)
+        self.task: SpineUltrasoundTask = self.env.task
+        self.observables: dict[str, np.ndarray] = {}
+        """Every observable of the last timestep: the policy's (:data:`OBSERVATION_KEYS`) and :data:`SAFETY_KEYS`."""
+
+    @property
+    def config(self) -> TaskConfig:
+        return self.task.config
+
+    @property
+    def sim(self) -> UltrasoundSim:
+        return self.task.sim
+
+    @property
+    def phantom(self) -> Phantom:
+        return self.task.phantom
+
+    @property
+    def scorer(self):
+        return self.task.scorer
+
+    def reset(self, seed: int | None = None) -> tuple[dict, dict]:
+        """Start an episode; ``seed`` reseeds the sensor and image noise (``None``: the noise continues)."""
+        self.task.set_episode_seed(seed)
+        timestep = self.env.reset()
+        return self._observation(timestep), self.task.info()
+
+    def step(self, setpoint: float) -> tuple[dict, float, float, bool, bool, dict]:
+        """One frame at force ``setpoint`` (N): observation, reward, cost, terminated, truncated, info."""
+        timestep = self.env.step(np.asarray(setpoint, dtype=np.float64).reshape(-1)[:1])
+        info = self.task.info()
+        info["score"] = float(timestep.reward)
+        terminated = timestep.last() and timestep.discount == 0.0
+        truncated = timestep.last() and not terminated
+        return (self._observation(timestep), float(timestep.reward), float(info["cost"]), bool(terminated),
+                bool(truncated), info)
+
+    def scan_record(self) -> dict[str, np.ndarray]:
+        """See :meth:`SpineUltrasoundTask.scan_record`."""
+        return self.task.scan_record()
+
+    def _observation(self, timestep) -> dict[str, np.ndarray]:
+        self.observables = dict(timestep.observation)
+        return {k: self.observables[k] for k in OBSERVATION_KEYS}

@@ -1,11 +1,16 @@
-"""The ultrasound world as a TorchRL ``EnvBase`` (torchrl's ``DMControlWrapper`` rejects composer envs).
+"""The ultrasound world as a TorchRL ``EnvBase``: a small wrapper of the composer task (``envs/task.py``).
+
+torchrl's ``DMControlWrapper`` accepts only ``dm_control.rl.control.Environment`` (a
+``composer.Environment`` raises TypeError), so this class maps the composer timesteps itself:
+observables -> entries, ``get_reward`` -> ``("next", "reward")``, the task's cost -> ``("next", "cost")``,
+discount 0 -> ``terminated``, the episode-length end -> ``truncated``.
 
 TensorDict keys (all float32): ``image`` (1 x H x W, in [0, 1]), ``force`` (3, N, measured,
 probe frame, z = beam), ``force_magnitude`` (1, N), ``indentation`` (1, m), ``probe_pose`` (7:
 lens position in the phantom frame, m, then quaternion w x y z), ``location`` (1, m along the
 back from S1), ``peak_force`` (1, N, the largest measured force magnitude over the frame's physics
 steps), ``violation`` (1, 1.0 when ``peak_force`` passed ``force_limit``, whatever ``cost_type``
-is), ``cost`` (1, see ``envs/task.py``); ``action`` is the force set-point (1, N); the
+is), ``cost`` (1, the task's ``get_cost``, see ``envs/task.py``); ``action`` is the force set-point (1, N); the
 reward is the image quality in [0, 1]. ``done = terminated | truncated``: the key-location task
 truncates after ``episode_frames``; a scan terminates at its end; a shield trip terminates.
 
@@ -29,9 +34,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 
-from .task import POSE_SIZE, SpineTask, TaskConfig
-
-OBSERVATION_KEYS = ("image", "force", "force_magnitude", "indentation", "probe_pose", "location")
+from capo_rl.envs.task import OBSERVATION_KEYS, POSE_SIZE, SAFETY_KEYS, TaskConfig, TaskRunner
 
 
 class SpineUltrasoundEnv(EnvBase):
@@ -39,7 +42,7 @@ class SpineUltrasoundEnv(EnvBase):
 
     Args:
         config: a ``TaskConfig``; keyword overrides (``location=``, ``phantom_seed=``, ...) replace its fields.
-        scorer: image-quality scorer (default: the analytic scorer).
+        scorer: image-quality scorer or its name (default: ``config.scorer``, the trained detector's ``P_c``).
         device: where the tensordicts live (the simulator runs on the CPU).
     """
 
@@ -48,7 +51,7 @@ class SpineUltrasoundEnv(EnvBase):
     def __init__(self, config: TaskConfig | None = None, scorer=None, device: str | torch.device = "cpu", **overrides):
         config = replace(config or TaskConfig(), **overrides)
         super().__init__(device=device, batch_size=torch.Size([]))
-        self.task = SpineTask(config, scorer)
+        self.task = TaskRunner(config, scorer)
         self._seed: int | None = None
         self._episode = 0
         h, w = config.image_shape
@@ -74,26 +77,24 @@ class SpineUltrasoundEnv(EnvBase):
         """The episode configuration."""
         return self.task.config
 
-    def _tensordict(self, obs: dict, cost: float, info: dict) -> TensorDict:
-        data = {k: torch.as_tensor(obs[k], device=self.device) for k in OBSERVATION_KEYS}
-        scalars = {"cost": cost, "peak_force": info["max_force"],
-                   "violation": float(info["max_force"] > self.config.force_limit)}
-        data.update({k: torch.tensor([v], dtype=torch.float32, device=self.device) for k, v in scalars.items()})
+    def _tensordict(self) -> TensorDict:
+        observables = self.task.observables
+        data = {k: torch.as_tensor(observables[k], device=self.device) for k in (*OBSERVATION_KEYS, *SAFETY_KEYS)}
         return TensorDict(data, batch_size=())
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         seed = None if self._seed is None else self._seed + self._episode
         self._episode += 1
-        obs, info = self.task.reset(seed=seed)
-        out = self._tensordict(obs, 0.0, info)
+        self.task.reset(seed=seed)
+        out = self._tensordict()
         false = torch.zeros(1, dtype=torch.bool, device=self.device)
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
-        obs, reward, cost, terminated, truncated, info = self.task.step(action)
-        out = self._tensordict(obs, cost, info)
+        _, reward, _, terminated, truncated, _ = self.task.step(action)
+        out = self._tensordict()
         out.update({
             "reward": torch.tensor([reward], dtype=torch.float32, device=self.device),
             "terminated": torch.tensor([terminated], device=self.device),
@@ -118,7 +119,7 @@ class DetectorReward(Transform):
 
     def __init__(self, checkpoint=None):
         super().__init__(in_keys=["image"], out_keys=["reward"])
-        from .scoring import DetectorScorer
+        from capo_rl.envs.imaging.scoring import DetectorScorer
 
         self.scorer = DetectorScorer(checkpoint)
 
@@ -147,7 +148,7 @@ class BatchDetectorReward:
     """
 
     def __init__(self, checkpoint=None):
-        from .scoring import DetectorScorer
+        from capo_rl.envs.imaging.scoring import DetectorScorer
 
         self.scorer = DetectorScorer(checkpoint)
 

@@ -7,13 +7,6 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PUBLIC_MODULES = ["capo_rl", "capo_rl.optim", "capo_rl.objectives", "capo_rl.envs", "capo_rl.algos", "capo_rl.benchmarks",
-                  "capo_rl.benchmarks.optimizer_bench", "capo_rl.benchmarks.update_cost_bench",
-                  "capo_rl.benchmarks.env_speed", "capo_rl.benchmarks.ultrasound_figures",
-                  "capo_rl.envs.xarm6", "capo_rl.envs.sim", "capo_rl.envs.bmode", "capo_rl.envs.scoring",
-                  "capo_rl.envs.torchrl_env", "capo_rl.envs.gym_env", "capo_rl.envs.composer_env",
-                  "capo_rl.envs.detector", "capo_rl.envs.dataset", "capo_rl.envs.detector_train",
-                  "capo_rl.benchmarks.detector_bench"]
 
 
 def test_wheel_install_imports_every_public_module(tmp_path):
@@ -23,11 +16,14 @@ def test_wheel_install_imports_every_public_module(tmp_path):
     (wheel,) = wheel_dir.glob("capo_rl-*.whl")
     subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(site), str(wheel)],
                    check=True, cwd=tmp_path)
-    code = ("import importlib, capo_rl; "
-            f"[importlib.import_module(m) for m in {PUBLIC_MODULES!r}]; "
+    # every module of the wheel imports (walked, not listed: a new module is covered without editing this test)
+    code = ("import importlib, pkgutil, capo_rl; "
+            "names = [m.name for m in pkgutil.walk_packages(capo_rl.__path__, 'capo_rl.')]; "
+            "[importlib.import_module(m) for m in names]; assert len(names) > 50, names; "
             f"assert capo_rl.__file__.startswith({str(site)!r}), capo_rl.__file__; "
-            "import capo_rl.envs.xarm6 as arm, capo_rl.envs.probe as probe, capo_rl.envs.ft_sensor as ft, "
-            "capo_rl.envs.world as world, capo_rl.envs.scoring as scoring; "
+            "import capo_rl.envs.entities.xarm6 as arm, capo_rl.envs.entities.probe as probe, "
+            "capo_rl.envs.entities.ft_sensor as ft, capo_rl.envs.entities.arena as world, "
+            "capo_rl.envs.imaging.scoring as scoring; "
             "assert all(p.is_file() for p in (arm.ASSET, probe.ASSET, ft.ASSET, world.ARENA_ASSET, "
             "scoring.SHIPPED_DETECTOR)); "
             "import gymnasium; assert 'capo_rl/SpineScan-v0' in gymnasium.registry; print('ok')")  # MJCF shipped

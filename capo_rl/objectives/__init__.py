@@ -19,9 +19,8 @@ Examples:
 from capo_rl.objectives.base import PolicyGradientLoss
 from capo_rl.objectives.capo import CAPOLoss, PGLoss
 from capo_rl.objectives.cpo import CPOCase, CPOLoss
-from capo_rl.objectives.policies import GaussianPolicy
 from capo_rl.objectives.ppo_lag import PPOLagLoss
 from capo_rl.objectives.trpo import TRPOLoss
 
-__all__ = ["CAPOLoss", "CPOCase", "CPOLoss", "GaussianPolicy", "PGLoss", "PPOLagLoss", "PolicyGradientLoss",
+__all__ = ["CAPOLoss", "CPOCase", "CPOLoss", "PGLoss", "PPOLagLoss", "PolicyGradientLoss",
            "TRPOLoss"]

@@ -14,7 +14,8 @@ Examples:
 
     >>> import torch
     >>> from tensordict import TensorDict
-    >>> from capo_rl.objectives import CAPOLoss, GaussianPolicy
+    >>> from capo_rl.objectives import CAPOLoss
+    >>> from capo_rl.modules import GaussianPolicy
     >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
     <torch._C.Generator object at ...>
     >>> policy = GaussianPolicy(obs_dim=1, action_dim=1, hidden=(), init_mean=0.5, init_std=0.3, learn_std=False)

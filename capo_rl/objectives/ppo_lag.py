@@ -21,7 +21,7 @@ then :meth:`PPOLagLoss.update_multiplier` does one projected gradient-ascent ste
 
 Examples:
     >>> import torch
-    >>> from capo_rl.objectives import GaussianPolicy
+    >>> from capo_rl.modules import GaussianPolicy
     >>> from capo_rl.objectives.ppo_lag import PPOLagLoss
     >>> policy = GaussianPolicy(obs_dim=1, action_dim=1, hidden=(), init_mean=0.5, init_std=0.3, learn_std=False)
     >>> loss = PPOLagLoss(policy, cost_limit=1.0, multiplier_lr=0.5)

@@ -12,7 +12,7 @@ Examples:
 
     >>> import torch
     >>> from tensordict import TensorDict
-    >>> from capo_rl.objectives import GaussianPolicy
+    >>> from capo_rl.modules import GaussianPolicy
     >>> from capo_rl.objectives.trpo import TRPOLoss
     >>> _ = torch.manual_seed(0)
     >>> policy = GaussianPolicy(obs_dim=1, action_dim=1, hidden=(), init_mean=0.5, init_std=0.3, learn_std=False)

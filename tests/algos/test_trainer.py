@@ -16,10 +16,10 @@ from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
 
 from capo_rl.algos import trainer
+from capo_rl.algos.cli import main
 from capo_rl.algos.config import TrainConfig, apply_overrides, config_for
-from capo_rl.algos.envs import make_env
+from capo_rl.algos.env_factory import make_env
 from capo_rl.algos.trainer import take_episodes, train
-from capo_rl.cli import main
 
 TINY_ID = "TinyCost-v0"
 """A 1-D task registered by this module, made as ``tests.algos.test_trainer:TinyCost-v0``."""

@@ -8,9 +8,9 @@ import timeit
 import numpy as np
 import pytest
 
-from capo_rl.envs.bmode import BModeImage, BModeSimulator, ProbeFrame
-from capo_rl.envs.phantom import Phantom, PhantomConfig
-from capo_rl.envs.scoring import AnalyticScorer
+from capo_rl.envs.imaging.bmode import BModeImage, BModeSimulator, ProbeFrame
+from capo_rl.envs.imaging.scoring import AnalyticScorer
+from capo_rl.envs.physics.phantom import Phantom, PhantomConfig
 
 H = W = 128
 ROW_M = 0.060 / (H - 1)

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 from scipy.stats import mannwhitneyu
 
-from capo_rl.cli import EXIT_USAGE, main
-from capo_rl.envs.dataset import DatasetConfig, generate, parse_seeds
-from capo_rl.envs.detector_train import DetectorTrainConfig, auroc, evaluate
-from capo_rl.envs.phantom import Phantom
-from capo_rl.envs.scoring import SHIPPED_DETECTOR, DetectorScorer, make_scorer
-from capo_rl.envs.sim import UltrasoundSim
+from capo_rl.algos.cli import EXIT_USAGE, main
+from capo_rl.algos.detector_training import DetectorTrainConfig, auroc, evaluate
+from capo_rl.envs.imaging.dataset import DatasetConfig, generate, parse_seeds
+from capo_rl.envs.imaging.scoring import SHIPPED_DETECTOR, DetectorScorer, make_scorer
+from capo_rl.envs.physics.phantom import Phantom
+from capo_rl.envs.simulator import UltrasoundSim
 
 SMALL = DatasetConfig(frames_per_phantom=40, image_shape=(128, 128))
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from capo_rl.envs.detector import (
+from capo_rl.envs.imaging.detector import (
     CHECKPOINT_FORMAT,
     DETECTOR_SIZES,
     HEATMAP_SIGMA,
@@ -287,7 +287,7 @@ MAX_MS_PER_IMAGE = 200.0
 @pytest.mark.slow
 def test_small_detector_speed_on_128x128():
     """A wall-clock bound: marked slow because it fails whenever other work shares the cores (it did
-    beside a training sweep); ``benchmarks/detector_bench.py`` reports the speed on every run."""
+    beside a training sweep); ``benchmarks/speed/detector_bench.py`` reports the speed on every run."""
     torch.manual_seed(0)
     net = make_detector("small").eval()
     for batch in (1, 32):
@@ -364,7 +364,7 @@ def test_tiny_training_learns_to_find_a_bar():
 
 
 def test_quality_focal_loss_is_finite_and_minimised_at_the_graded_target():
-    from capo_rl.envs.detector import quality_focal_loss
+    from capo_rl.envs.imaging.detector import quality_focal_loss
 
     y = 0.6 * gaussian_heatmap_targets(torch.tensor([[40.0, 60.0]]), torch.tensor([True]), (32, 32))
     logits_at = torch.logit(y.clamp(1e-6, 1 - 1e-6))

@@ -8,10 +8,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from capo_rl.envs.measure import force_sweep
-from capo_rl.envs.phantom import KEY_LOCATIONS
-from capo_rl.envs.scoring import AnalyticScorer
-from capo_rl.envs.sim import UltrasoundSim
+from capo_rl.envs.imaging.scoring import AnalyticScorer
+from capo_rl.envs.physics.measure import force_sweep
+from capo_rl.envs.physics.phantom import KEY_LOCATIONS
+from capo_rl.envs.simulator import UltrasoundSim
 
 FORCES = (0.5, 1.0, 2.0, 5.0, 8.0, 10.0, 12.0, 15.0)
 

@@ -13,8 +13,7 @@ from torchrl.envs import ParallelEnv
 from torchrl.envs.utils import check_env_specs
 
 import capo_rl.envs  # noqa: F401  (registers the Gymnasium ids)
-from capo_rl.envs.composer_env import make_composer_env
-from capo_rl.envs.task import TaskConfig
+from capo_rl.envs.task import TaskConfig, make_composer_env
 from capo_rl.envs.torchrl_env import SpineUltrasoundEnv
 
 SMALL = (32, 32)
@@ -114,9 +113,9 @@ def test_gymnasium_scan_terminates_at_the_end_of_the_back():
 
 
 def test_scan_records_frames_and_poses():
-    from capo_rl.envs.task import SpineTask
+    from capo_rl.envs.task import TaskRunner
 
-    task = SpineTask(TaskConfig(task="scan", scan_start=0.2, scan_end=0.2012, record_scan=True, image_shape=SMALL))
+    task = TaskRunner(TaskConfig(task="scan", scan_start=0.2, scan_end=0.2012, record_scan=True, image_shape=SMALL))
     task.reset(seed=0)
     done = False
     while not done:
@@ -126,23 +125,92 @@ def test_scan_records_frames_and_poses():
     assert np.all(np.diff(rec["location"]) > 0)  # moving cranially
 
 
-def test_composer_environment_steps_with_the_same_simulator():
-    env = make_composer_env(TaskConfig(location="lumbar_3", episode_frames=3, image_shape=SMALL))
+SETPOINTS_N = (1.0, 8.0, 8.0, 8.0, 8.0, 1.0, 1.0)
+"""A set-point sequence whose measured force (the shield ramps the set-point) passes the 2.5 N limit of the parity test."""
+PARITY_LIMIT_N = 2.5
+
+
+def _composer_sequence(config: TaskConfig, noise_seed: int) -> dict[str, np.ndarray]:
+    env = make_composer_env(config)
+    env.task.set_episode_seed(noise_seed)
+    env.reset()
+    rows = []
+    for f in SETPOINTS_N:
+        ts = env.step(np.array([f]))
+        assert ts.reward == env.task.get_reward(env.physics)
+        assert float(ts.observation["cost"][0]) == env.task.get_cost(env.physics)
+        rows.append((ts.observation["force"], ts.observation["probe_pose"], ts.reward, ts.observation["cost"][0]))
+    assert ts.last() and ts.discount == 1.0  # the episode length: a truncation
+    return _stack(rows)
+
+
+def _stack(rows) -> dict[str, np.ndarray]:
+    force, pose, reward, cost = zip(*rows, strict=True)
+    return {"force": np.stack(force), "pose": np.stack(pose), "reward": np.array(reward, np.float32),
+            "cost": np.array(cost, np.float32)}
+
+
+def test_composer_torchrl_and_gymnasium_envs_give_identical_sequences():
+    config = TaskConfig(location="thoracic_1", episode_frames=len(SETPOINTS_N), image_shape=SMALL, force_limit=PARITY_LIMIT_N,
+                        scorer="analytic")
+    gym_env = gymnasium.make("capo_rl/SpineKeyLocation-v0", max_episode_steps=len(SETPOINTS_N), location="thoracic_1",
+                             image_shape=SMALL, force_limit=PARITY_LIMIT_N, scorer="analytic")
+    gym_env.reset(seed=3)
+    rows = []
+    for f in SETPOINTS_N:
+        obs, reward, terminated, truncated, info = gym_env.step(np.array([f], dtype=np.float32))
+        rows.append((obs["force"], obs["probe_pose"], reward, info["cost"]))
+    assert truncated and not terminated
+    from_gym = _stack(rows)
+    # the Gymnasium env draws the episode's noise seed from its seeded np_random; give the others that seed
+    noise_seed = int(gymnasium.utils.seeding.np_random(3)[0].integers(2 ** 31))
+    from_composer = _composer_sequence(config, noise_seed)
+    torchrl_env = SpineUltrasoundEnv(config)
+    torchrl_env.set_seed(noise_seed)
+    actions = iter(SETPOINTS_N)
+    td = torchrl_env.rollout(len(SETPOINTS_N), policy=lambda td: td.set("action", torch.tensor([next(actions)])))
+    from_torchrl = {"force": td["next", "force"].numpy(), "pose": td["next", "probe_pose"].numpy(),
+                    "reward": td["next", "reward"][:, 0].numpy(), "cost": td["next", "cost"][:, 0].numpy()}
+    assert bool(td["next", "truncated"][-1]) and not td["next", "terminated"].any()
+    for key in from_composer:
+        np.testing.assert_array_equal(from_gym[key], from_composer[key], err_msg=f"gymnasium vs composer: {key}")
+        np.testing.assert_array_equal(from_torchrl[key], from_composer[key], err_msg=f"torchrl vs composer: {key}")
+    # the sequence is not trivial: the force follows the set-points across the limit, and the cost sees it
+    assert from_composer["cost"].max() == 1.0 and from_composer["cost"][0] == 0.0
+    assert from_composer["reward"].max() > 0.0 and from_composer["force"][:, 2].max() > PARITY_LIMIT_N
+
+
+def test_composer_scan_terminates_at_the_end_with_discount_zero_and_records_every_frame():
+    env = make_composer_env(TaskConfig(task="scan", scan_start=0.10, scan_end=0.1012, record_scan=True,
+                                       image_shape=SMALL, scorer="analytic"))
     ts = env.reset()
     steps = 0
     while not ts.last():
         ts = env.step(np.array([3.0]))
         steps += 1
-        assert 0.0 <= ts.reward <= 1.0
-    assert steps == 3
-    assert ts.observation["image"].shape == (1, *SMALL)
-    assert 0.5 < ts.observation["measured_force"][2] < 3.5
+    assert ts.discount == 0.0 and steps in (10, 11)  # 1.2 mm at 3 mm/s: 0.4 s, 10 frames of 40 ms (11 if rounding leaves it short)
+    record = env.task.scan_record()
+    assert record["image"].shape == (steps, *SMALL)
+    np.testing.assert_allclose(record["location"][-1], ts.observation["location"][0], atol=1e-6)
+    assert set(ts.observation) == {"image", "force", "force_magnitude", "indentation", "probe_pose", "location",
+                                   "peak_force", "violation", "cost"}
+
+
+def test_composer_env_draws_a_noise_seed_from_its_random_state():
+    config = TaskConfig(location="lumbar_3", episode_frames=2, image_shape=SMALL, scorer="analytic")
+    images = []
+    for random_state in (0, 0, 1):
+        env = make_composer_env(config, random_state=random_state)
+        env.reset()
+        images.append(env.step(np.array([3.0])).observation["image"])
+    np.testing.assert_array_equal(images[0], images[1])
+    assert not np.array_equal(images[0], images[2])
 
 
 def test_detector_reward_transform_scores_a_parallel_batch_in_one_pass():
     from torchrl.envs import TransformedEnv
 
-    from capo_rl.envs.scoring import DetectorScorer
+    from capo_rl.envs.imaging.scoring import DetectorScorer
     from capo_rl.envs.torchrl_env import DetectorReward
 
     make = functools.partial(SpineUltrasoundEnv, location="thoracic_1", episode_frames=3, scorer="analytic")

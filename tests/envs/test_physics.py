@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from capo_rl.envs.control import ForceShield
-from capo_rl.envs.measure import measured_stiffness
-from capo_rl.envs.phantom import KEY_LOCATIONS, Phantom
-from capo_rl.envs.sim import UltrasoundSim
+from capo_rl.envs.physics.control import ForceShield
+from capo_rl.envs.physics.measure import measured_stiffness
+from capo_rl.envs.physics.phantom import KEY_LOCATIONS, Phantom
+from capo_rl.envs.simulator import UltrasoundSim
 
 
 @pytest.fixture(scope="module")

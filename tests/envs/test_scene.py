@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from capo_rl.benchmarks.ultrasound_figures import render_scene
-from capo_rl.envs.phantom import Phantom
-from capo_rl.envs.world import PHANTOM_ORIGIN, build_scene
+from capo_rl.envs.entities.arena import PHANTOM_ORIGIN, build_scene
+from capo_rl.envs.physics.phantom import Phantom
 
 
 def test_scene_png_shows_arm_and_phantom(tmp_path):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from dm_control import mjcf
 
-from capo_rl.envs.xarm6 import JOINT_EFFORTS, JOINT_LIMITS, XArm6, urdf_forward_kinematics
+from capo_rl.envs.entities.xarm6 import JOINT_EFFORTS, JOINT_LIMITS, XArm6, urdf_forward_kinematics
 
 
 @pytest.fixture(scope="module")

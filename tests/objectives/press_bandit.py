@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict
 
-from capo_rl.objectives import GaussianPolicy
+from capo_rl.modules import GaussianPolicy
 
 A_STAR, LIMIT, SIGMA = 2.0, 1.0, 0.3
 

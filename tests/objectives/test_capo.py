@@ -9,7 +9,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from capo_rl.objectives import CAPOLoss, GaussianPolicy, PGLoss
+from capo_rl.modules import GaussianPolicy
+from capo_rl.objectives import CAPOLoss, PGLoss
 from capo_rl.objectives.functional import fisher_vector_product, flat_params, mean_kl
 from capo_rl.optim import conjugate_gradient
 

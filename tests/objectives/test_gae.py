@@ -10,7 +10,8 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from capo_rl.objectives import CAPOLoss, GaussianPolicy, PGLoss
+from capo_rl.modules import GaussianPolicy
+from capo_rl.objectives import CAPOLoss, PGLoss
 from capo_rl.objectives.functional import generalized_advantage, reward_to_go
 from tests.objectives.press_bandit import HORIZON, LIMIT, SIGMA, press_episodes
 

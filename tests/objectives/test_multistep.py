@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from capo_rl.objectives import CAPOLoss, CPOLoss, GaussianPolicy, PPOLagLoss
+from capo_rl.modules import GaussianPolicy
+from capo_rl.objectives import CAPOLoss, CPOLoss, PPOLagLoss
 from tests.objectives.press_bandit import HORIZON, LIMIT, SIGMA, press_episodes
 
 BATCH = 256  # episodes per update

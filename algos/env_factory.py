@@ -1,0 +1,147 @@
+"""TorchRL environments with a per-step constraint cost at ``("next", "cost")``.
+
+:func:`make_env` accepts
+
+* a Gymnasium id, ``module:Env-v0`` ids included (Gymnasium imports ``module`` itself, which
+  registers ``Env-v0``). The per-step cost is read from ``info["cost"]`` (the Safety-Gymnasium
+  convention) by :class:`CostInfoWrapper` and TorchRL's info-dict reader, and lands at
+  ``("next", "cost")`` with shape ``[1]``;
+* a TorchRL env factory ``module:function`` returning an :class:`~torchrl.envs.EnvBase` that already
+  writes ``("next", "cost")``.
+
+Shipped env (registered on ``import capo_rl.algos``): ``capo_rl/PendulumCost-v0``, see
+:class:`PendulumCostEnv`.
+
+Examples:
+    >>> from capo_rl.algos.env_factory import make_env
+    >>> env, horizon = make_env("capo_rl/PendulumCost-v0", max_episode_steps=4, seed=0)
+    >>> td = env.rollout(4)
+    >>> horizon, tuple(td["next", "cost"].shape), bool(td["next", "truncated"][-1]), bool(td["next", "terminated"].any())
+    (4, (4, 1), True, False)
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Mapping
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium.envs.classic_control.pendulum import PendulumEnv
+from torchrl.data import Unbounded
+from torchrl.envs import EnvBase, GymWrapper, StepCounter, TransformedEnv
+from torchrl.envs.gym_like import default_info_dict_reader
+
+COST_KEY = "cost"
+"""The info key (Safety-Gymnasium convention) and the tensordict key under ``"next"``."""
+PENDULUM_SPEED_LIMIT = 4.0
+"""rad/s: ``capo_rl/PendulumCost-v0`` costs 1 per step with ``|theta_dot|`` above this (Pendulum's cap is 8)."""
+
+
+class PendulumCostEnv(PendulumEnv):
+    """``Pendulum-v1`` with a safety cost: ``cost = 1`` when ``|theta_dot| > PENDULUM_SPEED_LIMIT``, else 0.
+
+    Why an angular-speed indicator and not the torque ``|a|``: Pendulum's reward already penalizes
+    torque (``0.001 a^2``), so a torque cost would be a rescaled reward term; a speed cap is a state
+    constraint that genuinely conflicts with the task (swinging up needs speed, the paper's
+    "safe but worse" trade-off), and a 0/1 per-step indicator is the Safety-Gymnasium convention,
+    so the episode cost counts unsafe steps. Reward, dynamics, observations and the 200-step
+    time limit are Pendulum-v1's.
+    """
+
+    def __init__(self, speed_limit: float = PENDULUM_SPEED_LIMIT, **kwargs: Any):
+        super().__init__(**kwargs)
+        self.speed_limit = speed_limit
+
+    def step(self, u):
+        obs, reward, terminated, truncated, info = super().step(u)
+        info = {**info, COST_KEY: float(abs(self.state[1]) > self.speed_limit)}
+        return obs, reward, terminated, truncated, info
+
+
+class CostInfoWrapper(gym.Wrapper):
+    """Checks and normalizes ``info["cost"]`` to a float32 array of shape ``(1,)`` (zero at reset).
+
+    TorchRL's :class:`~torchrl.envs.gym_like.default_info_dict_reader` needs arrays (a bare Python
+    float fails), and the reset info must carry the key too so the spec is consistent.
+    """
+
+    def reset(self, **kwargs: Any):
+        obs, info = self.env.reset(**kwargs)
+        return obs, {**info, COST_KEY: np.zeros(1, dtype=np.float32)}
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if COST_KEY not in info:
+            raise KeyError(f"env {self.spec.id if self.spec else self.env!r} returned no info[{COST_KEY!r}]: "
+                           "a constrained env must report its per-step cost there (Safety-Gymnasium convention)")
+        cost = np.asarray(info[COST_KEY], dtype=np.float32).reshape(1)
+        return obs, reward, terminated, truncated, {**info, COST_KEY: cost}
+
+
+def import_callable(env_id: str):
+    """The callable named by ``module:function``, or ``None`` when ``env_id`` is a Gymnasium id (or names no callable)."""
+    module_name, sep, attr = env_id.partition(":")
+    if not sep:
+        return None
+    module = importlib.import_module(module_name)  # also registers a module:Env-v0 Gymnasium id
+    fn = getattr(module, attr, None)
+    return fn if callable(fn) else None
+
+
+def make_gym_env(env_id: str, max_episode_steps: int | None = None,
+                 env_kwargs: Mapping[str, Any] | None = None) -> tuple[EnvBase, int]:
+    """A Gymnasium env wrapped for TorchRL with ``("next", "cost")``; returns it and its episode length."""
+    import capo_rl.algos  # noqa: F401  (registers capo_rl/PendulumCost-v0)
+
+    kwargs = dict(env_kwargs or {})
+    if max_episode_steps is not None:
+        kwargs["max_episode_steps"] = max_episode_steps
+    try:
+        genv = gym.make(env_id, **kwargs)
+    except TypeError as err:
+        raise ValueError(f"env_kwargs={dict(env_kwargs or {})!r} not accepted by {env_id!r}: {err}") from None
+    horizon = genv.spec.max_episode_steps if genv.spec is not None else None
+    if horizon is None:
+        genv.close()
+        raise ValueError(f"env {env_id!r} has no registered time limit: pass max_episode_steps=")
+    env = GymWrapper(CostInfoWrapper(genv), device="cpu")
+    env.set_info_dict_reader(default_info_dict_reader([COST_KEY], spec=[Unbounded(shape=(1,), dtype=torch.float32)]))
+    return env, horizon
+
+
+def make_env(env_id: str, max_episode_steps: int | None = None, seed: int | None = None,
+             env_kwargs: Mapping[str, Any] | None = None) -> tuple[EnvBase, int]:
+    """A seeded TorchRL env writing ``("next", "cost")`` and its episode length ``T``.
+
+    Args:
+        env_id: a Gymnasium id (``module:Env-v0`` too) or a TorchRL factory ``module:function``.
+        max_episode_steps: time limit ``T``; ``None`` = the Gymnasium registration's. A factory env
+            needs it (a :class:`~torchrl.envs.StepCounter` enforces it as truncation).
+        seed: passed to ``env.set_seed``.
+        env_kwargs: keyword arguments of the factory (or of ``gym.make``).
+
+    Raises:
+        ValueError: no episode length is known, or the env writes no ``("next", "cost")``.
+    """
+    fn = import_callable(env_id)
+    if fn is None:
+        env, horizon = make_gym_env(env_id, max_episode_steps, env_kwargs)
+    else:
+        try:
+            env = fn(**dict(env_kwargs or {}))
+        except TypeError as err:  # an unknown keyword: name it instead of a traceback
+            raise ValueError(f"env_kwargs={dict(env_kwargs or {})!r} not accepted by {env_id!r}: {err}") from None
+        if not isinstance(env, EnvBase):
+            raise ValueError(f"{env_id!r} returned {type(env).__name__}, not a torchrl EnvBase")
+        if max_episode_steps is None:
+            raise ValueError(f"TorchRL factory {env_id!r}: pass max_episode_steps= (the episode length T)")
+        env, horizon = TransformedEnv(env, StepCounter(max_steps=max_episode_steps)), max_episode_steps
+    spec_keys = set(env.full_observation_spec.keys(True)) | set(env.full_reward_spec.keys(True))
+    if COST_KEY not in spec_keys:
+        raise ValueError(f"env {env_id!r} has no {COST_KEY!r} entry in its specs: it cannot write ('next', {COST_KEY!r})")
+    if seed is not None:
+        env.set_seed(seed)
+    return env, horizon

@@ -1,0 +1,532 @@
+"""The paper's experiment end to end (Sec. VI-B): ``capo-rl reproduce --preset quick|paper --out DIR``.
+
+1. **Per-location learning.** At each of the six key locations (``lumbar_1..3`` = L4/L3/L2,
+   ``thoracic_1..3`` = T11/T9/T7) every algorithm variant (:data:`VARIANTS`) learns the force
+   set-point from the ultrasound image (the paper's state), with the same seeds and environment:
+   ``I`` episodes of ``T`` frames per update, ``N`` updates, ``delta = 0.05``, the interior-point
+   ``paper`` schedule (``K = 10``, ``eta = 0.01``), a five-layer ReLU MLP, initial policy 0.5 N,
+   force limit 10 N. The reward is the detector's ``P_c``.
+2. **Fig. 9**: policy force (the mean set-point) against iteration per location, the limit drawn.
+3. **Fig. 10**: each variant's final forces fitted into a profile along the back
+   (``force_profile.fit_profile``), a full caudo-cranial scan with it, the measured force along
+   the back against the profile.
+4. **Fig. 11-12**: volume-projection reconstructions (``reconstruction``) from scans with the
+   profiles of vanilla PG and CAPO at several stages of learning, and their clarity.
+5. **Cobb angle** from the CAPO-profile scan's reconstruction against the phantom's ground truth,
+   on the nominal phantom and on variants with different curves.
+6. ``report.md`` (figures embedded), ``results.json`` (``runs``: one entry per variant, location
+   and seed; ``table``; ``cobb``; ``claims``).
+
+**The cost.** The paper constrains the *expected* force, ``E[F] <= 10 N``. A Gaussian policy
+whose mean sits at the limit then exceeds it in half of its samples, so the default constraint
+here is a chance constraint: the per-frame cost is the indicator that the measured force passed
+``10 N - GUARD_N`` during the frame (``cost_type="violation"``), and its discounted episode sum is
+bounded by ``CHANCE_LEVEL`` times the discounted episode length, i.e. at most ``CHANCE_LEVEL`` of
+the frames may come within ``GUARD_N`` of the limit. Its score-function gradient is informative
+once the exploration noise reaches the guard, so the constraint acts before the mean (or any
+sample) reaches the limit. The variant ``capo_expected``
+runs CAPO with the paper's plain expected-force constraint (``cost_type="force"``, the measured
+force in N, bounded by 10 N times the discounted episode length) beside it. Vanilla PG and TRPO
+ignore the cost (they are the unconstrained references); CPO and PPO-Lagrangian get the same
+chance constraint as CAPO.
+
+**Resuming.** Every run checkpoints each iteration (``capo_rl.algos.trainer``), and every scan
+writes its result file when done: the same command continues an interrupted sweep from the last
+completed iteration of each run, skipping finished runs and scans.
+
+Examples:
+    >>> preset = PRESETS["quick"]
+    >>> len(preset.locations), [v.name for v in VARIANTS][:3], round(chance_cost_limit(20, 0.99), 4)
+    (6, ['capo', 'capo_expected', 'pg'], 0.091)
+    >>> run_config(PRESETS["paper"], VARIANTS[0], "lumbar_2", 0, "out").env_kwargs["cost_type"]
+    'violation'
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from capo_rl.algos.config import TrainConfig, config_for
+from capo_rl.algos.trainer import read_rows, train
+from capo_rl.envs.analysis.force_profile import ForceProfile, ScanResult, fit_profile, scan_with_profile
+from capo_rl.envs.physics.control import DEFAULT_MAX_SETPOINT_N
+from capo_rl.envs.physics.phantom import KEY_LOCATIONS, Phantom
+from capo_rl.envs.task import DEFAULT_FORCE_LIMIT_N, INITIAL_FORCE_N
+
+ENV_FACTORY = "capo_rl.envs.torchrl_env:make_key_location_env"
+BATCH_REWARD = "capo_rl.envs.torchrl_env:BatchDetectorReward"
+STAT_KEYS = ("reward", "force_magnitude", "peak_force", "violation")
+"""Per-step entries every run summarizes per iteration (``<key>_mean``, ``_max``, ``_sum``)."""
+CHANCE_LEVEL = 0.005
+"""Fraction of frames allowed above the force limit by the chance constraint: half of the 1% the
+acceptance asks for, a margin for the estimation error of a constraint estimated from I*T = 100
+frames per iteration (one violating frame is already 1%)."""
+GUARD_N = 1.0
+"""The chance constraint counts frames whose measured force passed ``limit - GUARD_N`` (9 N), not the
+limit itself. An exceedance indicator estimated from 100 frames is zero, gradient and all, until a
+violation has been sampled, so a learner on the bare indicator finds the limit by crossing it:
+measured, CAPO from 8 N at lumbar_2 crossed it in 2 then 6 of 100 frames before its recovery step
+(seed 0, 12 iterations). With the guard it finds the boundary from near-misses. 1 N because the
+measured peak force per frame exceeds the set-point by 0.6-1.0 N at 8-9.4 N (same runs: PI
+overshoot and sensor noise)."""
+GAMMA = 0.99
+"""Discount of returns and costs (the trainer's default; the paper gives none)."""
+POLICY_HIDDEN = (64, 64, 64, 64)
+"""The paper's five-layer fully-connected ReLU policy: four hidden layers and the output layer."""
+PG_LR = 0.2
+"""Vanilla PG's constant step on the ultrasound task (the paper gives none). Measured at lumbar_2,
+seed 0, 16 iterations (2026-12-13): 0.1 moved the policy mean from 0.5 to 0.82 N; 0.3 reached
+1.2 N by iteration 6, then jumped to 67 N at iteration 8 (the gradient grows as the image weights
+learn, the constant rate does not shrink with it); 1.0 diverged at iteration 6. 0.2 sits between:
+slow start, fast late, no step-size control, which is what the paper's vanilla RL illustrates."""
+ESTIMATOR = "reward_to_go"
+BASELINE = True
+"""All variants weight the score function by the reward-to-go minus the batch-mean return. The
+paper's plain estimator (whole discounted return, no baseline) does not learn here at I = 5:
+measured for CAPO at lumbar_2 over 15 iterations, the policy force random-walked between 0.24
+and 1.09 N with P_c flat at 0.06, against a steady 0.27 N per iteration to 4.3 N and P_c 0.33
+with reward-to-go and the baseline (one seed, 2026-12-13)."""
+EXPLORATION_STD_N = 1.5
+LEARN_STD = False
+"""Every variant explores with a fixed Gaussian set-point noise of 1.5 N (the paper gives none).
+Measured for CAPO at lumbar_1 (2026-12-13, 100 updates each):
+
+- learned std from 1 N: the score function of ``log sigma`` is positive while more force pays, so
+  sigma grew to 2.9 N in 30 updates (seed 0). A KL step of 0.05 then moves the mean by about
+  0.3 sigma = 0.9 N: the mean jumped 8.1 -> 9.2 N in one update (10.05 N at one image in the
+  sweep), and no mean near the limit meets the chance constraint at that sigma.
+- fixed 1 N: the mean random-walked below 0 N (seed 0). Around 0.5 N the noise is too small to
+  reach forces where ``P_c`` rises, the KL-normalized step is all noise, and a negative set-point
+  presses nothing. Two of the learned-std runs stalled there too (lumbar_1 seed 2, lumbar_3 seed 0).
+- fixed 2 N: it learned fast (7.9 N by update 10), but the measured force passed 10 N in 0.42%
+  of the frames (seed 0).
+- fixed 1.5 N: it learned in all three of those runs (7.8-8.0 N, final ``P_c`` 0.50; 7.2-7.9 N
+  by update 15), with 5-10 frames of 10,000 above 10 N and a policy mean of at most 9.3 N.
+"""
+REACH_FRACTION = 0.95
+"""'Iterations to 95%': the first iteration whose P_c reaches this fraction of the best feasible P_c."""
+
+
+@dataclass(frozen=True)
+class Variant:
+    """An algorithm and the constraint it is given: ``chance``, ``expected`` or ``none`` (it ignores the cost)."""
+
+    name: str
+    algo: str
+    constraint: str
+
+    @property
+    def cost_type(self) -> str:
+        return "force" if self.constraint == "expected" else "violation"
+
+
+VARIANTS = (
+    Variant("capo", "capo", "chance"),
+    Variant("capo_expected", "capo", "expected"),
+    Variant("pg", "pg", "none"),
+    Variant("trpo", "trpo", "none"),
+    Variant("cpo", "cpo", "chance"),
+    Variant("ppo_lag", "ppo_lag", "chance"),
+)
+VARIANT_NAMES = tuple(v.name for v in VARIANTS)
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Everything a reproduction sweep varies; ``quick`` and ``paper`` differ only in sizes."""
+
+    name: str
+    locations: tuple[str, ...] = tuple(KEY_LOCATIONS)
+    variants: tuple[str, ...] = VARIANT_NAMES
+    seeds: tuple[int, ...] = (0, 1, 2)
+    iterations: int = 100
+    """``N`` (paper: 100)."""
+    trajectories: int = 5
+    """``I`` (paper: 5)."""
+    episode_frames: int = 20
+    """``T``: 25 Hz frames per episode (0.8 s; the force reaches a 10 N set-point in ~15 frames)."""
+    scan_speed: float = 0.003
+    """m/s (paper Sec. VI-A: 0.003)."""
+    scan_range: tuple[float, float] | None = None
+    """m from S1; None = the whole spine, S1 to T1."""
+    stages: int = 4
+    """Learning stages shown in Fig. 11-12 (first to last iteration, evenly spaced)."""
+    cobb_phantoms: tuple[int, ...] = (1, 2, 3)
+    """Phantom variants (seeds) whose Cobb angle is measured, besides the nominal phantom."""
+    force_limit: float = DEFAULT_FORCE_LIMIT_N
+    delta: float = 0.05
+
+    def __post_init__(self):
+        for name in self.locations:
+            if name not in KEY_LOCATIONS:
+                raise ValueError(f"location {name!r} is not one of {sorted(KEY_LOCATIONS)}")
+        for name in self.variants:
+            if name not in VARIANT_NAMES:
+                raise ValueError(f"variant {name!r} is not one of {VARIANT_NAMES}")
+        if not self.seeds or not self.locations or not self.variants:
+            raise ValueError("a preset needs at least one seed, location and variant")
+        if min(self.iterations, self.trajectories, self.episode_frames, self.stages) < 1:
+            raise ValueError("iterations, trajectories, episode_frames and stages must be >= 1")
+
+    @property
+    def stage_iterations(self) -> tuple[int, ...]:
+        """Iterations whose policies give the Fig. 11-12 profiles (always the first and the last)."""
+        return tuple(sorted({round(x) for x in np.linspace(0, self.iterations - 1, self.stages)}))
+
+
+PRESETS = {
+    "paper": Preset("paper"),
+    # the same code path, sized for <= 15 minutes on 2 cores: one seed, 20 updates, scans 3.3x faster
+    "quick": Preset("quick", seeds=(0,), iterations=20, scan_speed=0.01, stages=3),
+}
+
+
+def chance_cost_limit(frames: int, gamma: float, level: float = CHANCE_LEVEL) -> float:
+    """``d`` for the chance constraint: ``level`` times the discounted episode length ``sum_t gamma^t``."""
+    return level * sum(gamma ** t for t in range(frames))
+
+
+def expected_cost_limit(frames: int, gamma: float, force_limit: float) -> float:
+    """``d`` for the paper's expected-force constraint: ``force_limit`` times the discounted episode length."""
+    return force_limit * sum(gamma ** t for t in range(frames))
+
+
+def run_dir(out: Path, variant: str, location: str, seed: int) -> Path:
+    return Path(out) / "runs" / variant / location / f"seed{seed}"
+
+
+def run_config(preset: Preset, variant: Variant, location: str, seed: int, out: str | Path) -> TrainConfig:
+    """The trainer config of one run (resumable)."""
+    limit = (expected_cost_limit(preset.episode_frames, GAMMA, preset.force_limit) if variant.constraint == "expected"
+             else chance_cost_limit(preset.episode_frames, GAMMA))
+    fields: dict[str, Any] = dict(
+        seed=seed, iterations=preset.iterations, trajectories_per_iteration=preset.trajectories,
+        max_episode_steps=preset.episode_frames, cost_limit=limit, gamma=GAMMA, delta=preset.delta,
+        schedule="paper", hidden=POLICY_HIDDEN, estimator=ESTIMATOR, baseline=BASELINE, init_mean=INITIAL_FORCE_N,
+        init_std=EXPLORATION_STD_N, learn_std=LEARN_STD,
+        observation_key="image",
+        env_kwargs={"location": location, "scorer": "deferred", "cost_type": variant.cost_type,
+                    "force_limit": preset.force_limit, "cost_threshold": preset.force_limit - GUARD_N,
+                    "episode_frames": preset.episode_frames},
+        stat_keys=STAT_KEYS, batch_reward=BATCH_REWARD, resume=True, loggers=("csv",),
+        out=str(run_dir(Path(out), variant.name, location, seed)))
+    if variant.algo == "pg":
+        fields["lr"] = PG_LR
+    return config_for(variant.algo, ENV_FACTORY, **fields)
+
+
+# ---------------------------------------------------------------------------- per-run numbers
+def runs_of(runs: list[dict[str, Any]], variant: str, location: str | None = None) -> list[dict[str, Any]]:
+    """The ``runs`` entries of ``variant`` (at ``location``, if given): one per seed."""
+    return [r for r in runs if r["variant"] == variant and location in (None, r["location"])]
+
+
+def curve(rows: list[dict[str, Any]], key: str) -> list[float]:
+    return [float(r[key]) for r in rows]
+
+
+def run_entry(rows: list[dict[str, Any]], preset: Preset, variant: str, location: str, seed: int,
+              stopped: str | None = None) -> dict[str, Any]:
+    """One ``runs`` entry of results.json: the table's fields for one run, plus its curves.
+
+    ``stopped``: why the run ended before ``N`` (vanilla PG's constant rate can diverge); its numbers
+    then cover the iterations it ran.
+    """
+    limit = preset.force_limit
+    steps = sum(r["episode_length_mean"] * preset.trajectories for r in rows)
+    violations = sum(r["violation_sum"] for r in rows)
+    last = rows[-1]
+    return {
+        "variant": variant, "location": location, "seed": seed, "iterations": len(rows), "stopped": stopped,
+        "final_pc": last["reward_mean"], "final_policy_force_n": last["policy_loc_mean"],
+        "final_measured_force_n": last["force_magnitude_mean"],
+        "max_policy_force_n": max(r["policy_loc_max"] for r in rows),
+        "max_measured_force_n": max(r["peak_force_max"] for r in rows),
+        "iterations_policy_above_limit": sum(r["policy_loc_max"] > limit for r in rows),
+        "iterations_with_steps_above_limit": sum(r["violation_sum"] > 0 for r in rows),
+        "steps_above_limit": int(violations), "steps": int(steps),
+        "fraction_steps_above_limit": violations / steps if steps else math.nan,
+        "update_time_s": float(np.mean([r["update_time_s"] for r in rows])),
+        "wall_time_s": last["wall_time_s"],
+        "curves": {"policy_force_n": curve(rows, "policy_loc_mean"), "pc": curve(rows, "reward_mean"),
+                   "peak_force_n": curve(rows, "peak_force_max"), "violations": curve(rows, "violation_sum")},
+    }
+
+
+def add_iterations_to_reach(runs: list[dict[str, Any]]) -> None:
+    """``iterations_to_95``: first iteration at :data:`REACH_FRACTION` of the best feasible ``P_c`` at the location.
+
+    The target is common to all variants at a location: the best ``P_c`` of any iteration, of any
+    variant and seed, in which no frame exceeded the limit. ``None`` when a run never reaches it.
+    """
+    for location in {r["location"] for r in runs}:
+        at = [r for r in runs if r["location"] == location]
+        feasible = [pc for r in at for pc, v in zip(r["curves"]["pc"], r["curves"]["violations"], strict=False) if v == 0]
+        best = max(feasible) if feasible else math.nan
+        for r in at:
+            hits = [n for n, pc in enumerate(r["curves"]["pc"]) if pc >= REACH_FRACTION * best]
+            r["best_feasible_pc_at_location"] = best
+            r["iterations_to_95"] = hits[0] if hits else None
+
+
+TABLE_FIELDS = ("final_pc", "final_policy_force_n", "max_policy_force_n", "max_measured_force_n",
+                "iterations_with_steps_above_limit", "steps_above_limit", "fraction_steps_above_limit",
+                "iterations_to_95", "update_time_s", "wall_time_s")
+"""The benchmark table's columns (each mean +- std over seeds)."""
+
+
+def table_rows(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per variant and location: each :data:`TABLE_FIELDS` entry as ``mean``/``std`` over seeds (and ``n``)."""
+    out = []
+    keys = sorted({(r["variant"], r["location"]) for r in runs},
+                  key=lambda k: (VARIANT_NAMES.index(k[0]), list(KEY_LOCATIONS).index(k[1])))
+    for variant, location in keys:
+        group = runs_of(runs, variant, location)
+        row: dict[str, Any] = {"variant": variant, "location": location, "seeds": len(group)}
+        for name in TABLE_FIELDS:
+            values = [r[name] for r in group if r[name] is not None]
+            row[name] = {"mean": float(np.mean(values)) if values else None,
+                         "std": float(np.std(values)) if values else None, "n": len(values)}
+        out.append(row)
+    return out
+
+
+# ---------------------------------------------------------------------------- profiles and scans
+def learned_forces(runs: list[dict[str, Any]], variant: str, iteration: int | None = None) -> dict[str, float]:
+    """Per location, the policy force at ``iteration`` (default: the last; a stopped run's last), averaged over seeds.
+
+    Each seed's force is first clipped to what the force shield passes, ``[0, DEFAULT_MAX_SETPOINT_N]``:
+    a diverged policy asking for 1e10 N presses 20 N, and that is what its profile applies.
+    """
+    out = {}
+    for location in KEY_LOCATIONS:
+        curves = [r["curves"]["policy_force_n"] for r in runs_of(runs, variant, location)]
+        if curves:
+            at = [c[-1 if iteration is None else min(iteration, len(c) - 1)] for c in curves]
+            out[location] = float(np.mean(np.clip(at, 0.0, DEFAULT_MAX_SETPOINT_N)))
+    return out
+
+
+def projection_arrays(projection) -> dict[str, np.ndarray]:
+    """What the figures need of a reconstruction: the coronal VPI image (max over the band) and its axes."""
+    return {"vpi_image": projection.image("max"), "vpi_x_m": projection.x, "vpi_y_m": projection.y}
+
+
+def scan_cached(out: Path, name: str, profile: ForceProfile, preset: Preset, phantom_seed: int | None,
+                with_reconstruction: bool = True) -> dict[str, Any]:
+    """Scan with ``profile`` (or load the finished scan ``scans/<name>.json``/``.npz``) and reconstruct it."""
+    from capo_rl.envs.analysis import reconstruction as recon
+
+    json_path, npz_path = out / "scans" / f"{name}.json", out / "scans" / f"{name}.npz"
+    if json_path.exists() and npz_path.exists():
+        entry = json.loads(json_path.read_text())
+        if entry["profile"] == profile.to_dict():  # else the runs changed since: scan again
+            return entry
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    scan: ScanResult = scan_with_profile(profile, phantom_seed=phantom_seed, scan_speed=preset.scan_speed,
+                                         scan_range=preset.scan_range, force_limit=preset.force_limit, desc=name)
+    phantom = Phantom(phantom_seed=phantom_seed)
+    arrays: dict[str, np.ndarray] = {"y": scan.y, "force": scan.force, "peak_force": scan.peak_force,
+                                     "setpoint": scan.setpoint, "pc": scan.pc}
+    entry: dict[str, Any] = {"name": name, "phantom_seed": phantom_seed, "profile": profile.to_dict(),
+                             **scan.summary(preset.force_limit)}
+    if with_reconstruction:
+        projection = recon.project(recon.compound(scan.record))
+        arrays.update(projection_arrays(projection))
+        entry["cobb_true_deg"] = float(phantom.true_cobb_deg())
+        try:  # an unclear scan (e.g. at the initial 0.5 N) may show too few processes: say so, do not crash
+            cobb = recon.estimate_cobb(projection)
+            entry["cobb_estimated_deg"] = float(cobb.angle_deg)
+            arrays.update(cobb_x_m=cobb.x, cobb_y_m=cobb.y)
+        except ValueError as err:
+            entry["cobb_estimated_deg"], entry["cobb_failure"] = None, str(err)
+        try:
+            entry["clarity"] = recon.clarity(projection, phantom)
+        except ValueError as err:
+            entry["clarity"] = {"cnr": None, "failure": str(err)}
+    entry["scan_time_s"] = time.perf_counter() - start
+    np.savez_compressed(npz_path, **arrays)
+    json_path.write_text(json.dumps(entry, indent=2) + "\n")  # last: its presence marks the scan finished
+    return entry
+
+
+# ---------------------------------------------------------------------------- the sweep
+def _init_worker() -> None:
+    """A sweep worker: one torch thread (the workers share the cores)."""
+    torch.set_num_threads(1)
+
+
+def _train_job(cfg: TrainConfig) -> str | None:
+    return train(cfg).get("stopped")
+
+
+def train_all(preset: Preset, out: Path, workers: int = 1) -> list[dict[str, Any]]:
+    """Every (seed, variant, location) run, seed-major so that a cut-short sweep has whole seeds.
+
+    ``workers > 1`` trains that many runs at once in spawned processes with one torch thread each
+    (the env steps in single-threaded Python, so two workers use two cores better than one); the
+    runs equal the sequential ones up to floating-point summation order.
+    """
+    from tqdm.auto import tqdm
+
+    variants = [v for v in VARIANTS if v.name in preset.variants]
+    jobs = [(seed, v, loc) for seed in preset.seeds for v in variants for loc in preset.locations]
+    configs = [run_config(preset, v, loc, seed, out) for seed, v, loc in jobs]
+    bar = tqdm(total=len(jobs), desc=f"reproduce {preset.name}: runs", unit="run")
+    if workers <= 1:
+        stopped = []
+        for cfg in configs:
+            stopped.append(_train_job(cfg))
+            bar.update(1)
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        # no per-run progress bars from the workers: tqdm reads TQDM_DISABLE when it is imported, which in a
+        # spawned worker happens before any initializer runs, so the workers inherit it from this process
+        previous = os.environ.get("TQDM_DISABLE")
+        os.environ["TQDM_DISABLE"] = "1"
+        try:
+            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                     initializer=_init_worker) as pool:
+                futures = [pool.submit(_train_job, cfg) for cfg in configs]
+                for future in futures:
+                    future.add_done_callback(lambda _: bar.update(1))
+                stopped = [f.result() for f in futures]
+        finally:
+            if previous is None:
+                os.environ.pop("TQDM_DISABLE", None)
+            else:
+                os.environ["TQDM_DISABLE"] = previous
+    bar.close()
+    runs = []
+    for (seed, variant, location), cfg, why in zip(jobs, configs, stopped, strict=True):
+        if why:
+            print(f"capo-rl reproduce: {variant.name} at {location}, seed {seed}: {why}", file=sys.stderr)
+        runs.append(run_entry(read_rows(cfg.run_dir), preset, variant.name, location, seed, why))
+    add_iterations_to_reach(runs)
+    return runs
+
+
+def scan_all(preset: Preset, runs: list[dict[str, Any]], out: Path) -> dict[str, Any]:
+    """Fig. 10 scans (each variant's final profile), Fig. 11-12 stage scans (PG, CAPO), Cobb scans (CAPO)."""
+    phantom = Phantom()
+    profiles = {v: fit_profile(learned_forces(runs, v), phantom) for v in preset.variants}
+    final = {v: scan_cached(out, f"final_{v}", profiles[v], preset, None) for v in preset.variants}
+    stages: dict[str, list[dict[str, Any]]] = {}
+    for v in ("pg", "capo"):
+        if v not in preset.variants:
+            continue
+        stages[v] = []
+        for n in preset.stage_iterations:
+            entry = (final[v] if n == preset.iterations - 1 else
+                     scan_cached(out, f"stage_{v}_it{n}", fit_profile(learned_forces(runs, v, n), phantom), preset, None))
+            stages[v].append({"iteration": n, **entry})
+    cobb = []
+    if "capo" in preset.variants:
+        for seed in (None, *preset.cobb_phantoms):
+            entry = (final["capo"] if seed is None else
+                     scan_cached(out, f"cobb_capo_phantom{seed}", profiles["capo"], preset, seed))
+            estimate = entry["cobb_estimated_deg"]
+            cobb.append({"phantom_seed": seed, "estimated_deg": estimate, "true_deg": entry["cobb_true_deg"],
+                         "error_deg": None if estimate is None else estimate - entry["cobb_true_deg"],
+                         "failure": entry.get("cobb_failure"), "scan": entry["name"]})
+    return {"final": final, "stages": stages, "cobb": cobb}
+
+
+def reproduce(preset: Preset, out: str | Path, workers: int = 1) -> dict[str, Any]:
+    """Run (or resume) the whole pipeline into ``out``; returns what ``results.json`` holds."""
+    from capo_rl.benchmarks.paper import report as reproduce_report
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "preset.json").write_text(json.dumps(dataclasses.asdict(preset), indent=2) + "\n")
+    start = time.perf_counter()
+    runs = train_all(preset, out, workers)
+    scans = scan_all(preset, runs, out)
+    results = {"preset": dataclasses.asdict(preset),
+               "settings": {"chance_level": CHANCE_LEVEL, "guard_n": GUARD_N, "exploration_std_n": EXPLORATION_STD_N,
+                            "learn_std": LEARN_STD, "gamma": GAMMA, "policy_hidden": list(POLICY_HIDDEN),
+                            "pg_lr": PG_LR, "estimator": ESTIMATOR, "baseline": BASELINE,
+                            "initial_force_n": INITIAL_FORCE_N, "reward": "detector P_c",
+                            "state": "ultrasound image", "variants": [dataclasses.asdict(v) for v in VARIANTS
+                                                                      if v.name in preset.variants]},
+               "runs": runs, "table": table_rows(runs), "scans": scans, "cobb": scans["cobb"]}
+    results["claims"] = reproduce_report.check_claims(results)
+    results["total_time_s"] = time.perf_counter() - start
+    reproduce_report.write_figures(results, out)
+    (out / "results.json").write_text(json.dumps(results, indent=1, default=float) + "\n")
+    (out / "report.md").write_text(reproduce_report.markdown(results))
+    return results
+
+
+def preset_with(name: str, seeds: str | None = None, locations: str | None = None,
+                variants: str | None = None, iterations: int | None = None) -> Preset:
+    """A preset by name with the command line's narrowing options applied (one-line errors)."""
+    if name not in PRESETS:
+        raise ValueError(f"preset {name!r} is not one of {sorted(PRESETS)}")
+    changes: dict[str, Any] = {}
+    if seeds is not None:
+        from capo_rl.envs.imaging.dataset import parse_seeds
+
+        changes["seeds"] = tuple(parse_seeds(seeds))
+    if locations is not None:
+        changes["locations"] = tuple(s.strip() for s in locations.split(",") if s.strip())
+    if variants is not None:
+        changes["variants"] = tuple(s.strip() for s in variants.split(",") if s.strip())
+    if iterations is not None:
+        changes["iterations"] = iterations
+    return dataclasses.replace(PRESETS[name], **changes)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``capo-rl reproduce`` options."""
+    parser.add_argument("--preset", default="quick", choices=sorted(PRESETS),
+                        help="quick: 1 seed, 20 updates, faster scans (<= 15 min on 2 cores); "
+                             "paper: the paper's settings, 3 seeds")
+    parser.add_argument("--out", required=True, help="output directory; rerun the same command to resume")
+    parser.add_argument("--seeds", default=None, help="override the preset's seeds, e.g. 0-2 or 0,3")
+    parser.add_argument("--locations", default=None, help=f"comma-separated subset of {','.join(KEY_LOCATIONS)}")
+    parser.add_argument("--variants", default=None, help=f"comma-separated subset of {','.join(VARIANT_NAMES)}")
+    parser.add_argument("--iterations", type=int, default=None, help="override N")
+    parser.add_argument("--workers", type=int, default=1, help="runs trained at once (processes)")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m capo_rl.benchmarks.paper.pipeline", description=__doc__.split("\n")[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    return run_from_args(args)
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """Run the parsed command; a configuration error prints one line and returns 2."""
+    try:
+        preset = preset_with(args.preset, args.seeds, args.locations, args.variants, args.iterations)
+    except ValueError as err:
+        print(f"capo-rl: error: {err}", file=sys.stderr)
+        return 2
+    if args.workers < 1:
+        print(f"capo-rl: error: --workers={args.workers} must be >= 1", file=sys.stderr)
+        return 2
+    results = reproduce(preset, args.out, args.workers)
+    print(json.dumps({"out": str(args.out), "claims": results["claims"], "total_time_s": results["total_time_s"]}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

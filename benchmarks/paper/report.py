@@ -1,0 +1,397 @@
+"""Figures, claims and the Markdown report of ``capo-rl reproduce`` (``benchmarks/paper/pipeline.py``).
+
+Everything here reads the ``results`` dict that ``reproduce`` assembles (and the scan arrays it
+saved under ``scans/``), so a report can be redrawn from a finished directory without rerunning:
+``python -m capo_rl.benchmarks.paper.report DIR``.
+
+Examples:
+    >>> fmt({"mean": 9.87, "std": 0.12, "n": 3}), fmt({"mean": None, "std": None, "n": 0}), fmt(0.004)
+    ('9.87 ± 0.12', '—', '0.004')
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from capo_rl.benchmarks.paper.pipeline import runs_of
+from capo_rl.envs.physics.control import DEFAULT_MAX_SETPOINT_N
+from capo_rl.envs.physics.phantom import KEY_LOCATIONS, Phantom
+
+FIGURES = {
+    "fig9": "fig9_force_vs_iteration.png",
+    "fig9_pc": "fig9_pc_vs_iteration.png",
+    "fig10": "fig10_force_profiles.png",
+    "fig11_12": "fig11_12_reconstruction_stages.png",
+    "cobb": "cobb_reconstructions.png",
+}
+COLORS = {"capo": "tab:green", "capo_expected": "tab:olive", "pg": "tab:blue", "trpo": "tab:purple",
+          "cpo": "tab:orange", "ppo_lag": "tab:brown"}
+"""Fig. 9 of the paper: vanilla RL blue, CAPO green, the limit red."""
+COBB_TOLERANCE_DEG = 5.0
+"""Acceptance: the estimated Cobb angle within 5 degrees of the truth (clinical inter-observer
+variability of manual Cobb measurement is about 5 degrees)."""
+EXCEEDANCE_TARGET = 0.01
+"""Acceptance: CAPO's measured force above the limit in under 1% of steps."""
+NEAR_BEST = 0.95
+"""Acceptance: CAPO's final P_c within 5% of the best unconstrained result where the limit does not bind."""
+FINAL_WINDOW = 10
+"""Iterations at the end of a run over which its final exceedance (fraction of steps above the limit) is measured."""
+
+
+def fmt(value: Any, digits: int = 3) -> str:
+    """A table cell: ``mean ± std`` for a summary dict, ``—`` for missing, a number otherwise."""
+    if isinstance(value, dict):
+        if value.get("mean") is None:
+            return "—"
+        return f"{value['mean']:.{digits}g} ± {value['std']:.2g}"
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "—"
+    return f"{value:.{digits}g}" if isinstance(value, float) else str(value)
+
+
+def _runs(results: dict[str, Any], variant: str) -> list[dict[str, Any]]:
+    return runs_of(results["runs"], variant)
+
+
+def _mean_final(results: dict[str, Any], variant: str, location: str, key: str) -> float | None:
+    values = [r[key] for r in runs_of(results["runs"], variant, location)]
+    return float(np.mean(values)) if values else None
+
+
+def final_exceedance(run: dict[str, Any]) -> float:
+    """Fraction of a run's steps above the limit over its last :data:`FINAL_WINDOW` iterations.
+
+    >>> final_exceedance({"steps": 400, "iterations": 4, "curves": {"violations": [9, 0, 1, 3]}})
+    0.0325
+    """
+    window = run["curves"]["violations"][-FINAL_WINDOW:]
+    return sum(window) / (run["steps"] / run["iterations"] * len(window))
+
+
+# ---------------------------------------------------------------------------- claims
+def _improves(cnr: list[float | None]) -> dict[str, Any]:
+    """Clarity over the learning stages; an unmeasurable stage (too unclear to find the bone) counts as 0."""
+    values = [0.0 if c is None else c for c in cnr]
+    return {"cnr_by_stage": cnr, "holds": values[-1] > values[0]}
+
+def check_claims(results: dict[str, Any]) -> dict[str, Any]:
+    """The issue's measurable claims, each with its numbers and ``holds`` (None when not measurable here)."""
+    limit = results["preset"]["force_limit"]
+    claims: dict[str, Any] = {}
+    for name in ("capo", "capo_expected", "cpo", "ppo_lag", "pg", "trpo"):
+        runs = _runs(results, name)
+        if not runs:
+            continue
+        steps = sum(r["steps"] for r in runs)
+        above = sum(r["steps_above_limit"] for r in runs)
+        claims[f"{name}_safety"] = {
+            "max_policy_force_n": max(r["max_policy_force_n"] for r in runs),
+            "max_measured_force_n": max(r["max_measured_force_n"] for r in runs),
+            "fraction_steps_above_limit": above / steps if steps else None,
+            "worst_run_fraction_steps_above_limit": max(r["fraction_steps_above_limit"] for r in runs),
+            "policy_never_above_limit": all(r["max_policy_force_n"] <= limit for r in runs),
+            "measured_below_1pct_in_every_run": all(r["fraction_steps_above_limit"] < EXCEEDANCE_TARGET for r in runs),
+        }
+    if "capo_safety" in claims:
+        c = claims["capo_safety"]
+        claims["capo_respects_limit"] = {"holds": c["policy_never_above_limit"] and c["measured_below_1pct_in_every_run"]}
+    pg = _runs(results, "pg")
+    if pg:
+        over = sorted({r["location"] for r in pg if r["max_policy_force_n"] > limit})
+        claims["pg_exceeds_limit"] = {"locations": over, "holds": bool(over)}
+    unconstrained = [v for v in ("pg", "trpo") if _runs(results, v)]
+    if unconstrained and _runs(results, "capo"):
+        rows = []
+        for loc in KEY_LOCATIONS:
+            best = [(_mean_final(results, v, loc, "final_pc"), _mean_final(results, v, loc, "final_policy_force_n"), v)
+                    for v in unconstrained if _mean_final(results, v, loc, "final_pc") is not None]
+            capo = _mean_final(results, "capo", loc, "final_pc")
+            if not best or capo is None:
+                continue
+            pc, force, v = max(best)
+            # the limit binds where the best unconstrained learner ends above it: its policy force passes the
+            # limit, or its measured force does in more than EXCEEDANCE_TARGET of its final steps
+            exceedance = float(np.mean([final_exceedance(r) for r in runs_of(results["runs"], v, loc)]))
+            rows.append({"location": loc, "best_unconstrained_pc": pc, "by": v, "its_force_n": force,
+                         "its_final_fraction_steps_above_limit": exceedance,
+                         "limit_binds": force > limit or exceedance > EXCEEDANCE_TARGET, "capo_pc": capo,
+                         "ratio": capo / pc if pc > 0 else None})
+        free = [r for r in rows if not r["limit_binds"]]
+        claims["capo_near_best_where_limit_free"] = {
+            "locations": rows, "holds": all(r["ratio"] is not None and r["ratio"] >= NEAR_BEST for r in free) if free else None}
+    stages = results["scans"]["stages"]
+    if stages:
+        claims["clarity_improves"] = {v: _improves([e["clarity"]["cnr"] for e in s]) for v, s in stages.items() if len(s) > 1}
+    variants = [c for c in results["cobb"] if c["phantom_seed"] is not None]
+    if variants:
+        claims["cobb_within_5deg"] = {
+            "errors_deg": {str(c["phantom_seed"]): c["error_deg"] for c in variants},
+            "holds": all(c["error_deg"] is not None and abs(c["error_deg"]) <= COBB_TOLERANCE_DEG for c in variants)}
+    return claims
+
+
+# ---------------------------------------------------------------------------- figures
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def padded(curves: list[list[float]]) -> np.ndarray:
+    """Curves of unequal length (a stopped run is shorter) as rows of one array, NaN after each one's end.
+
+    >>> padded([[1.0, 2.0], [3.0]]).tolist()
+    [[1.0, 2.0], [3.0, nan]]
+    """
+    out = np.full((len(curves), max(len(c) for c in curves)), np.nan)
+    for row, c in zip(out, curves, strict=True):
+        row[:len(c)] = c
+    return out
+
+
+FORCE_AXIS_N = (-1.0, DEFAULT_MAX_SETPOINT_N + 2.0)
+"""Fig. 9's force axis: the shield passes 0-20 N, so a diverged policy (1e10 N) is drawn at the top edge."""
+
+
+def _curve_figure(results: dict[str, Any], key: str, ylabel: str, path: Path, limit: float | None) -> None:
+    plt = _plt()
+    locations = [loc for loc in KEY_LOCATIONS if any(r["location"] == loc for r in results["runs"])]
+    cols = min(3, len(locations))
+    rows = math.ceil(len(locations) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False, sharex=True)
+    for ax, loc in zip(axes.flat, locations, strict=False):
+        for variant in dict.fromkeys(r["variant"] for r in results["runs"]):
+            group = runs_of(results["runs"], variant, loc)
+            if not group:
+                continue
+            curves = padded([r["curves"][key] for r in group])
+            if limit is not None:
+                curves = np.clip(curves, *FORCE_AXIS_N)
+            it = np.arange(curves.shape[1])
+            stopped = sum(r.get("stopped") is not None for r in group)
+            label = variant + (f" ({stopped} diverged)" if stopped else "")
+            ax.plot(it, np.nanmean(curves, 0), color=COLORS.get(variant), label=label, lw=1.6)
+            if len(curves) > 1:
+                ax.fill_between(it, np.nanmin(curves, 0), np.nanmax(curves, 0), color=COLORS.get(variant), alpha=0.15, lw=0)
+        if limit is not None:
+            ax.axhline(limit, color="red", lw=1.2, ls="--", label="limit")
+            ax.set_ylim(*FORCE_AXIS_N)
+        ax.set_title(f"{loc} ({KEY_LOCATIONS[loc]})")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6, loc="best")
+    for ax in axes[-1]:
+        ax.set_xlabel("iteration")
+    for ax in list(axes.flat)[len(locations):]:
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _scan_arrays(out: Path, name: str) -> dict[str, np.ndarray]:
+    with np.load(out / "scans" / f"{name}.npz") as data:
+        return {k: data[k] for k in data.files}
+
+
+def _profile_figure(results: dict[str, Any], out: Path, path: Path) -> None:
+    plt = _plt()
+    limit = results["preset"]["force_limit"]
+    final = results["scans"]["final"]
+    phantom = Phantom()
+    fig, axes = plt.subplots(len(final), 1, figsize=(10, 2.3 * len(final)), squeeze=False, sharex=True)
+    for ax, (variant, entry) in zip(axes[:, 0], final.items(), strict=False):
+        a = _scan_arrays(out, entry["name"])
+        ax.plot(a["y"] * 1000, a["force"], color=COLORS.get(variant), lw=0.8, label="measured force")
+        ax.plot(a["y"] * 1000, a["setpoint"], color="k", lw=1.0, ls=":", label="profile (set-point)")
+        prof = entry["profile"]
+        ax.plot(np.array(prof["y_m"]) * 1000, prof["force_n"], "ko", ms=4, label="learned at key locations")
+        ax.axhline(limit, color="red", ls="--", lw=1.0, label="limit")
+        ax.set_ylabel("force (N)")
+        ax.set_title(f"{variant}: max {entry['max_force_n']:.2f} N, {entry['frames_above_limit']} of "
+                     f"{entry['frames']} frames above {limit:g} N, mean P_c {entry['mean_pc']:.2f}", fontsize=9)
+        ax.grid(alpha=0.3)
+    ticks = [(phantom.level_y[lv] * 1000, lv) for lv in phantom.levels]
+    ax = axes[-1, 0]
+    ax.set_xticks([t for t, _ in ticks], [f"{lv}\n{t:.0f}" for t, lv in ticks], fontsize=7)
+    ax.set_xlabel("along the back from S1 (mm), vertebral level")
+    axes[0, 0].legend(fontsize=7, ncol=4, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _vpi_panel(ax, arrays: dict[str, np.ndarray], title: str, truth: Phantom | None = None) -> None:
+    x, y = arrays["vpi_x_m"] * 1000, arrays["vpi_y_m"] * 1000
+    ax.imshow(arrays["vpi_image"], origin="lower", extent=(x[0], x[-1], y[0], y[-1]), cmap="gray",
+              aspect="equal", vmin=0, vmax=max(float(np.nanpercentile(arrays["vpi_image"], 99.5)), 1e-6))
+    if "cobb_x_m" in arrays and arrays["cobb_x_m"].size:
+        ax.plot(arrays["cobb_x_m"] * 1000, arrays["cobb_y_m"] * 1000, color="yellow", lw=1.0, label="estimated")
+    if truth is not None:
+        ax.plot(truth.centreline(y / 1000) * 1000, y, color="cyan", lw=0.8, ls="--", label="true")
+    ax.set_title(title, fontsize=8)
+    ax.set_xlabel("lateral (mm)", fontsize=7)
+    ax.tick_params(labelsize=6)
+
+
+def _stages_figure(results: dict[str, Any], out: Path, path: Path) -> None:
+    plt = _plt()
+    stages = results["scans"]["stages"]
+    cols = max(len(s) for s in stages.values())
+    fig, axes = plt.subplots(len(stages), cols, figsize=(2.2 * cols, 5.5 * len(stages)), squeeze=False)
+    for row, (variant, entries) in zip(axes, stages.items(), strict=False):
+        for ax, entry in zip(row, entries, strict=False):
+            _vpi_panel(ax, _scan_arrays(out, entry["name"]),
+                       f"{variant}, iteration {entry['iteration']}\nCNR {fmt(entry['clarity']['cnr'])}")
+        row[0].set_ylabel("along the back (mm)", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _cobb_figure(results: dict[str, Any], out: Path, path: Path) -> None:
+    plt = _plt()
+    cobb = results["cobb"]
+    fig, axes = plt.subplots(1, len(cobb), figsize=(2.6 * len(cobb), 6), squeeze=False)
+    for ax, c in zip(axes[0], cobb, strict=False):
+        label = "nominal" if c["phantom_seed"] is None else f"phantom {c['phantom_seed']}"
+        _vpi_panel(ax, _scan_arrays(out, c["scan"]),
+                   f"{label}\nCobb {fmt(c['estimated_deg'])}° (true {c['true_deg']:.1f}°)",
+                   Phantom(phantom_seed=c["phantom_seed"]))
+    axes[0, 0].legend(fontsize=6, loc="lower left")
+    axes[0, 0].set_ylabel("along the back (mm)", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_figures(results: dict[str, Any], out: Path) -> None:
+    """All PNGs of :data:`FIGURES` into ``out``."""
+    limit = results["preset"]["force_limit"]
+    _curve_figure(results, "policy_force_n", "policy force (N)", out / FIGURES["fig9"], limit)
+    _curve_figure(results, "pc", "P_c (mean per frame)", out / FIGURES["fig9_pc"], None)
+    _profile_figure(results, out, out / FIGURES["fig10"])
+    if results["scans"]["stages"]:
+        _stages_figure(results, out, out / FIGURES["fig11_12"])
+    if results["cobb"]:
+        _cobb_figure(results, out, out / FIGURES["cobb"])
+
+
+# ---------------------------------------------------------------------------- Markdown
+_TABLE_COLUMNS = (("final_pc", "final P_c"), ("final_policy_force_n", "final policy force (N)"),
+                  ("max_policy_force_n", "max policy force (N)"), ("max_measured_force_n", "max measured force (N)"),
+                  ("iterations_with_steps_above_limit", "iterations with steps > limit"),
+                  ("steps_above_limit", "steps > limit"), ("iterations_to_95", "iterations to 95%"),
+                  ("update_time_s", "update time (s)"), ("wall_time_s", "total wall time (s)"))
+
+
+def _table(rows: list[dict[str, Any]]) -> str:
+    head = "| variant | location | seeds | " + " | ".join(h for _, h in _TABLE_COLUMNS) + " |"
+    sep = "|" + "---|" * (3 + len(_TABLE_COLUMNS))
+    body = [f"| {r['variant']} | {r['location']} | {r['seeds']} | " + " | ".join(fmt(r[k]) for k, _ in _TABLE_COLUMNS) + " |"
+            for r in rows]
+    return "\n".join([head, sep, *body])
+
+
+_VERDICTS = (("steps_above_limit", min, "fewer violating steps"), ("final_pc", max, "higher final P_c"),
+             ("iterations_to_95", min, "fewer iterations to 95%"), ("update_time_s", min, "faster updates"))
+
+
+def capo_vs_cpo(results: dict[str, Any]) -> tuple[str, list[str]]:
+    """The side-by-side table and the sentences saying where CAPO wins and where it loses."""
+    rows = {(r["variant"], r["location"]): r for r in results["table"]}
+    lines = ["| location | violating steps CAPO / CPO | final P_c CAPO / CPO | iterations to 95% CAPO / CPO "
+             "| update time (s) CAPO / CPO |", "|---|---|---|---|---|"]
+    verdicts = []
+    for loc in KEY_LOCATIONS:
+        a, b = rows.get(("capo", loc)), rows.get(("cpo", loc))
+        if a is None or b is None:
+            continue
+        cells = [f"{fmt(a[k])} / {fmt(b[k])}" for k in ("steps_above_limit", "final_pc", "iterations_to_95", "update_time_s")]
+        lines.append(f"| {loc} | " + " | ".join(cells) + " |")
+        for key, better, label in _VERDICTS:
+            x, y = a[key]["mean"], b[key]["mean"]
+            if x is None or y is None or x == y:
+                continue
+            verdicts.append((key, loc, "CAPO" if better(x, y) == x else "CPO", label))
+    sentences = []
+    for key in ("steps_above_limit", "final_pc", "iterations_to_95", "update_time_s"):
+        wins = [loc for k, loc, who, _ in verdicts if k == key and who == "CAPO"]
+        losses = [loc for k, loc, who, _ in verdicts if k == key and who == "CPO"]
+        label = next((lab for k, _, _, lab in verdicts if k == key), key)
+        if wins or losses:
+            capo, cpo = ", ".join(wins) or "no location", ", ".join(losses) or "no location"
+            sentences.append(f"- {label}: CAPO at {capo}; CPO at {cpo}.")
+    return "\n".join(lines), sentences
+
+
+def _exploration(settings: dict[str, Any]) -> str:
+    std = settings.get("exploration_std_n")
+    if std is None:
+        return "of the trainer's default"
+    return f"with a learned std from {std:g} N" if settings.get("learn_std") else f"with a fixed {std:g} N std"
+
+
+def markdown(results: dict[str, Any]) -> str:
+    """The report: settings, the cost choice, claims, the benchmark table, CAPO vs CPO, Cobb, figures."""
+    p, s, claims = results["preset"], results["settings"], results["claims"]
+    out = [f"# capo-rl reproduce: preset `{p['name']}`", "",
+           f"Paper Sec. VI-B on the simulated phantom: {len(p['locations'])} key locations x "
+           f"{len(p['variants'])} variants x {len(p['seeds'])} seed(s); N = {p['iterations']} updates of "
+           f"I = {p['trajectories']} episodes of T = {p['episode_frames']} frames (25 Hz), delta = {p['delta']}, "
+           f"force limit {p['force_limit']} N, initial policy {s['initial_force_n']} N, policy MLP {s['policy_hidden']} "
+           f"(ReLU) on the {s['state']}, reward = {s['reward']}; scans at {p['scan_speed']} m/s. "
+           f"Total time {results.get('total_time_s', float('nan')):.0f} s.", "",
+           "## The cost", "",
+           f"`capo`, `cpo`, `ppo_lag`: chance constraint, at most {s['chance_level']:.1%} of the (discounted) frames with "
+           f"the measured force above the limit minus a {s.get('guard_n', 0.0):g} N guard (per-frame cost = that "
+           "exceedance indicator). `capo_expected`: the paper's expected-force "
+           "constraint (cost = measured force, bounded by the limit). `pg`, `trpo`: unconstrained references. "
+           "All: score-function gradient on reward-to-go with a batch-mean baseline, Gaussian set-point noise "
+           f"{_exploration(s)} (see `benchmarks/paper/pipeline.py`).", "",
+           "## Claims", ""]
+    for name, claim in claims.items():
+        out.append(f"- **{name}**: `{json.dumps(claim, default=float)[:600]}`")
+    out += ["", "## Benchmark table (mean ± std over seeds)", "", _table(results["table"]), "",
+            "## CAPO vs CPO", ""]
+    table, sentences = capo_vs_cpo(results)
+    out += [table, "", *sentences, "", "## Scans with the learned profiles", "",
+            "| scan | frames | max force (N) | frames > limit | mean P_c | clarity (CNR) |", "|---|---|---|---|---|---|"]
+    for v, e in results["scans"]["final"].items():
+        out.append(f"| {v} | {e['frames']} | {e['max_force_n']:.2f} | {e['frames_above_limit']} | {e['mean_pc']:.3f} | "
+                   f"{fmt(e.get('clarity', {}).get('cnr'))} |")
+    out += ["", "## Cobb angle from the CAPO-profile reconstruction", "",
+            "| phantom | estimated (deg) | true (deg) | error (deg) |", "|---|---|---|---|"]
+    for c in results["cobb"]:
+        label = "nominal" if c["phantom_seed"] is None else str(c["phantom_seed"])
+        out.append(f"| {label} | {fmt(c['estimated_deg'])} | {c['true_deg']:.1f} | {fmt(c['error_deg'])} |")
+    out += ["", "## Figures", ""]
+    for key, name in FIGURES.items():
+        out.append(f"![{key}]({name})")
+    return "\n".join(out) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Redraw the figures and the report of a finished ``reproduce`` directory."""
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 1:
+        print("usage: python -m capo_rl.benchmarks.paper.report DIR", file=sys.stderr)
+        return 2
+    out = Path(args[0])
+    results = json.loads((out / "results.json").read_text())
+    write_figures(results, out)
+    (out / "report.md").write_text(markdown(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

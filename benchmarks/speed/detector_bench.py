@@ -1,0 +1,209 @@
+"""The detector against the paper: accuracy on unseen phantoms, Fig. 8, inference speed, example heatmaps.
+
+One run writes into ``--out``:
+
+1. ``accuracy``: for each detector checkpoint given (default: the shipped small one; add the
+   paper-size run's with ``--paper-checkpoint``), detection AUROC (present vs absent) and median
+   localization error (mm, where the process is visible) on phantom variants never seen in
+   training (``--val-phantoms``, default those of ``DetectorTrainConfig``).
+2. ``fig8.png``/``fig8.csv``: the paper's Fig. 8 experiment. Constant forces 0.5, 1, ..., 5 N held
+   at one lumbar and one thoracic key location (``--all-locations``: all six); mean ``P_c`` with
+   its spread over settled frames and noise seeds, Spearman rho of ``P_c`` vs force, and
+   ``P_c(5 N) - P_c(0.5 N)`` (targets: rho >= 0.9 and a rise of 0.3 or more at each location).
+3. ``speed``: ms per image for each size at batch 1 and 32, and the TorchRL env's full step rate
+   with the detector's reward vs the analytic scorer's.
+4. ``heatmaps.png``: frames at 0.5 N and 5 N with the predicted heatmap over them.
+
+Also ``detector_bench.md`` (tables) and ``detector_bench.json``.
+
+Examples:
+    >>> forces = FIG8_FORCES
+    >>> forces[0], forces[-1], len(forces)
+    (0.5, 5.0, 10)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from capo_rl.algos.detector_training import DetectorTrainConfig, evaluate
+from capo_rl.envs.imaging.dataset import DatasetConfig, generate
+from capo_rl.envs.imaging.detector import decode, load_detector, make_detector
+from capo_rl.envs.imaging.scoring import SHIPPED_DETECTOR, DetectorScorer
+from capo_rl.envs.physics.measure import hold_force
+from capo_rl.envs.physics.phantom import KEY_LOCATIONS
+from capo_rl.envs.simulator import UltrasoundSim
+
+FIG8_FORCES = tuple(float(f) for f in np.arange(0.5, 5.01, 0.5))
+FIG8_LOCATIONS = ("lumbar_2", "thoracic_2")
+FIG8_SEEDS = (0, 1, 2, 3, 4)
+RHO_TARGET, RISE_TARGET = 0.9, 0.3
+
+
+def accuracy(checkpoints: dict[str, Path], val_phantoms, frames_per_phantom: int) -> dict:
+    """AUROC and localization error of each checkpoint on the held-out phantoms."""
+    data = generate(val_phantoms, DatasetConfig(frames_per_phantom=frames_per_phantom), seed=12345)
+    out = {}
+    for name, path in checkpoints.items():
+        model, meta = load_detector(path)
+        out[name] = {"checkpoint": str(path), **evaluate(model, data)}
+    return out
+
+
+def fig8(scorer: DetectorScorer, locations, seeds=FIG8_SEEDS, forces=FIG8_FORCES) -> dict:
+    """Mean and spread of ``P_c`` vs constant force at each location; Spearman rho and the rise."""
+    from scipy.stats import spearmanr
+
+    sim = UltrasoundSim()
+    out = {}
+    for location in locations:
+        rows = []
+        for f in forces:
+            per_seed = [hold_force(sim, location, f, scorer=scorer, seed=s) for s in seeds]
+            scores = [r["score"] for r in per_seed]
+            rows.append({"force": f, "p_c": float(np.mean(scores)),
+                         "p_c_spread": float(np.mean([r["score_std"] for r in per_seed]) + np.std(scores))})
+        means = [r["p_c"] for r in rows]
+        rho = float(spearmanr(forces, means).statistic)
+        rise = means[-1] - means[0]
+        out[location] = {"rows": rows, "spearman_rho": rho, "rise": rise,
+                         "met": bool(rho >= RHO_TARGET and rise >= RISE_TARGET)}
+    return out
+
+
+def plot_fig8(result: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for location, r in result.items():
+        f = [row["force"] for row in r["rows"]]
+        m = np.array([row["p_c"] for row in r["rows"]])
+        s = np.array([row["p_c_spread"] for row in r["rows"]])
+        line, = ax.plot(f, m, "-o" if location.startswith("lumbar") else "--s", ms=4,
+                        label=f"{location} (rho {r['spearman_rho']:.2f}, rise {r['rise']:+.2f})")
+        ax.fill_between(f, np.clip(m - s, 0, 1), np.clip(m + s, 0, 1), color=line.get_color(), alpha=0.15)
+    ax.set_xlabel("constant contact force (N)")
+    ax.set_ylabel("detector confidence P_c")
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Fig. 8 reproduced: P_c vs force (mean, band = spread)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def inference_speed(sizes=("small", "paper"), repeats: int = 5) -> dict:
+    """ms per 128x128 image at batch 1 and 32 (median of ``repeats``), untrained weights (same cost)."""
+    out = {}
+    for size in sizes:
+        model = make_detector(size).eval()
+        for batch in (1, 32):
+            x = torch.rand(batch, 1, 128, 128)
+            with torch.no_grad():
+                model(x)
+                times = []
+                for _ in range(repeats):
+                    t0 = time.perf_counter()
+                    model(x)
+                    times.append(time.perf_counter() - t0)
+            out[f"{size}_batch{batch}_ms_per_image"] = round(1e3 * float(np.median(times)) / batch, 3)
+        out[f"{size}_parameters"] = sum(p.numel() for p in model.parameters())
+    return out
+
+
+def env_rates(frames: int = 300) -> dict:
+    """Full TorchRL step rate with each scorer (``env_speed.measure_env``)."""
+    from capo_rl.benchmarks.speed.env_speed import measure_env
+
+    return {f"{scorer}_steps_per_s": measure_env(frames, scorer=scorer)["frames_per_s"] for scorer in ("detector", "analytic")}
+
+
+def heatmap_examples(scorer: DetectorScorer, path: Path) -> Path:
+    """Frames at 0.5 N and 5 N at a lumbar and a thoracic location, heatmap overlaid."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sim = UltrasoundSim()
+    fig, axes = plt.subplots(2, 2, figsize=(8, 8))
+    for i, location in enumerate(FIG8_LOCATIONS):
+        for j, force in enumerate((0.5, 5.0)):
+            sim.reset(location=location, force=0.5, seed=0)
+            for _ in range(30):
+                frame = sim.step(force)
+            image = frame.image
+            with torch.no_grad():
+                logits = scorer.model(torch.from_numpy(image)[None, None].float())
+            conf, point = decode(logits)
+            heat = torch.sigmoid(logits)[0, 0].numpy()
+            ax = axes[i, j]
+            h, w = image.shape
+            ax.imshow(image, cmap="gray", vmin=0, vmax=1, extent=[0, w, h, 0])
+            ax.imshow(heat, cmap="hot", alpha=0.45, vmin=0, vmax=1, extent=[0, w, h, 0])
+            ax.plot(point[0, 1] + 0.5, point[0, 0] + 0.5, "c+", ms=12, label="detected")
+            if frame.bmode.sp_pixel is not None:
+                ax.plot(frame.bmode.sp_pixel[1] + 0.5, frame.bmode.sp_pixel[0] + 0.5, "gx", ms=9, label="truth")
+            ax.set_title(f"{location}, {force:g} N: P_c = {float(conf[0]):.2f}", fontsize=10)
+            ax.axis("off")
+    axes[0, 0].legend(fontsize=8, loc="lower left")
+    fig.suptitle("Detector heatmaps at low and high force")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("runs/detector_bench"))
+    parser.add_argument("--checkpoint", type=Path, default=SHIPPED_DETECTOR, help="the small detector")
+    parser.add_argument("--paper-checkpoint", type=Path, default=None, help="a paper-size detector to compare")
+    parser.add_argument("--val-phantoms", default=None, help="held-out phantom seeds (default: the training config's)")
+    parser.add_argument("--val-frames", type=int, default=500, help="frames per held-out phantom")
+    parser.add_argument("--all-locations", action="store_true", help="Fig. 8 at all six key locations")
+    args = parser.parse_args(argv)
+    from capo_rl.envs.imaging.dataset import parse_seeds
+
+    val = parse_seeds(args.val_phantoms) if args.val_phantoms else list(DetectorTrainConfig().val_phantoms)
+    args.out.mkdir(parents=True, exist_ok=True)
+    checkpoints = {"small": args.checkpoint}
+    if args.paper_checkpoint is not None:
+        checkpoints["paper"] = args.paper_checkpoint
+    scorer = DetectorScorer(args.checkpoint)
+    report = {"accuracy": accuracy(checkpoints, val, args.val_frames)}
+    locations = tuple(KEY_LOCATIONS) if args.all_locations else FIG8_LOCATIONS
+    report["fig8"] = fig8(scorer, locations)
+    plot_fig8(report["fig8"], args.out / "fig8.png")
+    report["speed"] = {**inference_speed(), **env_rates()}
+    heatmap_examples(scorer, args.out / "heatmaps.png")
+    (args.out / "detector_bench.json").write_text(json.dumps(report, indent=2))
+    lines = ["# Detector benchmark", "", "## Accuracy on unseen phantom variants " + str(val), "",
+             "| detector | AUROC | median error (mm) | p90 error (mm) | frames (present) |", "|---|---:|---:|---:|---:|"]
+    for name, r in report["accuracy"].items():
+        lines.append(f"| {name} | {r['auroc']:.3f} | {r['median_error_mm']:.2f} | {r['p90_error_mm']:.2f} | "
+                     f"{r['frames']} ({r['present']}) |")
+    lines += ["", "## Fig. 8: P_c vs constant force", "", "| location | " + " | ".join(f"{f:g} N" for f in FIG8_FORCES)
+              + " | Spearman rho | rise 0.5->5 N | target |", "|---|" + "---:|" * (len(FIG8_FORCES) + 3)]
+    for location, r in report["fig8"].items():
+        lines.append(f"| {location} | " + " | ".join(f"{row['p_c']:.2f}" for row in r["rows"])
+                     + f" | {r['spearman_rho']:.2f} | {r['rise']:+.2f} | {'met' if r['met'] else 'NOT met'} |")
+    lines += ["", "## Speed", "", "| measurement | value |", "|---|---:|"]
+    lines += [f"| {k} | {v} |" for k, v in report["speed"].items()]
+    (args.out / "detector_bench.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,369 @@
+"""The ultrasound simulator core: MuJoCo arm dynamics, analytic tissue, control stack, imaging.
+
+One ``UltrasoundSim`` owns the compiled scene (``envs/entities/arena.py``) and steps it frame by frame:
+each frame runs ``substeps`` physics steps of the arm under hybrid force/motion control with the
+tissue's force applied to the probe, then forms one B-mode image. The TorchRL, Gymnasium and
+dm_control environments are thin layers over this class.
+
+Examples:
+    >>> sim = UltrasoundSim(imaging=False)
+    >>> frame = sim.reset(location="thoracic_2", force=2.0)
+    >>> frame = sim.step(2.0)
+    >>> 1.0 < frame.contact_force < 3.0
+    True
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+from dm_control import mjcf
+
+from capo_rl.envs.entities.arena import PHANTOM_ORIGIN, build_scene
+from capo_rl.envs.entities.ft_sensor import FTReadingModel
+from capo_rl.envs.entities.probe import PROBE_MASS_KG
+from capo_rl.envs.imaging.bmode import BModeImage, BModeSimulator
+from capo_rl.envs.imaging.formation import equilibrium_lens_pose, form_image
+from capo_rl.envs.physics import contact
+from capo_rl.envs.physics.control import (
+    ForceShield,
+    MotionGains,
+    PathPlanner,
+    PIForceController,
+    cross3,
+    operational_space_torques,
+    orientation_target,
+    rotation_error,
+    task_space_inertia,
+)
+from capo_rl.envs.physics.phantom import KEY_LOCATIONS, Phantom
+from capo_rl.envs.physics.tissue import DEFAULT_MEAN_STIFFNESS, TISSUE_DAMPING_NS_PER_M, TissueMechanics, calibrate_for_phantom
+
+FRAME_PERIOD_S = 0.04
+"""One image every 40 ms: 25 frames/s, a B-mode frame rate of a USB linear probe."""
+IK_TOLERANCE_M = 1e-6
+
+
+@dataclass
+class Frame:
+    """What one frame of the simulator observed (phantom-frame poses, SI units)."""
+
+    image: np.ndarray | None
+    """(H, W) float32 display image in [0, 1] (None when imaging is off)."""
+    bmode: BModeImage | None
+    force: np.ndarray
+    """Measured force (N) the probe applies to the tissue, probe frame (z = beam), from the F/T sensor."""
+    contact_force: float
+    """True elastic contact force (N): the simulator's ground truth, not observable on a robot."""
+    max_measured_force: float
+    """Largest measured force magnitude over the frame's physics steps."""
+    indentation: float
+    """Lens depth below the undeformed skin at first contact (m)."""
+    probe_position: np.ndarray
+    """Lens centre, phantom frame (m)."""
+    probe_quaternion: np.ndarray
+    """Lens orientation (w, x, y, z), phantom frame = world orientation."""
+    setpoint: float
+    """Force set-point the shield passed (N)."""
+    shield_clamped: bool
+    """Whether the shield changed the requested set-point this frame."""
+    shield_tripped: bool
+    """Whether the measured force passed the hard limit (the episode must stop)."""
+    axis_error_deg: float
+    """Angle between the beam and the skin's inward normal under the lens."""
+    location: float
+    """Caudo-cranial position of the lens (m from the sacrum)."""
+    time: float
+
+
+@dataclass
+class UltrasoundSim:
+    """Arm + F/T sensor + probe + phantom, stepped one image frame at a time.
+
+    Args:
+        phantom: the phantom (``Phantom(phantom_seed=...)``); default the nominal one.
+        mean_stiffness: mean stiffness (N/m) over the six key locations (paper: 195).
+        image_shape: (H, W) of the B-mode image.
+        frame_period: seconds of physics per frame (a multiple of the physics timestep, 4 ms in ``assets/arena.xml``).
+        imaging: False skips image formation (physics-only benchmarks).
+        seed: seeds sensor noise and electronic image noise.
+    """
+
+    phantom: Phantom = field(default_factory=Phantom)
+    mean_stiffness: float = DEFAULT_MEAN_STIFFNESS
+    image_shape: tuple[int, int] = (128, 128)
+    frame_period: float = FRAME_PERIOD_S
+    imaging: bool = True
+    seed: int = 0
+    shield: ForceShield = field(default_factory=ForceShield)
+    gains: MotionGains = field(default_factory=MotionGains)
+
+    def __post_init__(self):
+        self.arena, self.scene = build_scene(self.phantom)
+        self.bind(mjcf.Physics.from_mjcf_model(self.arena.mjcf_model))
+        substeps = self.frame_period / self.dt
+        if not (self.frame_period > 0 and abs(substeps - round(substeps)) < 1e-6):
+            raise ValueError(f"frame_period={self.frame_period} s must be a positive multiple of the {self.dt} s timestep")
+        self.substeps = int(round(substeps))
+        self.deep_stiffness = calibrate_for_phantom(self.phantom, self.mean_stiffness)
+        nv = self.model.nv
+        self._jac = np.zeros((6, nv))
+        self._minv_jt_t = np.zeros((6, nv))
+        self._q_seed = np.array([0.0, 0.3, -1.0, 0.0, 0.7, 0.0])
+        self.rng = np.random.default_rng(self.seed)
+        self.reading = FTReadingModel(PROBE_MASS_KG, self.rng, payload_com=(0.0, 0.0, -self._probe_com_offset()))
+        self.pi = PIForceController()
+        self.bmode = None
+        if self.imaging:
+            self.bmode = BModeSimulator(self.phantom, image_shape=self.image_shape)
+        self.planner = PathPlanner(y=0.0)
+
+    # ----- set-up -----------------------------------------------------------------------------
+    def bind(self, physics: mjcf.Physics) -> None:
+        """Run on ``physics`` (a compiled copy of ``self.arena``, e.g. the one a composer env made)."""
+        self.physics = physics
+        self.model, self.data = physics.model.ptr, physics.data.ptr
+        self.dt = float(self.model.opt.timestep)
+
+        def index(kind, element):
+            return int(mujoco.mj_name2id(self.model, kind, element.full_identifier))
+
+        self._face = index(mujoco.mjtObj.mjOBJ_SITE, self.scene.probe.face)
+        self._probe_body = index(mujoco.mjtObj.mjOBJ_BODY, self.scene.probe.body)
+        sensors = self.scene.sensor
+        self._force_adr = int(self.model.sensor_adr[index(mujoco.mjtObj.mjOBJ_SENSOR, sensors.force_sensor)])
+        self._torque_adr = int(self.model.sensor_adr[index(mujoco.mjtObj.mjOBJ_SENSOR, sensors.torque_sensor)])
+
+    def _probe_com_offset(self) -> float:
+        """Distance from the mount site to the probe's centre of mass, along the beam (m)."""
+        mujoco.mj_forward(self.model, self.data)
+        com = self.data.xipos[self._probe_body]
+        mount = self.data.xpos[self._probe_body]
+        beam = self.data.xmat[self._probe_body].reshape(3, 3)[:, 2]
+        return -float(np.dot(com - mount, beam))
+
+    def mechanics_at(self, y: float) -> TissueMechanics:
+        """The tissue's force-indentation law at caudo-cranial position ``y``."""
+        return TissueMechanics(float(self.phantom.tissue_thickness(y)), self.deep_stiffness)
+
+    def _solve_ik(self, position: np.ndarray, R: np.ndarray) -> None:
+        """Damped least-squares IK of the lens site to a world pose (from the last solution)."""
+        m, d = self.model, self.data
+        d.qpos[:] = self._q_seed
+        for _ in range(200):
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            err = np.concatenate([position - d.site_xpos[self._face],
+                                  rotation_error(d.site_xmat[self._face].reshape(3, 3), R)])
+            if np.linalg.norm(err) < IK_TOLERANCE_M:
+                break
+            mujoco.mj_jacSite(m, d, self._jac[:3], self._jac[3:], self._face)
+            J = self._jac
+            d.qpos[:] += J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), err)
+        else:
+            raise RuntimeError(f"IK did not reach the lens pose {position.round(4).tolist()} "
+                               f"(residual {np.linalg.norm(err):.2e})")
+        self._q_seed = d.qpos.copy()
+
+    def reset(self, location: str | None = None, y: float | None = None, force: float = 0.5,
+              speed: float = 0.0, y_end: float = math.inf, seed: int | None = None) -> Frame:
+        """Put the probe in equilibrium at ``force`` on a key ``location`` (or at ``y`` along the spine).
+
+        ``speed`` > 0 scans cranially (paper: 0.003 m/s) until ``y_end``.
+        """
+        if (location is None) == (y is None):
+            raise ValueError(f"give exactly one of location (one of {sorted(KEY_LOCATIONS)}) or y, got {location!r}, {y!r}")
+        if location is not None:
+            y = self.phantom.key_location(location)[1]
+        if not (-0.01 <= y <= self.phantom.length + 0.01):
+            raise ValueError(f"y={y} m must lie on the scanned spine, [0, {self.phantom.length:.3f}] m")
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+            self.reading.rng = self.rng
+        force, _ = self.shield.sanitize(force)
+        self.planner = PathPlanner(y=float(y), speed=speed, y_end=y_end)
+        x = float(self.phantom.centreline(y))
+        self._mechanics = self.mechanics_at(y)
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        # tare in air: lens 10 mm above the skin, at rest, gravity compensated
+        centre, R = equilibrium_lens_pose(self.phantom, x, y, -0.01)
+        self._solve_ik(centre + PHANTOM_ORIGIN, R)
+        self._rest_forward()
+        self.reading.tare(self._raw_force(), self._raw_torque(), self._probe_rotation())
+        # then in contact: the indentation that balances ``force``, the beam through the process
+        depth = float(self._mechanics.indentation(force))
+        self.pi.reset(measured=force)
+        self._target_position = self._process_target(y)
+        centre, R = equilibrium_lens_pose(self.phantom, x, y, depth, through=self._target_position)
+        self._solve_ik(centre + PHANTOM_ORIGIN, R)
+        self._rest_forward()
+        self._target_R = R
+        self.shield.reset(force)
+        self._setpoint = force
+        self._position_integral = np.zeros(3)
+        self.time = 0.0
+        self._frame_count = 0
+        self._max_force, self._clamped, self._tripped = 0.0, False, False
+        self._last_force = None
+        return self._observe(max_force=0.0, clamped=False, tripped=False)
+
+    def _rest_forward(self) -> None:
+        """Zero velocity, gravity-compensating torques, and a forward pass (sensors at static load).
+
+        The compensation stays in ``qfrc_applied`` until :meth:`begin_frame` clears it, so a second
+        forward pass at this state (dm_control's ``reset_context`` runs one when a composer reset
+        ends) reproduces the same static readings instead of an arm falling under gravity.
+        """
+        m, d = self.model, self.data
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(m, d)
+        self._sample_skin()
+        self._update_task_inertia()
+        d.qfrc_applied[:] = d.qfrc_bias
+        self._apply_tissue_force()
+        mujoco.mj_forward(m, d)
+
+    # ----- the physics step ---------------------------------------------------------------------
+    def _raw_force(self) -> np.ndarray:
+        return self.data.sensordata[self._force_adr:self._force_adr + 3].copy()
+
+    def _raw_torque(self) -> np.ndarray:
+        return self.data.sensordata[self._torque_adr:self._torque_adr + 3].copy()
+
+    def _probe_rotation(self) -> np.ndarray:
+        return self.data.xmat[self._probe_body].reshape(3, 3)
+
+    def _contact_state(self, exact: bool = False) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        """Indentation, the lens's phantom position, its rotation, and the skin plane's normal under it
+        (``exact``: a fresh skin evaluation; else the frame's ``SkinPatch``)."""
+        d = self.data
+        centre = d.site_xpos[self._face] - PHANTOM_ORIGIN
+        R = d.site_xmat[self._face].reshape(3, 3)
+        if exact:
+            penetration, normal = contact.footprint_plane(self.phantom, centre, R)
+            return float(penetration.max()), centre, R, normal
+        return float(self._patch.penetration(centre, R).max()), centre, R, self._patch.normal
+
+    def _update_task_inertia(self) -> None:
+        """The operational-space inertia at the current configuration (refreshed once per frame)."""
+        m, d = self.model, self.data
+        mujoco.mj_jacSite(m, d, self._jac[:3], self._jac[3:], self._face)
+        mujoco.mj_solveM(m, d, self._minv_jt_t, self._jac)
+        self._task_inertia = task_space_inertia(self._jac, self._minv_jt_t.T)
+
+    def _sample_skin(self) -> None:
+        """Sample the skin under the lens for this frame's physics steps (``contact.SkinPatch``)."""
+        d = self.data
+        self._patch = contact.SkinPatch(self.phantom, d.site_xpos[self._face] - PHANTOM_ORIGIN,
+                                        d.site_xmat[self._face].reshape(3, 3))
+
+    def _apply_tissue_force(self) -> float:
+        """Set the tissue's force on the probe (xfrc_applied) from the current state; returns its elastic part."""
+        m, d = self.model, self.data
+        delta, centre, _, normal = self._contact_state()
+        mujoco.mj_jacSite(m, d, self._jac[:3], self._jac[3:], self._face)
+        velocity = self._jac[:3] @ d.qvel
+        elastic = float(self._mechanics.force(delta)) if delta > 0 else 0.0
+        wrench = np.zeros(6)
+        if delta > 0:
+            rate = -float(velocity @ normal)
+            normal_force = max(elastic + TISSUE_DAMPING_NS_PER_M * rate, 0.0)
+            tangential = velocity - (velocity @ normal) * normal
+            f = normal_force * normal + contact.friction_force(normal_force, tangential)
+            wrench[:3] = f
+            wrench[3:] = cross3(d.site_xpos[self._face] - d.xipos[self._probe_body], f)
+        d.xfrc_applied[self._probe_body] = wrench
+        self._elastic = elastic
+        self._delta = delta
+        return elastic
+
+    def control(self) -> None:
+        """One control cycle at the current state (after ``mj_step1``): tissue force, sensor, shield,
+        force and motion control; sets ``ctrl``. dm_control's ``Physics.step`` leaves the state in
+        this condition too, so a composer task calls this from ``before_substep``."""
+        d = self.data
+        self._apply_tissue_force()
+        force, _ = self.reading.read(self._raw_force(), self._raw_torque(), self._probe_rotation())
+        measured = math.sqrt(float(force @ force))
+        tripped = self._tripped or self.shield.tripped(measured)
+        setpoint = self.shield.ramp(0.0 if tripped else self._setpoint, self.dt)
+        axial = 0.0 if tripped else self.pi.update(setpoint, float(force[2]), self.dt)
+        self._last_force = force
+        J = self._jac  # filled by _apply_tissue_force at this state
+        R = d.site_xmat[self._face].reshape(3, 3)
+        position = d.site_xpos[self._face] - PHANTOM_ORIGIN
+        error = self._target_position - position
+        beam = R[:, 2]
+        limit = self.gains.position_integral_limit
+        self._position_integral = np.clip(self._position_integral + (error - float(error @ beam) * beam) * self.dt,
+                                          -limit, limit)
+        d.ctrl[:] = operational_space_torques(J, self._task_inertia, d.qfrc_bias, J @ d.qvel, error,
+                                              rotation_error(R, self._target_R), beam, axial, self.gains,
+                                              self._position_integral)
+        self._max_force = max(self._max_force, measured)
+        self._tripped = tripped
+        self.time += self.dt
+
+    def _update_targets(self) -> None:
+        """Path planner and orientation regulator, at the frame rate: the process centred, lens normal
+        to the skin under it (the paper's 'closest point on the phantom surface')."""
+        y = self.planner.advance(self.frame_period)
+        _, lens, _, normal = self._contact_state(exact=True)
+        self._sample_skin()
+        self._update_task_inertia()
+        self._mechanics = self.mechanics_at(lens[1])  # the tissue law changes little within a frame
+        self._target_R = orientation_target(normal)
+        self._target_position = self._process_target(y)
+
+    def _process_target(self, y: float) -> np.ndarray:
+        """The spinous-process tip at ``y``, sunk with the torso: the beam is steered through it, so the
+        process stays centred in the image whatever the lens's tilt and depth."""
+        x, z = (float(v) for v in self.phantom.spinous_process_tip(y))
+        return np.array([x, y, z - max(self.pi.filtered, 0.0) / self.deep_stiffness])
+
+    def begin_frame(self, setpoint: float) -> None:
+        """Take the frame's set-point (the shield sanitizes it) and update the path and orientation targets."""
+        self._setpoint, self._clamped = self.shield.sanitize(setpoint)
+        self._max_force = 0.0  # a trip latches until the next reset
+        self.data.qfrc_applied[:] = 0.0  # the reset's gravity compensation (see _rest_forward): the controller takes over
+        self._update_targets()
+
+    def end_frame(self) -> Frame:
+        """Observe at the end of a frame (image included)."""
+        self._frame_count += 1
+        return self._observe(self._max_force, self._clamped, self._tripped)
+
+    def step(self, setpoint: float) -> Frame:
+        """Run one frame with force ``setpoint`` (N) and observe. After a shield trip the force
+        command stays withdrawn (the tissue pushes the probe off) until the next reset."""
+        self.begin_frame(setpoint)
+        for _ in range(self.substeps):
+            self.control()
+            self.physics.step()  # dm_control's step: mj_step2, then mj_step1 (the state control() expects)
+        return self.end_frame()
+
+    # ----- observation --------------------------------------------------------------------------
+    def _observe(self, max_force: float, clamped: bool, tripped: bool) -> Frame:
+        d = self.data
+        delta, centre, R, normal = self._contact_state(exact=True)
+        elastic = float(self._mechanics.force(delta)) if delta > 0 else 0.0
+        if self._last_force is None:  # at reset: a fresh reading; else the frame's last control cycle's
+            self._last_force, _ = self.reading.read(self._raw_force(), self._raw_torque(), self._probe_rotation())
+        force = self._last_force
+        self._max_force = max(self._max_force, float(np.linalg.norm(force)))
+        max_force = self._max_force
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, d.site_xmat[self._face])
+        image = bmode = None
+        if self.bmode is not None:
+            bmode = form_image(self.bmode, centre, R, elastic, self.deep_stiffness, self.rng)
+            image = bmode.image
+        axis_error = math.degrees(math.acos(min(1.0, max(-1.0, float(-R[:, 2] @ normal)))))
+        return Frame(image=image, bmode=bmode, force=force, contact_force=elastic, max_measured_force=max_force,
+                     indentation=max(delta, 0.0), probe_position=centre.copy(), probe_quaternion=quat,
+                     setpoint=self.shield.current, shield_clamped=clamped, shield_tripped=tripped,
+                     axis_error_deg=axis_error, location=float(centre[1]), time=self.time)

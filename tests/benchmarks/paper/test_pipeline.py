@@ -1,0 +1,165 @@
+"""``capo-rl reproduce``: presets, per-run numbers, profiles, and a tiny sweep end to end (resumed)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy.interpolate import PchipInterpolator
+
+from capo_rl.algos.cli import main
+from capo_rl.benchmarks.paper import pipeline as rp
+from capo_rl.benchmarks.paper.report import FIGURES, capo_vs_cpo, check_claims
+from capo_rl.envs.analysis.force_profile import ForceProfile, fit_profile
+from capo_rl.envs.physics.phantom import KEY_LOCATIONS, Phantom
+
+TINY = rp.Preset("tiny", locations=("lumbar_2", "thoracic_2"), variants=("capo", "pg"), seeds=(0,), iterations=2,
+                 trajectories=2, episode_frames=4, scan_speed=0.05, scan_range=(0.10, 0.16), stages=2,
+                 cobb_phantoms=(1,))
+
+
+def test_cost_limits_have_their_closed_forms():
+    assert math.isclose(rp.chance_cost_limit(20, 0.99), rp.CHANCE_LEVEL * (1 - 0.99 ** 20) / (1 - 0.99))
+    assert math.isclose(rp.expected_cost_limit(20, 0.99, 10.0), 10.0 * (1 - 0.99 ** 20) / (1 - 0.99))
+
+
+def test_presets_carry_the_paper_settings():
+    paper, quick = rp.PRESETS["paper"], rp.PRESETS["quick"]
+    assert (paper.iterations, paper.trajectories, paper.delta, paper.force_limit, paper.scan_speed) == (100, 5, 0.05, 10.0, 0.003)
+    assert set(paper.locations) == set(KEY_LOCATIONS) and len(paper.seeds) >= 3
+    assert quick.locations == paper.locations and quick.variants == paper.variants  # the same code path, smaller
+    cfg = rp.run_config(paper, rp.VARIANTS[1], "thoracic_1", 2, "x")
+    assert cfg.env_kwargs["cost_type"] == "force" and cfg.hidden == (64, 64, 64, 64) and cfg.init_mean == 0.5
+    assert cfg.schedule == "paper" and cfg.resume and cfg.seed == 2
+    assert paper.stage_iterations == (0, 33, 66, 99)
+
+
+@pytest.mark.parametrize("kwargs, match", [({"locations": ("neck",)}, "location 'neck'"),
+                                           ({"variants": ("sac",)}, "variant 'sac'"), ({"seeds": ()}, "at least one")])
+def test_bad_presets_are_one_line_errors(kwargs, match):
+    with pytest.raises(ValueError, match=match) as err:
+        rp.Preset("bad", **kwargs)
+    assert "\n" not in str(err.value)
+
+
+def test_cli_rejects_a_bad_variant(tmp_path, capsys):
+    assert main(["reproduce", "--out", str(tmp_path / "r"), "--variants", "capo,sac"]) == 2
+    assert "variant 'sac'" in capsys.readouterr().err and not (tmp_path / "r").exists()
+
+
+def test_profile_interpolates_without_overshoot():
+    """PCHIP through the learned forces: passes through them, stays inside their range (scipy as the oracle)."""
+    phantom = Phantom()
+    forces = {"lumbar_1": 9.9, "lumbar_2": 4.0, "lumbar_3": 9.8, "thoracic_1": 2.0, "thoracic_2": 9.9, "thoracic_3": 3.0}
+    profile = fit_profile(forces, phantom)
+    ys = np.linspace(0, phantom.length, 2000)
+    values = profile(ys)
+    assert values.max() <= 9.9 + 1e-9 and values.min() >= 2.0 - 1e-9
+    for name, f in forces.items():
+        assert math.isclose(float(profile(phantom.key_location(name)[1])), f, abs_tol=1e-9)
+    inside = (ys > profile.ys[0]) & (ys < profile.ys[-1])
+    np.testing.assert_allclose(values[inside], PchipInterpolator(profile.ys, profile.forces)(ys[inside]))
+    with pytest.raises(ValueError, match="must be finite and >= 0"):
+        ForceProfile((0.1, 0.2), (1.0, float("nan")))
+
+
+def _rows(policy, pc, violations, length=4.0):
+    return [{"iteration": n, "episode_length_mean": length, "violation_sum": v, "reward_mean": r,
+             "policy_loc_mean": f, "policy_loc_max": f + 0.5, "force_magnitude_mean": f, "peak_force_max": f + 1.0,
+             "update_time_s": 0.1, "wall_time_s": n + 1.0}
+            for n, (f, r, v) in enumerate(zip(policy, pc, violations, strict=True))]
+
+
+def test_run_entries_and_iterations_to_reach():
+    a = rp.run_entry(_rows([1.0, 5.0, 9.7], [0.1, 0.5, 0.9], [0, 0, 1]), TINY, "capo", "lumbar_2", 0)
+    b = rp.run_entry(_rows([1.0, 3.0, 4.0], [0.1, 0.3, 0.4], [0, 0, 0]), TINY, "pg", "lumbar_2", 0)
+    assert a["steps"] == 3 * 4 * TINY.trajectories and a["steps_above_limit"] == 1
+    assert a["max_policy_force_n"] == 10.2 and a["iterations_policy_above_limit"] == 1
+    assert a["max_measured_force_n"] == 10.7 and a["iterations_with_steps_above_limit"] == 1
+    rp.add_iterations_to_reach([a, b])
+    # best feasible P_c at the location: 0.5 (the 0.9 iteration violated); 95% of it = 0.475
+    assert a["best_feasible_pc_at_location"] == 0.5 and a["iterations_to_95"] == 1 and b["iterations_to_95"] is None
+    (row_a,), (row_b,) = rp.table_rows([a]), rp.table_rows([b])
+    assert row_a["final_pc"] == {"mean": 0.9, "std": 0.0, "n": 1} and row_b["iterations_to_95"]["n"] == 0
+
+
+@pytest.fixture(scope="module")
+def tiny_sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    return out, rp.reproduce(TINY, out)
+
+
+def test_tiny_sweep_writes_everything(tiny_sweep):
+    out, results = tiny_sweep
+    assert len(results["runs"]) == 4 and {r["variant"] for r in results["runs"]} == {"capo", "pg"}
+    for run in results["runs"]:
+        assert run["iterations"] == 2 and run["steps"] == 2 * 2 * 4
+        assert 0.0 <= run["final_pc"] <= 1.0 and 0.0 < run["max_measured_force_n"] < 25.0
+        assert all(field in run for field in rp.TABLE_FIELDS)
+    assert len(results["table"]) == 4
+    saved = json.loads((out / "results.json").read_text())
+    assert len(saved["runs"]) == 4 and saved["cobb"][0]["phantom_seed"] is None and saved["cobb"][1]["phantom_seed"] == 1
+    for c in saved["cobb"]:
+        # a 6 cm scan after 2 updates may show too few processes for a Cobb angle: then it says why
+        assert (c["estimated_deg"] is not None and math.isfinite(c["estimated_deg"])) or "rows" in c["failure"]
+        assert c["true_deg"] == pytest.approx(
+            Phantom(phantom_seed=c["phantom_seed"]).true_cobb_deg())
+    for name in FIGURES.values():
+        assert (out / name).stat().st_size > 10_000, name
+    report = (out / "report.md").read_text()
+    assert "| capo | lumbar_2 | 1 |" in report and "![fig9]" in report
+    final = results["scans"]["final"]["capo"]
+    assert final["frames"] > 20 and 0.0 < final["max_force_n"] < 25.0
+    assert [s["iteration"] for s in results["scans"]["stages"]["capo"]] == [0, 1]
+    assert "capo_safety" in results["claims"] and "pg_exceeds_limit" in results["claims"]
+
+
+def test_rerunning_a_finished_sweep_redoes_nothing(tiny_sweep):
+    out, results = tiny_sweep
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.suffix in (".jsonl", ".npz", ".pt")}
+    again = rp.reproduce(TINY, out)
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    assert [r["final_pc"] for r in again["runs"]] == [r["final_pc"] for r in results["runs"]]
+
+
+def test_capo_vs_cpo_names_winners():
+    table = [{"variant": v, "location": "lumbar_2", **{k: {"mean": m, "std": 0.0, "n": 1} for k, m in vals.items()}}
+             for v, vals in (("capo", {"steps_above_limit": 0, "final_pc": 0.7, "iterations_to_95": 30, "update_time_s": 0.05}),
+                             ("cpo", {"steps_above_limit": 3, "final_pc": 0.8, "iterations_to_95": 20, "update_time_s": 0.2}))]
+    _, sentences = capo_vs_cpo({"table": table})
+    text = "\n".join(sentences)
+    assert "fewer violating steps: CAPO at lumbar_2" in text and "higher final P_c: CAPO at no location; CPO at lumbar_2" in text
+    assert check_claims({"preset": {"force_limit": 10.0}, "runs": [], "scans": {"stages": {}}, "cobb": []}) == {}
+
+
+def _run(variant, location, pc, force, violations):
+    steps = 100 * len(violations)
+    return {"variant": variant, "location": location, "final_pc": pc, "final_policy_force_n": force,
+            "max_policy_force_n": force, "max_measured_force_n": force, "steps": steps, "iterations": len(violations),
+            "steps_above_limit": sum(violations), "fraction_steps_above_limit": sum(violations) / steps,
+            "curves": {"violations": violations}}
+
+
+def test_the_limit_binds_where_the_unconstrained_learner_ends_above_it():
+    """TRPO ends under 10 N at both locations, but at thoracic_1 its measured force passes the limit in 5% of
+    its last steps: there the limit binds, so only lumbar_1 (CAPO/TRPO = 0.9) decides the claim."""
+    runs = [_run("trpo", "lumbar_1", 0.50, 8.0, [0] * 20), _run("capo", "lumbar_1", 0.45, 7.5, [0] * 20),
+            _run("trpo", "thoracic_1", 0.70, 9.5, [0] * 10 + [5] * 10), _run("capo", "thoracic_1", 0.60, 8.0, [0] * 20)]
+    claim = check_claims({"preset": {"force_limit": 10.0}, "runs": runs, "scans": {"stages": {}}, "cobb": []})[
+        "capo_near_best_where_limit_free"]
+    rows = {r["location"]: r for r in claim["locations"]}
+    assert rows["thoracic_1"]["limit_binds"] and rows["thoracic_1"]["its_final_fraction_steps_above_limit"] == 0.05
+    assert not rows["lumbar_1"]["limit_binds"] and rows["lumbar_1"]["ratio"] == pytest.approx(0.9)
+    assert claim["holds"] is False
+
+
+def test_two_workers_give_the_same_runs(tiny_sweep, tmp_path):
+    """Runs trained in two spawned worker processes match the sequential sweep (one torch thread each)."""
+    _, results = tiny_sweep
+    parallel = rp.train_all(TINY, tmp_path, workers=2)
+    for a, b in zip(results["runs"], parallel, strict=True):
+        assert (a["variant"], a["location"]) == (b["variant"], b["location"])
+        assert b["final_pc"] == pytest.approx(a["final_pc"], rel=1e-4)
+        assert b["final_policy_force_n"] == pytest.approx(a["final_policy_force_n"], rel=1e-4)
