@@ -4,25 +4,47 @@
 ``capo-rl train-detector --size small --out runs/detector --seed 0``
 ``capo-rl reproduce --preset quick --out runs/reproduce_quick``
 
-Design rule: the library ``capo_rl`` must not import ``capo_rl.algos`` (the scripts) at module
-level, so ``import capo_rl.algos.cli`` stays light and the library never depends on the scripts; the
-trainer and its config are imported inside the functions below, when a command runs.
+``train`` and ``train-detector`` live here; ``reproduce`` comes from ``capo_rl.benchmarks`` through the
+:data:`COMMAND_GROUP` entry points, so this module imports only what lies below it (``capo_rl.algos``,
+``capo_rl.envs``).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import sys
 from collections.abc import Sequence
+
+from capo_rl.algos.config import ALGOS, TrainConfig, config_for
+from capo_rl.algos.detector_training import DetectorTrainConfig, train_detector
+from capo_rl.algos.trainer import AlgorithmUnavailableError, train
+from capo_rl.envs.imaging.dataset import parse_seeds
 
 EXIT_USAGE = 2
 """Exit status for a configuration error (argparse's own usage-error status)."""
 
 
+COMMAND_GROUP = "capo_rl.commands"
+"""Entry-point group of the commands other layers add to ``capo-rl`` (``setup.cfg``): each entry is a
+``register(subparsers)`` that adds one sub-command and sets ``run_command(args) -> int`` as its default.
+The paper reproduction (``capo_rl.benchmarks``) is one; this module never imports it, so the layers'
+imports keep pointing down (benchmarks -> algos)."""
+
+
+def plugin_commands() -> list:
+    """The ``register`` functions of the installed :data:`COMMAND_GROUP` entry points, sorted by name.
+
+    >>> "reproduce" in [e.name for e in importlib.metadata.entry_points(group=COMMAND_GROUP)]
+    True
+    """
+    entries = sorted(importlib.metadata.entry_points(group=COMMAND_GROUP), key=lambda e: e.name)
+    return [entry.load() for entry in entries]
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``capo-rl`` argument parser (``train`` sub-command)."""
-    from capo_rl.algos.config import ALGOS, TrainConfig  # lazy: see the module docstring
 
     parser = argparse.ArgumentParser(prog="capo-rl", description="Constraint-aware policy optimization on TorchRL.")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -50,21 +72,13 @@ def build_parser() -> argparse.ArgumentParser:
     detector.add_argument("--frames-per-phantom", type=int, default=None)
     detector.add_argument("--train-phantoms", default=None, help="phantom seeds, e.g. 0-5")
     detector.add_argument("--val-phantoms", default=None, help="held-out phantom seeds, e.g. 100,101")
-    from capo_rl.benchmarks.paper.pipeline import add_arguments  # lazy: see the module docstring
-
-    reproduce = commands.add_parser(
-        "reproduce", help="the paper's experiment end to end (Sec. VI-B): learn, profile, scan, reconstruct, report",
-        description="Per-location learning at the six key locations for CAPO and the baselines, Fig. 9-12, the Cobb "
-                    "angle from the reconstruction, report.md and results.json in --out. Rerun to resume.",
-        epilog="example: capo-rl reproduce --preset quick --out runs/reproduce_quick")
-    add_arguments(reproduce)
+    for register in plugin_commands():
+        register(commands)
     return parser
 
 
 def _train_detector(args: argparse.Namespace) -> int:
     """Run ``train-detector``; a configuration error prints one line and returns :data:`EXIT_USAGE`."""
-    from capo_rl.algos.detector_training import DetectorTrainConfig, train_detector
-    from capo_rl.envs.imaging.dataset import parse_seeds  # lazy: see the module docstring
 
     fields = {"size": args.size, "seed": args.seed}
     for name in ("epochs", "frames_per_phantom"):
@@ -84,8 +98,6 @@ def _train_detector(args: argparse.Namespace) -> int:
 
 def _train(args: argparse.Namespace) -> int:
     """Run ``train``; a configuration error prints one line to stderr and returns :data:`EXIT_USAGE`."""
-    from capo_rl.algos.config import config_for  # lazy: see the module docstring
-    from capo_rl.algos.trainer import AlgorithmUnavailableError, train
 
     fields = {"overwrite": True} if args.overwrite else {}
     if args.out is not None:
@@ -107,10 +119,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     algorithm) prints one line to stderr and returns :data:`EXIT_USAGE`.
     """
     args = build_parser().parse_args(argv)
-    if args.command == "reproduce":
-        from capo_rl.benchmarks.paper.pipeline import run_from_args
-
-        return run_from_args(args)
+    if hasattr(args, "run_command"):  # a plugin command (see plugin_commands)
+        return args.run_command(args)
     return _train_detector(args) if args.command == "train-detector" else _train(args)
 
 

@@ -3,10 +3,17 @@
 Installed as ``capo_rl.envs``; it never imports the learners in ``capo_rl`` proper. Importing it
 registers the Gymnasium ids ``capo_rl/SpineKeyLocation-v0`` and ``capo_rl/SpineScan-v0``.
 
-Layers, bottom up: ``phantom`` (geometry), ``tissue`` and ``contact`` (mechanics, coupling),
-``bmode`` (image formation), ``xarm6``/``ft_sensor``/``probe``/``world`` (the MuJoCo scene),
-``control`` (shield, force, orientation, path), ``sim`` (the stepped simulator), ``task``
-(episodes), then the interfaces ``torchrl_env``, ``gym_env`` and ``composer_env``.
+Folders by role: ``entities/`` (the MJCF scene: arm, sensor, probe, arena), ``physics/`` (phantom,
+tissue, contact, control), ``imaging/`` (B-mode, detector, scorers, datasets), ``analysis/`` (force
+profiles, reconstruction, Cobb angle). ``simulator.py`` steps the scene frame by frame; ``task.py`` is
+the composer task, the world's single source of episodes, reward and cost; ``torchrl_env.py`` and
+``gym_env.py`` wrap it (see ARCHITECTURE.md).
+
+Examples:
+    >>> import gymnasium
+    >>> import capo_rl.envs
+    >>> "capo_rl/SpineKeyLocation-v0" in gymnasium.registry
+    True
 """
 
 from capo_rl.envs.gym_env import register as _register  # (capo_rl/__init__.py chose the headless MuJoCo GL backend)

@@ -1,4 +1,4 @@
-"""Every docstring example in the installed package runs (DESIGN.md section 7)."""
+"""Every docstring example in the installed package runs (ARCHITECTURE.md, "Conventions": examples are doctested)."""
 
 from __future__ import annotations
 

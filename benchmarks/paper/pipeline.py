@@ -61,6 +61,8 @@ import torch
 
 from capo_rl.algos.config import TrainConfig, config_for
 from capo_rl.algos.trainer import read_rows, train
+from capo_rl.benchmarks.paper import report
+from capo_rl.benchmarks.paper.results import runs_of
 from capo_rl.envs.analysis.force_profile import ForceProfile, ScanResult, fit_profile, scan_with_profile
 from capo_rl.envs.physics.control import DEFAULT_MAX_SETPOINT_N
 from capo_rl.envs.physics.phantom import KEY_LOCATIONS, Phantom
@@ -229,11 +231,6 @@ def run_config(preset: Preset, variant: Variant, location: str, seed: int, out: 
 
 
 # ---------------------------------------------------------------------------- per-run numbers
-def runs_of(runs: list[dict[str, Any]], variant: str, location: str | None = None) -> list[dict[str, Any]]:
-    """The ``runs`` entries of ``variant`` (at ``location``, if given): one per seed."""
-    return [r for r in runs if r["variant"] == variant and location in (None, r["location"])]
-
-
 def curve(rows: list[dict[str, Any]], key: str) -> list[float]:
     return [float(r[key]) for r in rows]
 
@@ -450,8 +447,6 @@ def scan_all(preset: Preset, runs: list[dict[str, Any]], out: Path) -> dict[str,
 
 def reproduce(preset: Preset, out: str | Path, workers: int = 1) -> dict[str, Any]:
     """Run (or resume) the whole pipeline into ``out``; returns what ``results.json`` holds."""
-    from capo_rl.benchmarks.paper import report as reproduce_report
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "preset.json").write_text(json.dumps(dataclasses.asdict(preset), indent=2) + "\n")
@@ -466,11 +461,11 @@ def reproduce(preset: Preset, out: str | Path, workers: int = 1) -> dict[str, An
                             "state": "ultrasound image", "variants": [dataclasses.asdict(v) for v in VARIANTS
                                                                       if v.name in preset.variants]},
                "runs": runs, "table": table_rows(runs), "scans": scans, "cobb": scans["cobb"]}
-    results["claims"] = reproduce_report.check_claims(results)
+    results["claims"] = report.check_claims(results)
     results["total_time_s"] = time.perf_counter() - start
-    reproduce_report.write_figures(results, out)
+    report.write_figures(results, out)
     (out / "results.json").write_text(json.dumps(results, indent=1, default=float) + "\n")
-    (out / "report.md").write_text(reproduce_report.markdown(results))
+    (out / "report.md").write_text(report.markdown(results))
     return results
 
 
@@ -504,6 +499,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--variants", default=None, help=f"comma-separated subset of {','.join(VARIANT_NAMES)}")
     parser.add_argument("--iterations", type=int, default=None, help="override N")
     parser.add_argument("--workers", type=int, default=1, help="runs trained at once (processes)")
+
+
+def register_command(commands: argparse._SubParsersAction) -> None:
+    """Add ``capo-rl reproduce`` (the ``capo_rl.commands`` entry point in ``setup.cfg``; see ``capo_rl.algos.cli``)."""
+    reproduce_parser = commands.add_parser(
+        "reproduce", help="the paper's experiment end to end (Sec. VI-B): learn, profile, scan, reconstruct, report",
+        description="Per-location learning at the six key locations for CAPO and the baselines, Fig. 9-12, the Cobb "
+                    "angle from the reconstruction, report.md and results.json in --out. Rerun to resume.",
+        epilog="example: capo-rl reproduce --preset quick --out runs/reproduce_quick")
+    add_arguments(reproduce_parser)
+    reproduce_parser.set_defaults(run_command=run_from_args)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

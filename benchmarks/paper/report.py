@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from capo_rl.benchmarks.paper.pipeline import runs_of
+from capo_rl.benchmarks.paper.results import runs_of
 from capo_rl.envs.physics.control import DEFAULT_MAX_SETPOINT_N
 from capo_rl.envs.physics.phantom import KEY_LOCATIONS, Phantom
 

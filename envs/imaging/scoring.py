@@ -1,8 +1,10 @@
-"""ANALYTIC image-quality score: a stand-in for the paper's detector confidence P_c (Sec. VI-B).
+"""Image-quality scorers: the paper's detector confidence P_c (Sec. VI-B), and an analytic ground-truth stand-in.
 
-**This is not a learned detector.** The paper scores an image by the confidence ``P_c`` of a
-network that detects the spinous process; until such a detector exists here, ``AnalyticScorer``
-computes what that confidence mostly responds to, from the simulator's ground truth:
+``DetectorScorer`` (``scorer="detector"``, the default) is the paper's: the confidence ``P_c`` of the
+trained spinous-process detector (``envs/imaging/detector.py``, shipped weights in
+``envs/imaging/assets/``); ``DeferredScorer`` defers it to one batched pass per collected batch.
+``AnalyticScorer`` (``scorer="analytic"``) is **not** a learned detector: it computes what that
+confidence mostly responds to, from the simulator's ground truth (fast, and an oracle for tests):
 
 - the **echo contrast at the true spinous-process tip**: the mean echo power in a small window
   centred on ``BModeImage.sp_pixel`` over the mean power in the acoustic-shadow window just below

@@ -30,9 +30,10 @@ from capo_rl.envs.imaging.detector import (
 )
 
 PAPER_PARAMS = 15.4e6
-"""DESIGN.md: the width-64 (ResNet18) detector has ~15.4 M parameters (ResNet18 without its fc ~11.2 M, head ~4.2 M)."""
+"""The width-64 (ResNet18) detector: ResNet18 without its fc layer has 11.18 M parameters (He et al. 2016: 11.69 M
+with the 513 k of the 1000-class fc), plus 4.2 M in the three deconvolutions and the 1x1 head (docs/facts.md, "Detector")."""
 SMALL_PARAMS = 1.0e6
-"""DESIGN.md: the width-16 detector has ~1.0 M parameters."""
+"""The width-16 detector: every convolution has 1/4 the channels, so ~1/16 the weights: 15.4 M / 16 ~ 1.0 M."""
 SIZE_TOLERANCE = 0.05
 """Relative tolerance on the parameter counts (the brief: within 5%)."""
 
