@@ -19,7 +19,7 @@ from collections.abc import Sequence
 
 from capo_rl.algos.config import ALGOS, TrainConfig, config_for
 from capo_rl.algos.detector_training import DetectorTrainConfig, train_detector
-from capo_rl.algos.trainer import AlgorithmUnavailableError, train
+from capo_rl.algos.trainer import train
 from capo_rl.envs.imaging.dataset import parse_seeds
 
 EXIT_USAGE = 2
@@ -105,7 +105,7 @@ def _train(args: argparse.Namespace) -> int:
     try:
         cfg = config_for(args.algo, args.env, args.overrides, **fields)
         summary = train(cfg)
-    except (ValueError, FileExistsError, AlgorithmUnavailableError) as err:
+    except (ValueError, FileExistsError) as err:
         print(f"capo-rl: error: {err}", file=sys.stderr)
         return EXIT_USAGE
     print(json.dumps({"run_dir": cfg.run_dir, **summary}))
@@ -115,8 +115,8 @@ def _train(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``capo-rl`` console script; returns the exit status.
 
-    A configuration error (bad key or value, an existing run directory, an unavailable
-    algorithm) prints one line to stderr and returns :data:`EXIT_USAGE`.
+    A configuration error (bad key or value, a field the algorithm does not use, an existing run
+    directory) prints one line to stderr and returns :data:`EXIT_USAGE`.
     """
     args = build_parser().parse_args(argv)
     if hasattr(args, "run_command"):  # a plugin command (see plugin_commands)

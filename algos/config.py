@@ -4,6 +4,9 @@ A run is resolved in three layers, later ones winning: the :class:`TrainConfig` 
 paper's settings where it states them), the small per-algorithm dicts in :data:`ALGO_OVERRIDES`,
 and the user's ``key=value`` overrides (:func:`apply_overrides`). :func:`config_for` does all three.
 
+Which fields each algorithm's loss uses is :data:`capo_rl.algos.registry.ALGORITHMS`; a field that the
+chosen algorithm ignores must keep its default (:class:`TrainConfig` refuses it otherwise).
+
 Examples:
     >>> from capo_rl.algos.config import config_for
     >>> cfg = config_for("capo", "capo_rl/PendulumCost-v0", ["hidden=32,32", "baseline=true", "max_episode_steps=50"])
@@ -13,6 +16,10 @@ Examples:
     Traceback (most recent call last):
     ...
     ValueError: bad value for lr: 'oops' is not a float
+    >>> config_for("cpo", "Pendulum-v1", ["schedule=converged"])
+    Traceback (most recent call last):
+    ...
+    ValueError: schedule='converged' is not used by algo 'cpo' (it uses: cost_limit, delta, gamma, estimator, baseline)
 """
 
 from __future__ import annotations
@@ -25,14 +32,13 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Union
 
-ALGOS = ("capo", "pg", "trpo", "cpo", "ppo_lag")
-"""Algorithm names the trainer knows (see ``capo_rl.algos.trainer.LOSS_REGISTRY``)."""
+# the choices below each have one source: ALGOS the registry, SCHEDULES the solver, ESTIMATORS the losses
+from capo_rl.algos.registry import ALGORITHMS, ALGOS, unused_fields
+from capo_rl.objectives.base import ESTIMATORS
+from capo_rl.optim import SCHEDULES
+
 LOGGERS = ("csv", "wandb", "tensorboard")
 """Optional metric sinks; ``metrics.jsonl`` is always written."""
-SCHEDULES = ("paper", "converged")
-"""Interior-point schedules of :class:`capo_rl.optim.InteriorPointSolver` (CAPO only)."""
-ESTIMATORS = ("return", "reward_to_go")
-"""Score-function weights, as in :data:`capo_rl.objectives.base.ESTIMATORS`."""
 GENERIC_COST_LIMIT = 0.5
 """Default ``d`` on the discounted episode cost ``J_C``: a placeholder for generic envs, not a
 paper value; set ``cost_limit=`` per environment (its scale depends on the env's cost)."""
@@ -47,6 +53,10 @@ _NONE = ("none", "null")
 class TrainConfig:
     """Everything a training run needs; the resolved copy is saved as ``config.json``.
 
+    A field that some algorithm's loss takes but ``algo``'s does not (``schedule`` for ``cpo``, ``lr`` for
+    ``capo``; see :data:`capo_rl.algos.registry.ALGORITHMS`) must keep its default: a different value is a
+    one-line ValueError naming the field, the algorithm and the fields it does use.
+
     Attributes:
         algo: one of :data:`ALGOS`.
         env: a Gymnasium id (``module:Env-v0`` ids too) or a TorchRL env factory ``module:function``.
@@ -58,14 +68,15 @@ class TrainConfig:
             :data:`GENERIC_COST_LIMIT` by default.
         gamma: discount of returns and costs.
         delta: KL / imitation bound (CAPO, TRPO, CPO; paper: 0.05).
-        schedule: CAPO's interior-point schedule, one of :data:`SCHEDULES`.
+        schedule: CAPO's interior-point schedule, one of :data:`SCHEDULES` (:mod:`capo_rl.optim`).
         lr: learning rate (PG's constant step; PPO-Lag's optimizer).
         hidden: hidden-layer widths of the policy mean (paper: a five-layer ReLU MLP = four hidden layers).
         init_mean: constant initial policy mean.
         init_std: initial policy standard deviation.
         learn_std: train ``log sigma`` with the mean (``False``: the exploration noise stays ``init_std``).
         baseline: subtract the batch-mean return (off in the paper).
-        estimator: one of :data:`ESTIMATORS` (paper: ``return``).
+        estimator: one of :data:`ESTIMATORS` (paper: ``return``; ``gae`` needs critics, which the trainer
+            does not build: it refuses ``gae``).
         out: run directory; ``None`` = ``runs/<algo>_<env>_s<seed>``.
         overwrite: allow writing into an existing non-empty run directory.
         loggers: metric sinks from :data:`LOGGERS` (``wandb`` runs offline unless ``WANDB_MODE`` is set).
@@ -124,6 +135,16 @@ class TrainConfig:
             raise ValueError(f"env_kwargs={self.env_kwargs!r} must be a mapping of keyword arguments")
         if self.batch_reward is not None and ":" not in self.batch_reward:
             raise ValueError(f"batch_reward={self.batch_reward!r} must be 'module:callable'")
+        self._check_fields_used()
+
+    def _check_fields_used(self) -> None:
+        """Refuse (one line) a loss field that ``algo`` does not use but that differs from its default."""
+        defaults = {f.name: f.default for f in dataclasses.fields(self)}
+        ignored = [f"{name}={getattr(self, name)!r}" for name in unused_fields(self.algo)
+                   if getattr(self, name) != defaults[name]]
+        if ignored:
+            raise ValueError(f"{', '.join(ignored)} {'is' if len(ignored) == 1 else 'are'} not used by algo "
+                             f"{self.algo!r} (it uses: {', '.join(ALGORITHMS[self.algo].fields)})")
 
     @property
     def run_dir(self) -> str:
@@ -142,14 +163,11 @@ class TrainConfig:
 
 
 ALGO_OVERRIDES: Mapping[str, Mapping[str, Any]] = {
-    "capo": {},
-    "pg": {},
-    "trpo": {},
-    "cpo": {},
     # PPO-Lag steps an Adam-style optimizer: a smaller rate than PG's plain 0.01 gradient step
     "ppo_lag": {"lr": 3e-4},
 }
-"""Per-algorithm deviations from the shared :class:`TrainConfig` defaults (user overrides win)."""
+"""Per-algorithm deviations from the shared :class:`TrainConfig` defaults (user overrides win); an
+algorithm not named here has none. Each names only fields its algorithm uses."""
 
 
 def _check_choice(name: str, value: Any, allowed: Iterable[Any]) -> None:
@@ -218,5 +236,5 @@ def config_for(algo: str, env: str, overrides: Iterable[str] = (), **fields: Any
     """Defaults, then :data:`ALGO_OVERRIDES` for ``algo``, then ``fields``, then ``key=value`` overrides."""
     _check_choice("algo", algo, ALGOS)
     cfg = TrainConfig(algo=algo, env=env)
-    cfg = dataclasses.replace(cfg, **{**ALGO_OVERRIDES[algo], **fields})
+    cfg = dataclasses.replace(cfg, **{**ALGO_OVERRIDES.get(algo, {}), **fields})
     return apply_overrides(cfg, overrides)

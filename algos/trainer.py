@@ -30,9 +30,7 @@ terminated. The Monte-Carlo losses here never bootstrap, so truncation needs no 
 from __future__ import annotations
 
 import csv
-import importlib
 import importlib.util
-import inspect
 import json
 import math
 import os
@@ -52,18 +50,12 @@ from tqdm.auto import tqdm
 
 from capo_rl.algos.config import TrainConfig
 from capo_rl.algos.env_factory import COST_KEY, import_callable, make_env
+from capo_rl.algos.registry import ALGORITHMS, loss_options
 from capo_rl.modules import GaussianPolicy
+from capo_rl.objectives.base import PolicyGradientLoss
 
-LOSS_REGISTRY: Mapping[str, tuple[str, str]] = {
-    "capo": ("capo_rl.objectives.capo", "CAPOLoss"),
-    "pg": ("capo_rl.objectives.capo", "PGLoss"),
-    "trpo": ("capo_rl.objectives.trpo", "TRPOLoss"),
-    "cpo": ("capo_rl.objectives.cpo", "CPOLoss"),
-    "ppo_lag": ("capo_rl.objectives.ppo_lag", "PPOLagLoss"),
-}
-"""algo -> (module, class), imported lazily so a missing baseline only breaks its own algorithm."""
-LOSS_OPTIONS = ("cost_limit", "delta", "gamma", "schedule", "lr", "estimator", "baseline")
-"""Config fields passed to a loss constructor as keywords, each only if the constructor accepts it."""
+CRITIC_ESTIMATORS = ("gae",)
+"""Estimators that need learned reward and cost critics; the trainer builds only the actor, so it refuses them."""
 WANDB_PROJECT = "capo-rl"
 """wandb project name (runs are offline unless WANDB_MODE is set)."""
 OPTIONAL_LOGGER_PACKAGES = {"wandb": "wandb", "tensorboard": "tensorboard"}
@@ -77,10 +69,6 @@ RESUMABLE_CHANGES = ("resume", "overwrite", "iterations")
 
 
 # ---------------------------------------------------------------------------- setup
-class AlgorithmUnavailableError(RuntimeError):
-    """The loss module registered for an algorithm cannot be imported (not written yet, or broken)."""
-
-
 def check_run_dir(cfg: TrainConfig) -> Path:
     """``cfg.run_dir``; refuse (one line) an existing non-empty one unless ``cfg.overwrite``. Creates nothing."""
     run_dir = Path(cfg.run_dir)
@@ -104,6 +92,13 @@ def check_loggers(cfg: TrainConfig) -> None:
             raise ValueError(f"logger {name!r} needs the {package!r} package: pip install {package}")
 
 
+def check_estimator(cfg: TrainConfig) -> None:
+    """Refuse (one line) an estimator that needs critics (:data:`CRITIC_ESTIMATORS`): the trainer builds none."""
+    if cfg.estimator in CRITIC_ESTIMATORS:
+        raise ValueError(f"estimator={cfg.estimator!r} needs learned reward and cost critics, which the trainer does "
+                         "not build; use estimator=return or estimator=reward_to_go")
+
+
 def seed_everything(seed: int) -> None:
     """Seed Python's ``random``, numpy and torch (the env is seeded by :func:`make_env`)."""
     random.seed(seed)
@@ -111,23 +106,10 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def load_loss_class(algo: str) -> type:
-    """The loss class registered for ``algo``; a one-line error naming it when its module is missing."""
-    module_name, class_name = LOSS_REGISTRY[algo]
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as err:
-        raise AlgorithmUnavailableError(f"algorithm {algo!r} is not available: cannot import {module_name} ({err})") from err
-    if not hasattr(module, class_name):
-        raise AlgorithmUnavailableError(f"algorithm {algo!r} is not available: {module_name} has no {class_name}")
-    return getattr(module, class_name)
-
-
-def make_loss(cfg: TrainConfig, actor: GaussianPolicy) -> Any:
-    """``cls(actor, **options)`` with the :data:`LOSS_OPTIONS` that ``cls`` accepts (TRPO takes no cost_limit)."""
-    cls = load_loss_class(cfg.algo)
-    accepted = inspect.signature(cls).parameters
-    return cls(actor, **{name: getattr(cfg, name) for name in LOSS_OPTIONS if name in accepted})
+def make_loss(cfg: TrainConfig, actor: GaussianPolicy) -> PolicyGradientLoss:
+    """``cfg.algo``'s loss class (:data:`~capo_rl.algos.registry.ALGORITHMS`) on ``actor``, given exactly its fields."""
+    check_estimator(cfg)
+    return ALGORITHMS[cfg.algo].loss(actor, **loss_options(cfg.algo, cfg))
 
 
 def load_batch_reward(spec: str | None):
@@ -361,6 +343,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if done >= cfg.iterations and (run_dir / "summary.json").exists():
         return json.loads((run_dir / "summary.json").read_text())  # a finished run: nothing to redo
     check_loggers(cfg)
+    check_estimator(cfg)
     seed_everything(cfg.seed)
 
     env, horizon = make_env(cfg.env, cfg.max_episode_steps, seed=cfg.seed, env_kwargs=cfg.env_kwargs)

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from capo_rl.benchmarks.plotting import pyplot, save_png
 from capo_rl.envs.entities.probe import APERTURE_M, IMAGING_DEPTH_M
 from capo_rl.envs.imaging.scoring import AnalyticScorer
 from capo_rl.envs.physics.measure import force_sweep, hold_force
@@ -37,24 +38,6 @@ GALLERY_FORCES = (0.5, 2.0, 5.0)
 GALLERY_LOCATIONS = ("lumbar_2", "thoracic_2")
 RESPONSE_FORCES = (0.5, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0, 15.0)
 SCENE_SIZE = (600, 800)
-
-
-def _pyplot():
-    """matplotlib's pyplot on the file-only Agg backend (the bench extra)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save_figure(fig, path: Path, title: str) -> Path:
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    _pyplot().close(fig)
-    return path
 
 
 def render_scene(path: Path, location: str = "lumbar_2", force: float = 3.0) -> Path:
@@ -87,7 +70,7 @@ def bmode_gallery(out: Path, image_shape: tuple[int, int] = (128, 128)) -> Path:
     """B-mode images at ``GALLERY_FORCES`` at ``GALLERY_LOCATIONS``: single PNGs and one labelled grid."""
     import cv2
 
-    plt = _pyplot()
+    plt = pyplot()
     sim = UltrasoundSim(image_shape=image_shape)
     scorer = AnalyticScorer()
     fig, axes = plt.subplots(len(GALLERY_LOCATIONS), len(GALLERY_FORCES), figsize=(3.2 * len(GALLERY_FORCES), 3.6 * 2))
@@ -110,7 +93,7 @@ def bmode_gallery(out: Path, image_shape: tuple[int, int] = (128, 128)) -> Path:
                          f"coupled {b.coupled_fraction:.0%}, contrast {scorer.contrast_db(b):.1f} dB", fontsize=9)
             ax.set_xlabel("lateral (mm)")
             ax.set_ylabel("depth (mm)")
-    return _save_figure(fig, out / "bmode_gallery.png", "Simulated B-mode vs contact force (red +: true spinous-process tip)")
+    return save_png(fig, out / "bmode_gallery.png", "Simulated B-mode vs contact force (red +: true spinous-process tip)")
 
 
 def response_rows(locations: Sequence[str] = tuple(KEY_LOCATIONS), forces: Sequence[float] = RESPONSE_FORCES,
@@ -132,7 +115,7 @@ def response_rows(locations: Sequence[str] = tuple(KEY_LOCATIONS), forces: Seque
 
 def write_response(rows: list[dict], out: Path) -> Path:
     """CSV, Markdown table and a PNG of score, contrast and coupling vs force."""
-    plt = _pyplot()
+    plt = pyplot()
     keys = list(rows[0])
     with open(out / "force_response.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=keys)
@@ -161,7 +144,7 @@ def write_response(rows: list[dict], out: Path) -> Path:
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
-    return _save_figure(fig, out / "force_response.png",
+    return save_png(fig, out / "force_response.png",
                         "Image quality vs contact force at the six key locations (red: the 10 N constraint)")
 
 

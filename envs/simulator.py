@@ -150,7 +150,13 @@ class UltrasoundSim:
         return TissueMechanics(float(self.phantom.tissue_thickness(y)), self.deep_stiffness)
 
     def _solve_ik(self, position: np.ndarray, R: np.ndarray) -> None:
-        """Damped least-squares IK of the lens site to a world pose (from the last solution)."""
+        """Damped least-squares IK of the lens site to a world pose (from the last solution).
+
+        Not dm_control's ``inverse_kinematics.qpos_from_site_pose``: from the same seeds and to the same
+        ``IK_TOLERANCE_M`` it stops elsewhere within the tolerance, up to 1.8e-6 rad from these solutions
+        over the six key locations and five scan positions (this loop stops at residuals of up to 6e-7),
+        more than the 1e-6 rad that a swap may move the reset poses.
+        """
         m, d = self.model, self.data
         d.qpos[:] = self._q_seed
         for _ in range(200):

@@ -347,6 +347,11 @@ class TaskRunner:
     def scorer(self):
         return self.task.scorer
 
+    @property
+    def scan_range(self) -> tuple[float, float]:
+        """See :attr:`SpineUltrasoundTask.scan_range`."""
+        return self.task.scan_range
+
     def reset(self, seed: int | None = None) -> tuple[dict, dict]:
         """Start an episode; ``seed`` reseeds the sensor and image noise (``None``: the noise continues)."""
         self.task.set_episode_seed(seed)

@@ -60,6 +60,7 @@ import numpy as np
 import torch
 
 from capo_rl.algos.config import TrainConfig, config_for
+from capo_rl.algos.registry import unused_fields
 from capo_rl.algos.trainer import read_rows, train
 from capo_rl.benchmarks.paper import report
 from capo_rl.benchmarks.paper.results import runs_of
@@ -227,7 +228,8 @@ def run_config(preset: Preset, variant: Variant, location: str, seed: int, out: 
         out=str(run_dir(Path(out), variant.name, location, seed)))
     if variant.algo == "pg":
         fields["lr"] = PG_LR
-    return config_for(variant.algo, ENV_FACTORY, **fields)
+    ignored = unused_fields(variant.algo)  # e.g. cpo takes no schedule, capo no lr: never pass them
+    return config_for(variant.algo, ENV_FACTORY, **{name: v for name, v in fields.items() if name not in ignored})
 
 
 # ---------------------------------------------------------------------------- per-run numbers
@@ -326,6 +328,7 @@ def scan_cached(out: Path, name: str, profile: ForceProfile, preset: Preset, pha
                 with_reconstruction: bool = True) -> dict[str, Any]:
     """Scan with ``profile`` (or load the finished scan ``scans/<name>.json``/``.npz``) and reconstruct it."""
     from capo_rl.envs.analysis import reconstruction as recon
+    from capo_rl.envs.analysis.cobb import estimate_cobb
 
     json_path, npz_path = out / "scans" / f"{name}.json", out / "scans" / f"{name}.npz"
     if json_path.exists() and npz_path.exists():
@@ -346,7 +349,7 @@ def scan_cached(out: Path, name: str, profile: ForceProfile, preset: Preset, pha
         arrays.update(projection_arrays(projection))
         entry["cobb_true_deg"] = float(phantom.true_cobb_deg())
         try:  # an unclear scan (e.g. at the initial 0.5 N) may show too few processes: say so, do not crash
-            cobb = recon.estimate_cobb(projection)
+            cobb = estimate_cobb(projection)
             entry["cobb_estimated_deg"] = float(cobb.angle_deg)
             arrays.update(cobb_x_m=cobb.x, cobb_y_m=cobb.y)
         except ValueError as err:
@@ -362,9 +365,15 @@ def scan_cached(out: Path, name: str, profile: ForceProfile, preset: Preset, pha
 
 
 # ---------------------------------------------------------------------------- the sweep
+RUN_THREADS = 1
+"""Torch threads per training run, sequential or in a worker: a run's numbers then do not depend on
+``--workers``. Measured (tiny sweep, 2026-12-16): two threads instead of one changed a CAPO run's final
+``P_c`` by 6e-4 relative after two updates (the detector's float sums in another order)."""
+
+
 def _init_worker() -> None:
-    """A sweep worker: one torch thread (the workers share the cores)."""
-    torch.set_num_threads(1)
+    """A sweep worker: :data:`RUN_THREADS` torch threads (the workers share the cores)."""
+    torch.set_num_threads(RUN_THREADS)
 
 
 def _train_job(cfg: TrainConfig) -> str | None:
@@ -374,9 +383,9 @@ def _train_job(cfg: TrainConfig) -> str | None:
 def train_all(preset: Preset, out: Path, workers: int = 1) -> list[dict[str, Any]]:
     """Every (seed, variant, location) run, seed-major so that a cut-short sweep has whole seeds.
 
-    ``workers > 1`` trains that many runs at once in spawned processes with one torch thread each
-    (the env steps in single-threaded Python, so two workers use two cores better than one); the
-    runs equal the sequential ones up to floating-point summation order.
+    ``workers > 1`` trains that many runs at once in spawned processes (the env steps in
+    single-threaded Python, so two workers use two cores better than one). Every run trains on
+    :data:`RUN_THREADS` torch threads either way, so the runs equal the sequential ones exactly.
     """
     from tqdm.auto import tqdm
 
@@ -386,9 +395,14 @@ def train_all(preset: Preset, out: Path, workers: int = 1) -> list[dict[str, Any
     bar = tqdm(total=len(jobs), desc=f"reproduce {preset.name}: runs", unit="run")
     if workers <= 1:
         stopped = []
-        for cfg in configs:
-            stopped.append(_train_job(cfg))
-            bar.update(1)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(RUN_THREADS)
+        try:
+            for cfg in configs:
+                stopped.append(_train_job(cfg))
+                bar.update(1)
+        finally:
+            torch.set_num_threads(threads)
     else:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor

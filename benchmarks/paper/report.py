@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from capo_rl.benchmarks.paper.results import runs_of
+from capo_rl.benchmarks.plotting import pyplot, save_png
 from capo_rl.envs.physics.control import DEFAULT_MAX_SETPOINT_N
 from capo_rl.envs.physics.phantom import KEY_LOCATIONS, Phantom
 
@@ -137,15 +138,6 @@ def check_claims(results: dict[str, Any]) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------- figures
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def padded(curves: list[list[float]]) -> np.ndarray:
     """Curves of unequal length (a stopped run is shorter) as rows of one array, NaN after each one's end.
 
@@ -163,7 +155,7 @@ FORCE_AXIS_N = (-1.0, DEFAULT_MAX_SETPOINT_N + 2.0)
 
 
 def _curve_figure(results: dict[str, Any], key: str, ylabel: str, path: Path, limit: float | None) -> None:
-    plt = _plt()
+    plt = pyplot()
     locations = [loc for loc in KEY_LOCATIONS if any(r["location"] == loc for r in results["runs"])]
     cols = min(3, len(locations))
     rows = math.ceil(len(locations) / cols)
@@ -193,9 +185,7 @@ def _curve_figure(results: dict[str, Any], key: str, ylabel: str, path: Path, li
         ax.set_xlabel("iteration")
     for ax in list(axes.flat)[len(locations):]:
         ax.axis("off")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_png(fig, path)
 
 
 def _scan_arrays(out: Path, name: str) -> dict[str, np.ndarray]:
@@ -204,7 +194,7 @@ def _scan_arrays(out: Path, name: str) -> dict[str, np.ndarray]:
 
 
 def _profile_figure(results: dict[str, Any], out: Path, path: Path) -> None:
-    plt = _plt()
+    plt = pyplot()
     limit = results["preset"]["force_limit"]
     final = results["scans"]["final"]
     phantom = Phantom()
@@ -225,9 +215,7 @@ def _profile_figure(results: dict[str, Any], out: Path, path: Path) -> None:
     ax.set_xticks([t for t, _ in ticks], [f"{lv}\n{t:.0f}" for t, lv in ticks], fontsize=7)
     ax.set_xlabel("along the back from S1 (mm), vertebral level")
     axes[0, 0].legend(fontsize=7, ncol=4, loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_png(fig, path)
 
 
 def _vpi_panel(ax, arrays: dict[str, np.ndarray], title: str, truth: Phantom | None = None) -> None:
@@ -244,7 +232,7 @@ def _vpi_panel(ax, arrays: dict[str, np.ndarray], title: str, truth: Phantom | N
 
 
 def _stages_figure(results: dict[str, Any], out: Path, path: Path) -> None:
-    plt = _plt()
+    plt = pyplot()
     stages = results["scans"]["stages"]
     cols = max(len(s) for s in stages.values())
     fig, axes = plt.subplots(len(stages), cols, figsize=(2.2 * cols, 5.5 * len(stages)), squeeze=False)
@@ -253,13 +241,11 @@ def _stages_figure(results: dict[str, Any], out: Path, path: Path) -> None:
             _vpi_panel(ax, _scan_arrays(out, entry["name"]),
                        f"{variant}, iteration {entry['iteration']}\nCNR {fmt(entry['clarity']['cnr'])}")
         row[0].set_ylabel("along the back (mm)", fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_png(fig, path)
 
 
 def _cobb_figure(results: dict[str, Any], out: Path, path: Path) -> None:
-    plt = _plt()
+    plt = pyplot()
     cobb = results["cobb"]
     fig, axes = plt.subplots(1, len(cobb), figsize=(2.6 * len(cobb), 6), squeeze=False)
     for ax, c in zip(axes[0], cobb, strict=False):
@@ -269,9 +255,7 @@ def _cobb_figure(results: dict[str, Any], out: Path, path: Path) -> None:
                    Phantom(phantom_seed=c["phantom_seed"]))
     axes[0, 0].legend(fontsize=6, loc="lower left")
     axes[0, 0].set_ylabel("along the back (mm)", fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_png(fig, path)
 
 
 def write_figures(results: dict[str, Any], out: Path) -> None:

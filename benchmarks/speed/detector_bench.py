@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from capo_rl.algos.detector_training import DetectorTrainConfig, evaluate
+from capo_rl.benchmarks.plotting import pyplot, save_png
 from capo_rl.envs.imaging.dataset import DatasetConfig, generate
 from capo_rl.envs.imaging.detector import decode, load_detector, make_detector
 from capo_rl.envs.imaging.scoring import SHIPPED_DETECTOR, DetectorScorer
@@ -78,11 +79,7 @@ def fig8(scorer: DetectorScorer, locations, seeds=FIG8_SEEDS, forces=FIG8_FORCES
 
 
 def plot_fig8(result: dict, path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for location, r in result.items():
         f = [row["force"] for row in r["rows"]]
@@ -97,10 +94,7 @@ def plot_fig8(result: dict, path: Path) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title("Fig. 8 reproduced: P_c vs force (mean, band = spread)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_png(fig, path, dpi=120)
 
 
 def inference_speed(sizes=("small", "paper"), repeats: int = 5) -> dict:
@@ -131,11 +125,7 @@ def env_rates(frames: int = 300) -> dict:
 
 def heatmap_examples(scorer: DetectorScorer, path: Path) -> Path:
     """Frames at 0.5 N and 5 N at a lumbar and a thoracic location, heatmap overlaid."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     sim = UltrasoundSim()
     fig, axes = plt.subplots(2, 2, figsize=(8, 8))
     for i, location in enumerate(FIG8_LOCATIONS):
@@ -158,11 +148,7 @@ def heatmap_examples(scorer: DetectorScorer, path: Path) -> Path:
             ax.set_title(f"{location}, {force:g} N: P_c = {float(conf[0]):.2f}", fontsize=10)
             ax.axis("off")
     axes[0, 0].legend(fontsize=8, loc="lower left")
-    fig.suptitle("Detector heatmaps at low and high force")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_png(fig, path, "Detector heatmaps at low and high force")
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -68,6 +68,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from capo_rl.benchmarks.plotting import pyplot, save_png
 from capo_rl.optim import InteriorPointSolver
 
 # ----------------------------------------------------------------------------- constants
@@ -757,6 +758,34 @@ def _fmt_e(value: float | None) -> str:
     return "-" if value is None or not math.isfinite(value) else f"{value:.1e}"
 
 
+def _cell_rows(cells: list[dict[str, Any]], names: list[str], solver_text: Callable[[str, dict[str, Any]], str],
+               extra: Callable[[dict[str, Any]], list[str]] | None = None) -> list[str]:
+    """Markdown rows of a per-cell table: ``d``, ``m``, then per solver in ``names`` ``solver_text(name, entry)``
+    (``skipped`` where it did not run), then the columns ``extra(cell)`` adds.
+
+    >>> cell = {"d": 1000, "m": 2, "solvers": {"a": {"status": "ran", "x": 1}, "b": {"status": "skipped"}}}
+    >>> _cell_rows([cell], ["a", "b"], lambda n, e: str(e["x"]), lambda c: ["-"])
+    ['| 1,000 | 2 | 1 | skipped | - |']
+    """
+    rows = []
+    for c in cells:
+        row = [f"{c['d']:,}", str(c["m"])]
+        row += ["skipped" if c["solvers"][n]["status"] == "skipped" else solver_text(n, c["solvers"][n]) for n in names]
+        row += extra(c) if extra is not None else []
+        rows.append("| " + " | ".join(row) + " |")
+    return rows
+
+
+def _exponent_table(exponents: dict[str, dict[str, float | None]], constraints: Sequence[int]) -> list[str]:
+    """A Markdown table of scaling exponents: a row per solver, a column per ``m`` (``-`` where not fitted)."""
+    lines = ["| solver | " + " | ".join(f"m={m}" for m in constraints) + " |", "|---|" + "---:|" * len(constraints)]
+    for n, per_m in exponents.items():
+        vals = [per_m.get(str(m)) for m in constraints]
+        lines.append(f"| {SOLVER_LABELS[n]} | " + " | ".join("-" if v is None or not math.isfinite(v)
+                                                           else f"{v:.2f}" for v in vals) + " |")
+    return lines
+
+
 def markdown_report(report: dict[str, Any]) -> str:
     """The ``optimizer_bench.md`` text: timing and accuracy tables, exponents, verdict, skips."""
     mach, cells = report["machine"], report["cells"]
@@ -779,30 +808,31 @@ def markdown_report(report: dict[str, Any]) -> str:
         "| d | m | " + " | ".join(SOLVER_LABELS[n] for n in names) + " | ours vs SLSQP | ours vs Clarabel |",
         "|---:|---:|" + "---:|" * (len(names) + 2),
     ]
-    skips: list[str] = []
-    for c in cells:
-        row = [f"{c['d']:,}", str(c["m"])]
-        for n in names:
-            e = c["solvers"][n]
-            if e["status"] == "skipped":
-                row.append("skipped")
-                skips.append(f"- d={c['d']:,}, m={c['m']}, {n}: {e['skip_reason']}")
-                continue
-            cell_txt = _fmt_ms(e["median_s"])
-            if n == CLARABEL and e.get("median_solver_s") is not None:
-                cell_txt += f" ({_fmt_ms(e['median_solver_s'])})"
-            if len(e["times_s"]) < report["config"]["repeats"]:
-                cell_txt += f" [n={len(e['times_s'])}]"
-            row.append(cell_txt)
-            if e.get("note"):
-                skips.append(f"- d={c['d']:,}, m={c['m']}, {n}: {e['note']}")
+    repeats = report["config"]["repeats"]
+
+    def timing(n: str, e: dict[str, Any]) -> str:
+        txt = _fmt_ms(e["median_s"])
+        if n == CLARABEL and e.get("median_solver_s") is not None:
+            txt += f" ({_fmt_ms(e['median_solver_s'])})"
+        return txt + (f" [n={len(e['times_s'])}]" if len(e["times_s"]) < repeats else "")
+
+    def speedups(c: dict[str, Any]) -> list[str]:
+        out = []
         for n in (SLSQP, CLARABEL):
             e = c["solvers"].get(n, {})
             txt = _fmt_x(e.get("speedup_vs_ours")) if e.get("status") == "ran" else "-"
             if n == CLARABEL and e.get("status") == "ran":
                 txt += f" ({_fmt_x(e.get('speedup_solver_only_vs_ours'))})"
-            row.append(txt)
-        lines.append("| " + " | ".join(row) + " |")
+            out.append(txt)
+        return out
+
+    def accuracy(n: str, e: dict[str, Any]) -> str:
+        flag = "" if e["all_success"] else " !"
+        return f"{_fmt_e(e['max_objective_gap'])} / {_fmt_e(e['max_violation'])}{flag}"
+
+    lines += _cell_rows(cells, names, timing, speedups)
+    skips = [f"- d={c['d']:,}, m={c['m']}, {n}: {e['skip_reason'] if e['status'] == 'skipped' else e['note']}"
+             for c in cells for n in names for e in (c["solvers"][n],) if e["status"] == "skipped" or e.get("note")]
     lines += [
         "",
         "## Accuracy",
@@ -814,30 +844,12 @@ def markdown_report(report: dict[str, Any]) -> str:
         "| d | m | " + " | ".join(SOLVER_LABELS[n] for n in names) + " |",
         "|---:|---:|" + "---:|" * len(names),
     ]
-    for c in cells:
-        row = [f"{c['d']:,}", str(c["m"])]
-        for n in names:
-            e = c["solvers"][n]
-            if e["status"] == "skipped":
-                row.append("skipped")
-                continue
-            flag = "" if e["all_success"] else " !"
-            row.append(f"{_fmt_e(e['max_objective_gap'])} / {_fmt_e(e['max_violation'])}{flag}")
-        lines.append("| " + " | ".join(row) + " |")
+    lines += _cell_rows(cells, names, accuracy)
+    constraints = report["config"]["constraints"]
     lines += ["", "## Scaling exponent p of median time ~ d^p (least squares on log-log)", "",
-              "| solver | " + " | ".join(f"m={m}" for m in report["config"]["constraints"]) + " |",
-              "|---|" + "---:|" * len(report["config"]["constraints"])]
-    for n, per_m in report["scaling_exponents"].items():
-        vals = [per_m.get(str(m)) for m in report["config"]["constraints"]]
-        lines.append(f"| {SOLVER_LABELS[n]} | " + " | ".join("-" if v is None or not math.isfinite(v)
-                                                           else f"{v:.2f}" for v in vals) + " |")
-    lines += ["", f"Over d >= {LARGE_DIM:,} only (where the O(d m) work, not the fixed per-iteration cost, dominates):",
-              "", "| solver | " + " | ".join(f"m={m}" for m in report["config"]["constraints"]) + " |",
-              "|---|" + "---:|" * len(report["config"]["constraints"])]
-    for n, per_m in report["scaling_exponents_large_d"].items():
-        vals = [per_m.get(str(m)) for m in report["config"]["constraints"]]
-        lines.append(f"| {SOLVER_LABELS[n]} | " + " | ".join("-" if v is None or not math.isfinite(v)
-                                                           else f"{v:.2f}" for v in vals) + " |")
+              *_exponent_table(report["scaling_exponents"], constraints),
+              "", f"Over d >= {LARGE_DIM:,} only (where the O(d m) work, not the fixed per-iteration cost, dominates):",
+              "", *_exponent_table(report["scaling_exponents_large_d"], constraints)]
     t = report["targets"]
     lines += ["", "## Targets", "",
               f"At d={t['d']:,}, m={t['m']}: >= {t['speedup_slsqp_required']:g}x faster than SLSQP and >= "
@@ -854,11 +866,7 @@ def markdown_report(report: dict[str, Any]) -> str:
 
 def plot_scaling(report: dict[str, Any], path: str | Path) -> None:
     """Log-log median solve time vs ``d``, one panel per ``m``, one line per solver."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     ms = report["config"]["constraints"]
     fig, axes = plt.subplots(1, len(ms), figsize=(4.5 * len(ms), 4), sharey=True, squeeze=False)
     for ax, m in zip(axes[0], ms, strict=True):
@@ -874,10 +882,7 @@ def plot_scaling(report: dict[str, Any], path: str | Path) -> None:
         ax.grid(True, which="both", alpha=0.3)
     axes[0][0].set_ylabel("median solve time (s)")
     axes[0][-1].legend(fontsize=8)
-    fig.suptitle("CAPO QP (paper eq. 20): solve time vs dimension")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_png(fig, path, "CAPO QP (paper eq. 20): solve time vs dimension", dpi=120)
 
 
 def write_outputs(report: dict[str, Any], out: str | Path) -> dict[str, Path]:

@@ -1,12 +1,15 @@
-"""The base of the policy-gradient losses: keys, the batch layout, ``g``, ``p_i`` and ``J_C``.
+"""The base of the policy-gradient losses: keys, the batch layout, ``g``, ``p_i``, ``J_C`` and the shared defaults.
+
+The constants every loss shares live here (:data:`PAPER_GAMMA`, :data:`PAPER_DELTA`, :data:`GAE_LAMBDA`,
+the critics' settings), so a loss module imports only this one and never another loss.
 
 Batches are laid out ``[I, T]`` (``I`` trajectories; TorchRL's ``split_trajectories`` layout with the
 ``("collector", "mask")`` of valid steps; a batch without it counts every step).
 
 Examples:
-    >>> from capo_rl.objectives.base import PolicyGradientLoss, cost_limits
-    >>> PolicyGradientLoss.default_keys().reward, cost_limits([1.0, 2.0]).tolist()
-    ('reward', [1.0, 2.0])
+    >>> from capo_rl.objectives.base import PAPER_GAMMA, PolicyGradientLoss, cost_limits
+    >>> PolicyGradientLoss.default_keys().reward, cost_limits([1.0, 2.0]).tolist(), PAPER_GAMMA
+    ('reward', [1.0, 2.0], 0.99)
 """
 
 from __future__ import annotations
@@ -28,6 +31,12 @@ from capo_rl.objectives.functional import (
     reward_to_go,
     score_function_surrogate,
 )
+
+PAPER_GAMMA = 0.99
+"""Discount of every loss's returns and costs; the paper does not state it for its T-step episodes (a common default)."""
+PAPER_DELTA = 0.05
+"""KL bound delta: CAPO's imitation bound of eq. 16-17 (paper Sec. VI-B) and the trust-region size of TRPO and CPO
+(Schulman et al. 2015, Sec. 8, used 0.01), so that the three are compared at one step size."""
 
 ESTIMATORS = ("return", "reward_to_go", "gae")
 """``return``: the paper's Psi = the whole discounted return (eq. 4); ``reward_to_go``: causality;

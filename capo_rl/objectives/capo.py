@@ -1,10 +1,10 @@
-"""CAPO (paper Algorithm 1) and vanilla policy gradient as TorchRL loss modules.
+"""CAPO (paper Algorithm 1) as a TorchRL loss module.
 
-Both read a batch laid out ``[I, T]`` (``I`` trajectories, TorchRL's ``split_trajectories``
+It reads a batch laid out ``[I, T]`` (``I`` trajectories, TorchRL's ``split_trajectories``
 layout with the ``("collector", "mask")`` of valid steps; a batch without it counts every step).
 ``forward`` only computes (score-function surrogates and detached diagnostics); the update is
-the explicit :meth:`CAPOLoss.step` / :meth:`PGLoss.step`, which changes the actor's parameters
-and returns the update's diagnostics.
+the explicit :meth:`CAPOLoss.step`, which changes the actor's parameters and returns the
+update's diagnostics. The paper's "vanilla RL" baseline is :class:`capo_rl.objectives.pg.PGLoss`.
 
 Sign convention (README, "Notation"): the paper minimizes ``J = E[sum gamma^t (1 - P_c)]``; we
 read ``("next", "reward") = P_c``, so ``g = grad J = -grad J_reward``.
@@ -39,14 +39,18 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 
-from capo_rl.objectives.base import GAE_LAMBDA, PolicyGradientLoss, cost_limits, detached_gaussian, positive_finite
+from capo_rl.objectives.base import (
+    GAE_LAMBDA,
+    PAPER_DELTA,
+    PAPER_GAMMA,
+    PolicyGradientLoss,
+    cost_limits,
+    detached_gaussian,
+    positive_finite,
+)
 from capo_rl.objectives.functional import assign_flat_params, fisher_vector_product, flat_params, mean_kl
 from capo_rl.optim import InteriorPointSolver, SolverStatus
 
-PAPER_DELTA = 0.05
-"""Imitation (KL) bound delta of eq. 16-17 (paper Sec. VI-B)."""
-PAPER_GAMMA = 0.99
-"""Discount; the paper does not state it for its T-step episodes (a common default)."""
 FISHER_FLOOR = 1e-12
 """``g^T F g`` below this means ``g`` is (numerically) zero: no step (eq. 17 guard)."""
 
@@ -166,34 +170,3 @@ class CAPOLoss(PolicyGradientLoss):
         out.set_non_tensor("solver_message", message)
         return out
 
-
-class PGLoss(PolicyGradientLoss):
-    """Vanilla policy gradient with a constant rate (the paper's "vanilla RL"): ``theta <- theta - lr g``.
-
-    Costs are read (and reported) but ignored by the update, as in the paper's baseline.
-    """
-
-    def __init__(self, actor_network: TensorDictModule, lr: float = 0.01, gamma: float = PAPER_GAMMA,
-                 estimator: str = "return", baseline: bool = False,
-                 value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
-                 gae_lambda: float = GAE_LAMBDA):
-        super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,
-                         cost_value_network=cost_value_network, gae_lambda=gae_lambda)
-        self.lr = positive_finite("lr", lr)
-
-    def step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """One vanilla gradient step; returns ``step_norm`` and ``cost_value``."""
-        params = self.params_list
-        theta_n = flat_params(params)
-        g, _, J_C, _, _ = self._gradients(tensordict)
-        self.fit_values(tensordict)  # after the gradient, which uses the old critics
-        theta = theta_n - self.lr * g
-        finite = bool(torch.isfinite(theta).all())
-        if finite:  # a constant rate can overflow the parameters: refuse that step, say so
-            assign_flat_params(params, theta)
-        out = TensorDict({"step_norm": torch.tensor(self.lr * float(g.norm()) if finite else 0.0),
-                          "cost_value": J_C.float()}, batch_size=[])
-        out.set_non_tensor("solver_status", "SOLVED" if finite else "NUMERICAL_ERROR")
-        out.set_non_tensor("solver_message", "gradient step taken" if finite else
-                           f"lr * g is not finite (|g| = {float(g.norm()):.3g}): no step taken")
-        return out

@@ -35,23 +35,14 @@ import enum
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 
-from capo_rl.objectives.base import GAE_LAMBDA, cost_limits, positive_finite
-from capo_rl.objectives.capo import PAPER_GAMMA
-from capo_rl.objectives.trust_region import (
-    CURVATURE_FLOOR,
-    DEFAULT_BACKTRACK_DECAY,
-    DEFAULT_BACKTRACK_STEPS,
-    DEFAULT_CG_ITERS,
-    DEFAULT_DAMPING,
-    DEFAULT_DELTA,
-    TrustRegionLoss,
-    natural_direction,
-)
+from capo_rl.objectives.base import cost_limits, positive_finite
+from capo_rl.objectives.trust_region import CURVATURE_FLOOR, DEFAULT_CG_ITERS, TrustRegionLoss, natural_direction
 from capo_rl.optim.cg import MatVec
 
 ZERO_COST_GRADIENT_FLOOR = 1e-8
@@ -208,27 +199,13 @@ class CPOLoss(TrustRegionLoss):
     Args:
         actor_network: a probabilistic actor with ``get_dist`` (e.g. :class:`GaussianPolicy`).
         cost_limit: ``d``, one number (the batch must carry one cost signal).
-        delta: KL trust-region size (default: CAPO's 0.05).
-        gamma: discount of returns and costs.
-        estimator: ``"return"``, ``"reward_to_go"`` or ``"gae"``.
-        baseline: subtract the batch-mean return and cost (variance reduction).
-        damping: Fisher damping, ``H = F + damping I``.
-        cg_iters: conjugate-gradient iterations.
-        backtrack_decay: line-search step decay.
-        backtrack_steps: line-search tries.
-        value_network, cost_value_network, gae_lambda: the critics and lambda of ``estimator="gae"``
-            (see :class:`~capo_rl.objectives.base.PolicyGradientLoss`); the critics are fitted after each step.
+        **options: the trust-region settings of :class:`~capo_rl.objectives.trust_region.TrustRegionLoss`,
+            by keyword (``delta``, ``gamma``, ``estimator``, ``baseline``, ``damping``, ``cg_iters``,
+            ``backtrack_decay``, ``backtrack_steps``, the critics of ``estimator="gae"``), with its defaults.
     """
 
-    def __init__(self, actor_network: TensorDictModule, cost_limit: float | Sequence[float],
-                 delta: float = DEFAULT_DELTA, gamma: float = PAPER_GAMMA, estimator: str = "return",
-                 baseline: bool = False, damping: float = DEFAULT_DAMPING, cg_iters: int = DEFAULT_CG_ITERS,
-                 backtrack_decay: float = DEFAULT_BACKTRACK_DECAY, backtrack_steps: int = DEFAULT_BACKTRACK_STEPS,
-                 value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
-                 gae_lambda: float = GAE_LAMBDA):
-        super().__init__(actor_network, gamma, estimator, baseline, delta, damping, cg_iters, backtrack_decay,
-                         backtrack_steps, value_network=value_network,
-                         cost_value_network=cost_value_network, gae_lambda=gae_lambda)
+    def __init__(self, actor_network: TensorDictModule, cost_limit: float | Sequence[float], **options: Any):
+        super().__init__(actor_network, **options)
         limits = cost_limits(cost_limit)
         if limits.numel() != 1:
             raise ValueError(f"cost_limit={cost_limit!r}: CPOLoss handles exactly one constraint")

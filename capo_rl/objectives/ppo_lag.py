@@ -41,7 +41,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 
-from capo_rl.objectives.base import GAE_LAMBDA, PolicyGradientLoss, cost_limits, positive_finite
+from capo_rl.objectives.base import GAE_LAMBDA, PAPER_GAMMA, PolicyGradientLoss, cost_limits, positive_finite
 from capo_rl.objectives.functional import discounted_returns
 
 CLIP_EPSILON = 0.2
@@ -63,8 +63,6 @@ with one damped overshoot, settling within ~1% of ``mu* = 1`` by 150 batches (10
 oscillates by +-0.3 after 100 batches."""
 MULTIPLIER_INIT = 0.0
 """Initial lambda (OmniSafe: 0.001; 0 is the unconstrained start)."""
-GAMMA = 0.99
-"""Discount of returns and costs (the same default as :class:`capo_rl.objectives.CAPOLoss`)."""
 
 
 class PPOLagLoss(PolicyGradientLoss):
@@ -103,7 +101,7 @@ class PPOLagLoss(PolicyGradientLoss):
     def __init__(self, actor_network: TensorDictModule, cost_limit: float | Sequence[float],
                  clip_epsilon: float = CLIP_EPSILON, epochs: int = PPO_EPOCHS, lr: float = PPO_LR,
                  multiplier_lr: float = MULTIPLIER_LR, multiplier_init: float | Sequence[float] = MULTIPLIER_INIT,
-                 gamma: float = GAMMA, estimator: str = "return", baseline: bool = False,
+                 gamma: float = PAPER_GAMMA, estimator: str = "return", baseline: bool = False,
                  value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
                  gae_lambda: float = GAE_LAMBDA):
         super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,

@@ -33,48 +33,17 @@ import math
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule
 
-from capo_rl.objectives.base import GAE_LAMBDA
-from capo_rl.objectives.capo import PAPER_GAMMA
-from capo_rl.objectives.trust_region import (
-    CURVATURE_FLOOR,
-    DEFAULT_BACKTRACK_DECAY,
-    DEFAULT_BACKTRACK_STEPS,
-    DEFAULT_CG_ITERS,
-    DEFAULT_DAMPING,
-    DEFAULT_DELTA,
-    TrustRegionLoss,
-    natural_direction,
-)
+from capo_rl.objectives.trust_region import CURVATURE_FLOOR, TrustRegionLoss, natural_direction
 
 
 class TRPOLoss(TrustRegionLoss):
     """Trust-region policy optimization (Schulman et al. 2015), reward only.
 
-    Args:
-        actor_network: a probabilistic actor with ``get_dist`` (e.g. :class:`GaussianPolicy`).
-        delta: KL trust-region size (default: CAPO's 0.05).
-        gamma: discount of returns and costs.
-        estimator: ``"return"``, ``"reward_to_go"`` or ``"gae"``.
-        baseline: subtract the batch-mean return (variance reduction).
-        damping: Fisher damping, ``H = F + damping I``.
-        cg_iters: conjugate-gradient iterations.
-        backtrack_decay: line-search step decay.
-        backtrack_steps: line-search tries.
-        value_network, cost_value_network, gae_lambda: the critics and lambda of ``estimator="gae"``
-            (see :class:`~capo_rl.objectives.base.PolicyGradientLoss`); the critics are fitted after each step.
+    Its constructor is :class:`~capo_rl.objectives.trust_region.TrustRegionLoss`'s, unchanged: the actor,
+    then ``delta``, ``gamma``, ``estimator``, ``baseline``, ``damping``, ``cg_iters``, ``backtrack_decay``,
+    ``backtrack_steps`` and the critics of ``estimator="gae"``, each with its default there.
     """
-
-    def __init__(self, actor_network: TensorDictModule, delta: float = DEFAULT_DELTA, gamma: float = PAPER_GAMMA,
-                 estimator: str = "return", baseline: bool = False, damping: float = DEFAULT_DAMPING,
-                 cg_iters: int = DEFAULT_CG_ITERS, backtrack_decay: float = DEFAULT_BACKTRACK_DECAY,
-                 backtrack_steps: int = DEFAULT_BACKTRACK_STEPS,
-                 value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
-                 gae_lambda: float = GAE_LAMBDA):
-        super().__init__(actor_network, gamma, estimator, baseline, delta, damping, cg_iters, backtrack_decay,
-                         backtrack_steps, value_network=value_network,
-                         cost_value_network=cost_value_network, gae_lambda=gae_lambda)
 
     def step(self, tensordict: TensorDictBase) -> TensorDictBase:
         """One TRPO update of the actor's parameters from a batch; returns its diagnostics.

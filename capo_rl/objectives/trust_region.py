@@ -31,14 +31,18 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 
-from capo_rl.objectives.base import GAE_LAMBDA, PolicyGradientLoss, detached_gaussian, positive_finite
+from capo_rl.objectives.base import (
+    GAE_LAMBDA,
+    PAPER_DELTA,
+    PAPER_GAMMA,
+    PolicyGradientLoss,
+    detached_gaussian,
+    positive_finite,
+)
 from capo_rl.objectives.functional import assign_flat_params, fisher_vector_product, flat_params, mean_kl
 from capo_rl.optim import conjugate_gradient
 from capo_rl.optim.cg import CGResult, MatVec
 
-DEFAULT_DELTA = 0.05
-"""KL trust-region size; the same as CAPO's ``PAPER_DELTA`` (paper Sec. VI-B) so the three are compared at
-one step size (Schulman et al. 2015, Sec. 8, used 0.01)."""
 DEFAULT_DAMPING = 0.1
 """Damping of the Fisher-vector products, ``H = F + damping I`` (Schulman et al. 2015, App. C; also the
 reference code of Achiam et al. 2017)."""
@@ -127,13 +131,16 @@ class _TrustRegionBatch:
 class TrustRegionLoss(PolicyGradientLoss):
     """A :class:`PolicyGradientLoss` with the damped-Fisher solve and the KL line search (TRPO, CPO).
 
+    Its constructor is the one TRPO uses as it is and CPO extends with its ``cost_limit``, so the
+    trust-region settings, their defaults and their checks are written once, here.
+
     Args:
         actor_network: a probabilistic actor with ``get_dist`` (a (squashed) Gaussian policy).
+        delta: KL trust-region size (default: CAPO's :data:`~capo_rl.objectives.base.PAPER_DELTA`).
         gamma: discount of returns and costs.
         estimator: ``"return"``, ``"reward_to_go"`` or ``"gae"``.
-        baseline: subtract the batch-mean return (variance reduction).
-        delta: KL trust-region size.
-        damping: ``H = F + damping I``.
+        baseline: subtract the batch-mean return (and cost) (variance reduction).
+        damping: Fisher damping, ``H = F + damping I``.
         cg_iters: conjugate-gradient iterations.
         backtrack_decay: line-search step decay, in ``(0, 1)``.
         backtrack_steps: line-search tries, ``>= 1``.
@@ -141,8 +148,10 @@ class TrustRegionLoss(PolicyGradientLoss):
             (see :class:`~capo_rl.objectives.base.PolicyGradientLoss`); the critics are fitted after each step.
     """
 
-    def __init__(self, actor_network: TensorDictModule, gamma: float, estimator: str, baseline: bool,
-                 delta: float, damping: float, cg_iters: int, backtrack_decay: float, backtrack_steps: int,
+    def __init__(self, actor_network: TensorDictModule, delta: float = PAPER_DELTA, gamma: float = PAPER_GAMMA,
+                 estimator: str = "return", baseline: bool = False, damping: float = DEFAULT_DAMPING,
+                 cg_iters: int = DEFAULT_CG_ITERS, backtrack_decay: float = DEFAULT_BACKTRACK_DECAY,
+                 backtrack_steps: int = DEFAULT_BACKTRACK_STEPS,
                  value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
                  gae_lambda: float = GAE_LAMBDA):
         super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,

@@ -23,10 +23,9 @@ al., Ultrasound Med. Biol. 2015; Zheng et al., Scoliosis 2016):
    and over soft tissue (ground truth from the phantom's rigid bone height field), each relative to
    the tissue of nearby rows, and the share of the scanned area lost to contact dropouts (columns
    without a skin echo).
-4. ``estimate_cobb``: the spine's lateral centre per row from the spinous-process echo, a smooth
-   curve through those centres, coronal tilts ``atan(dx/dy)`` along it and the Cobb angle as the
-   largest difference of tilts (``Phantom.true_cobb_deg``'s definition).
-5. ``save_figure`` / ``save_stages_figure``: PNGs of one projection, or several side by side.
+
+The projection's other readers live beside this module: the Cobb angle in ``envs/analysis/cobb.py``
+(``estimate_cobb``), the PNG figures in ``benchmarks/paper/figures.py`` (matplotlib is the bench extra).
 
 Measured on whole S1-T1 scans (4042 frames of 128 x 128; compounding ~4 s on one core): at a constant
 8 N, Cobb angles within 1 degree of the truth for the nominal phantom and variants 1-3 (12-40 degrees),
@@ -45,9 +44,8 @@ Examples:
     >>> proj = project(vol)
     >>> bool(np.all(np.isfinite(proj.mean[proj.visited])))
     True
-    >>> est = estimate_cobb(proj)
-    >>> round(est.angle_deg, 1), round(ph.true_cobb_deg(), 1)
-    (19.9, 20.0)
+    >>> proj.reference, round(float(np.nanmedian(proj.reference_depth)), 4)  # the synthetic tips lie 12 mm deep
+    ('bone', 0.012)
 """
 
 from __future__ import annotations
@@ -55,13 +53,13 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
+import mujoco
 import numpy as np
 
 from capo_rl.envs.entities.probe import APERTURE_M, IMAGING_DEPTH_M
-from capo_rl.envs.imaging.bmode import AXIAL_PSF_SIGMA_M, DYNAMIC_RANGE_DB, LATERAL_PSF_SIGMA_M, SKIN_THICKNESS_M
-from capo_rl.envs.physics.phantom import LUMBAR_SEGMENT_M, LUMBAR_SHAPE, NO_BONE, THORACIC_SEGMENT_M, THORACIC_SHAPE, Phantom
+from capo_rl.envs.imaging.bmode import AXIAL_PSF_SIGMA_M, DYNAMIC_RANGE_DB, SKIN_THICKNESS_M
+from capo_rl.envs.physics.phantom import NO_BONE, THORACIC_SEGMENT_M, THORACIC_SHAPE, Phantom
 
 # ----- compounding --------------------------------------------------------------------------------
 DEFAULT_SPACING_M = (0.5e-3, 0.5e-3, 0.5e-3)
@@ -113,44 +111,16 @@ ECHO_TAIL_M = 3.0 * AXIAL_PSF_SIGMA_M
 """Bone within this (0.9 mm) below the band leaks its echo's axial tail into it: such columns count as
 neither bone nor soft tissue."""
 
-# ----- centreline and Cobb angle ------------------------------------------------------------------
-ROW_WINDOW_M = 3.0 * LATERAL_PSF_SIGMA_M + 4.0e-3
-"""Half-width of the window around a row's brightest column whose centroid gives the row's centre: the
-spinous-process crest (radius 3-4 mm) and the beam's lateral spread (3 sigmas)."""
-ROW_BACKGROUND_M = 2.0 * LUMBAR_SHAPE.process_radius
-"""The tissue level along a row is its Gaussian mean over this scale (8 mm): twice the widest
-spinous-process crest's radius, so the echo stands out of it, and short enough to follow the fall of
-coupling towards the aperture's edges under a light touch (0.5 N)."""
-ROW_SMOOTHING_M = LATERAL_PSF_SIGMA_M
-"""A row is smoothed laterally by a Gaussian of the beam's width before its peak is picked (speckle)."""
-ROW_MIN_SNR = 4.0
-"""A row counts when its smoothed peak stands this many robust standard deviations (1.4826 x the median
-absolute deviation) of the smoothed row above its median: the largest of a 40 mm row's ~40 independent
-beam-width samples of tissue passes 4 sigmas with a chance of ~1e-3."""
-MAD_TO_STD = 1.4826
-"""Standard deviation over median absolute deviation, for Gaussian data."""
-SMOOTHING_LENGTH_M = LUMBAR_SEGMENT_M - LUMBAR_SHAPE.process_length
-"""Bandwidth of the centreline's smoothing spline: the longest gap between two spinous processes
-(lumbar: 36 mm segment - 22 mm process = 14 mm), so every smoothing window reaches a process's echo;
-a curve's tilt changes over its half-width (60-100 mm), far slower."""
-OUTLIER_SIGMAS = 4.0
-"""Rows further than this many robust sigmas from the fitted centreline are dropped, and it is refitted."""
-OUTLIER_FLOOR_M = LATERAL_PSF_SIGMA_M
-"""... but never for lying within the beam's width of it (a clean fit's MAD can be tiny)."""
-OUTLIER_PASSES = 3
-"""Fits at most (each pass drops the outliers of the last)."""
-MIN_ROWS = 8
-"""Rows with an echo a centreline fit needs (the smoothing spline needs 5; a few more for the MAD)."""
-TILT_SAMPLES = 2001
-"""Samples of the fitted centreline over the rows used (0.25 mm apart on a full scan)."""
-
 
 # ===== compounding ===================================================================================
 def quaternion_matrix(quaternion) -> np.ndarray:
     """Rotation matrices ``(..., 3, 3)`` of unit quaternions ``(..., 4)`` given as ``w, x, y, z``.
 
-    MuJoCo's convention (``mju_mat2Quat``), so ``quaternion_matrix(frame.probe_quaternion)`` is the lens
-    matrix: column 0 the aperture (image columns), column 2 the beam (image rows).
+    MuJoCo's ``mju_quat2Mat`` per quaternion, after a check that each is a unit one: the inverse of the
+    ``mju_mat2Quat`` that made ``frame.probe_quaternion``, so ``quaternion_matrix(frame.probe_quaternion)`` is
+    the lens matrix: column 0 the aperture (image columns), column 2 the beam (image rows). (dm_control's
+    ``transformations.quat_to_mat`` rescales by ``sqrt(2 / |q|^2)`` and so misses even an exact unit
+    quaternion by ~4e-16, which moves frames that lie on voxel boundaries, as a synthetic scan's do.)
 
     >>> quaternion_matrix([0.0, 1.0, 0.0, 0.0]).tolist()  # the probe pointing down: beam = -z
     [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]
@@ -161,12 +131,11 @@ def quaternion_matrix(quaternion) -> np.ndarray:
     norm = np.linalg.norm(q, axis=-1, keepdims=True)
     if not np.all(np.isfinite(norm) & (norm > 0.5)):
         raise ValueError(f"quaternion norms in [{norm.min()}, {norm.max()}] must be ~1 (unit quaternions)")
-    w, x, y, z = np.moveaxis(q / norm, -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
-    ], axis=-2)
+    unit = (q / norm).reshape(-1, 4)
+    R = np.empty((unit.shape[0], 9))
+    for matrix, one in zip(R, unit, strict=True):
+        mujoco.mju_quat2Mat(matrix, one)
+    return R.reshape(q.shape[:-1] + (3, 3))
 
 
 @dataclass(frozen=True, eq=False)
@@ -588,124 +557,6 @@ def clarity(projection: Projection, phantom: Phantom, statistic: str = "mean") -
     return out
 
 
-# ===== centreline and Cobb angle ===================================================================
-@dataclass(frozen=True, eq=False)
-class CobbEstimate:
-    """The Cobb angle measured on a reconstruction, and the centreline it was measured on."""
-
-    angle_deg: float
-    """Largest difference of coronal tilts along the fitted centreline (degrees)."""
-    y: np.ndarray
-    """(TILT_SAMPLES,) where the fitted centreline is sampled (m), over ``y_range``."""
-    x: np.ndarray
-    """(TILT_SAMPLES,) the fitted centreline's lateral position there (m)."""
-    tilt_deg: np.ndarray
-    """(TILT_SAMPLES,) its coronal tilt ``atan(dx/dy)`` (degrees)."""
-    y_range: tuple[float, float]
-    """The first and last row the fit kept (m): its extent."""
-    rows_y: np.ndarray
-    """(n,) the rows whose centre was found (m)."""
-    rows_x: np.ndarray
-    """(n,) those centres (m)."""
-    inlier: np.ndarray
-    """(n,) bool: the rows the fit kept (the others lay too far from it)."""
-    end_y: tuple[float, float]
-    """Where the tilt is largest and smallest (m): the end vertebrae of the curve."""
-
-
-def row_centres(projection: Projection, statistic: str = "mean") -> tuple[np.ndarray, np.ndarray]:
-    """The spine's lateral centre in each row with a spinous-process echo: ``(y, x)`` of those rows (m).
-
-    Per row, over the columns scanned with contact (dropout columns count as unscanned: their darkness
-    would otherwise widen the tissue's spread): the excess over the local tissue level (a Gaussian mean
-    of ``ROW_BACKGROUND_M`` along the row, since coupling fades towards the aperture's edges), smoothed
-    by the beam's width (``ROW_SMOOTHING_M``; unscanned columns ignored), peaks at the echo; rows whose peak
-    does not stand ``ROW_MIN_SNR`` robust sigmas of the smoothed row above its median are skipped
-    (interspinous gaps, dropouts, rows without bone in the band). The centre is the centroid of the
-    unsmoothed excess within ``ROW_WINDOW_M`` of the peak.
-    """
-    from scipy.ndimage import gaussian_filter1d
-
-    image = projection.image(statistic).astype(float)
-    finite = np.isfinite(image) & ~(projection.skin_echo < DROPOUT_SKIN_ECHO)  # dropouts: no data, not tissue
-
-    def smooth_x(a: np.ndarray, sigma: float) -> np.ndarray:
-        """Normalized Gaussian smoothing along x: unscanned columns weigh nothing (NaN where they dominate)."""
-        def blur(b: np.ndarray) -> np.ndarray:
-            return gaussian_filter1d(b, sigma / projection.spacing[0], axis=1, mode="constant")
-        num, den = blur(np.where(finite, a, 0.0)), blur(finite.astype(float))
-        return np.where(den > 0.5, num / np.maximum(den, 1e-12), np.nan)
-
-    background = smooth_x(image, ROW_BACKGROUND_M)  # NaN beside wide unscanned gaps: no tissue level there
-    excess = np.where(finite & np.isfinite(background), image - background, 0.0)
-    smooth = smooth_x(excess, ROW_SMOOTHING_M)
-    covered = np.isfinite(smooth)
-    keep = covered.sum(axis=1) >= 3  # a median and a spread need a few columns
-    level = np.full(image.shape[0], np.nan)
-    spread = np.full(image.shape[0], np.nan)
-    level[keep] = np.nanmedian(smooth[keep], axis=1)
-    spread[keep] = MAD_TO_STD * np.nanmedian(np.abs(smooth[keep] - level[keep, None]), axis=1)
-    smooth = np.where(covered, smooth, -np.inf)
-    peak = smooth.argmax(axis=1)
-    height = smooth[np.arange(image.shape[0]), peak]
-    keep &= height - level > ROW_MIN_SNR * spread
-    near = np.abs(projection.x[None, :] - projection.x[peak][:, None]) <= ROW_WINDOW_M
-    mass = np.where(near, np.maximum(excess, 0.0), 0.0)
-    total = mass.sum(axis=1)
-    keep &= total > 0
-    centre = (mass * projection.x[None, :]).sum(axis=1) / np.maximum(total, 1e-12)
-    return projection.y[keep], centre[keep]
-
-
-def _fit_centreline(y: np.ndarray, x: np.ndarray, smoothing: float):
-    """A cubic smoothing spline ``x(y)`` of bandwidth ``smoothing`` through the row centres, refitted
-    without the rows further than ``OUTLIER_SIGMAS`` robust sigmas from it (up to ``OUTLIER_PASSES``).
-
-    The penalty ``lam * integral(x''^2)`` with ``lam = rho * smoothing^4`` (``rho`` rows per metre) makes
-    the spline a kernel smoother of that bandwidth (Silverman, Ann. Stat. 1984), whatever the row pitch.
-    Returns the spline and the rows it kept.
-    """
-    from scipy.interpolate import make_smoothing_spline
-
-    def fit(y: np.ndarray, x: np.ndarray):
-        return make_smoothing_spline(y, x, lam=y.size / (y[-1] - y[0]) * smoothing ** 4)
-
-    spline = fit(y, x)
-    for _ in range(OUTLIER_PASSES - 1):
-        residual = np.abs(x - spline(y))
-        keep = residual <= max(OUTLIER_SIGMAS * MAD_TO_STD * float(np.median(residual)), OUTLIER_FLOOR_M)
-        if keep.all() or keep.sum() < MIN_ROWS:
-            break
-        y, x = y[keep], x[keep]
-        spline = fit(y, x)
-    return spline, y
-
-
-def estimate_cobb(projection: Projection, statistic: str = "mean", smoothing: float = SMOOTHING_LENGTH_M) -> CobbEstimate:
-    """The Cobb angle from a reconstruction: centres per row, a smooth centreline, the spread of its tilts.
-
-    ``row_centres`` gives the spine's centre on each row with a spinous-process echo; a cubic smoothing
-    spline of bandwidth ``smoothing`` runs through them (robust to odd rows: ``_fit_centreline``); its
-    tilts ``atan(dx/dy)``, sampled over the rows' extent, give ``Cobb = max tilt - min tilt``, the
-    definition of ``Phantom.true_cobb_deg``. To measure a whole curve the scan must span both its end
-    vertebrae (``end_y`` says where the extreme tilts were found).
-    """
-    if not (math.isfinite(smoothing) and smoothing > 0):
-        raise ValueError(f"smoothing={smoothing!r} must be a positive length (m)")
-    y, x = row_centres(projection, statistic)
-    span = float(y[-1] - y[0]) if y.size else 0.0
-    if y.size < MIN_ROWS or span < 2 * smoothing:
-        raise ValueError(f"only {y.size} rows over {1e3 * span:.1f} mm show a spinous-process echo: a Cobb angle needs "
-                         f"{MIN_ROWS} or more over at least 2 x smoothing = {2e3 * smoothing:.0f} mm")
-    spline, kept = _fit_centreline(y, x, smoothing)
-    ys = np.linspace(kept[0], kept[-1], TILT_SAMPLES)
-    tilt = np.degrees(np.arctan(spline.derivative()(ys)))
-    inlier = np.isin(y, kept)
-    return CobbEstimate(angle_deg=float(tilt.max() - tilt.min()), y=ys, x=spline(ys), tilt_deg=tilt,
-                        y_range=(float(kept[0]), float(kept[-1])), rows_y=y, rows_x=x, inlier=inlier,
-                        end_y=(float(ys[tilt.argmax()]), float(ys[tilt.argmin()])))
-
-
 # ===== a synthetic scan (doctests, tests) =========================================================
 SYNTHETIC_LENS_Z_M = 0.15
 """Lens height of a synthetic scan (about the phantom's back, ``PhantomConfig.back_height_m``)."""
@@ -747,90 +598,3 @@ def synthetic_record(centreline: Callable, y0: float, y1: float, step: float = 1
     return {"image": np.clip(image, 0.0, 1.0).astype(np.float32),
             "probe_position": np.stack([lens_x, y, np.full(y.size, SYNTHETIC_LENS_Z_M)], axis=1),
             "probe_quaternion": np.tile([0.0, 1.0, 0.0, 0.0], (y.size, 1))}  # beam straight down
-
-
-# ===== figures =====================================================================================
-def _pyplot():
-    """matplotlib's pyplot on the file-only Agg backend (the bench extra)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _extent_mm(projection: Projection) -> list[float]:
-    """[left, right, bottom, top] of the image's pixels, mm."""
-    dx, dy = projection.spacing
-    return [1e3 * (projection.x[0] - dx / 2), 1e3 * (projection.x[-1] + dx / 2),
-            1e3 * (projection.y[0] - dy / 2), 1e3 * (projection.y[-1] + dy / 2)]
-
-
-def _draw(ax, projection: Projection, statistic: str, estimate: CobbEstimate | None, truth: Callable | None,
-          label: str, limits: list[float]) -> None:
-    image = projection.image(statistic)
-    mm = 1e3
-    extent = _extent_mm(projection)
-    ax.set_facecolor("#3a2a4a")  # unscanned columns (NaN) show in this colour, not as black tissue
-    ax.imshow(np.ma.masked_invalid(image), cmap="gray", vmin=0.0, vmax=1.0, origin="lower", extent=extent,
-              interpolation="nearest")
-    if truth is not None:
-        ax.plot(np.asarray(truth(projection.y)) * mm, projection.y * mm, "c--", lw=1.0, label="true centreline")
-    if estimate is not None:
-        ax.plot(estimate.x * mm, estimate.y * mm, "r-", lw=1.0, label=f"estimate: Cobb {estimate.angle_deg:.1f} deg")
-        ax.legend(loc="upper right", fontsize=7)
-    ax.set_title(label, fontsize=9)
-    ax.set_xlabel("lateral x (mm)")
-    ax.set_ylabel("along the back y (mm from S1)")
-    ax.set_xlim(limits[0], limits[1])
-    ax.set_ylim(limits[2], limits[3])
-    ax.set_aspect("equal")
-
-
-def save_figure(projection: Projection, path: str | Path, title: str = "", statistic: str = "mean",
-                estimate: CobbEstimate | None = None, truth: Callable | None = None) -> Path:
-    """A PNG of the coronal VPI image: x lateral (mm), y along the back (mm); the estimated centreline
-    (red) if ``estimate`` is given, the true one (``truth``, e.g. ``phantom.centreline``; dashed) if given."""
-    plt = _pyplot()
-    limits = _extent_mm(projection)
-    fig, ax = plt.subplots(figsize=_panel_inches(limits))
-    band = f"band {projection.band[0] * 1e3:+.1f}..{projection.band[1] * 1e3:+.1f} mm ({projection.reference}), {statistic}"
-    _draw(ax, projection, statistic, estimate, truth, band, limits)
-    return _save(fig, Path(path), title or "VPI coronal reconstruction")
-
-
-def save_stages_figure(projections: Sequence[Projection], labels: Sequence[str], path: str | Path, title: str = "",
-                       statistic: str = "mean", estimates: Sequence[CobbEstimate | None] | None = None,
-                       truth: Callable | None = None) -> Path:
-    """Several projections side by side in one PNG (e.g. the reconstruction at stages of learning)."""
-    if len(projections) == 0 or len(labels) != len(projections):
-        raise ValueError(f"got {len(projections)} projections and {len(labels)} labels: give one label each, at least one")
-    if estimates is not None and len(estimates) != len(projections):
-        raise ValueError(f"got {len(estimates)} estimates for {len(projections)} projections: give one each (or None)")
-    plt = _pyplot()
-    extents = np.array([_extent_mm(p) for p in projections])
-    limits = [extents[:, 0].min(), extents[:, 1].max(), extents[:, 2].min(), extents[:, 3].max()]
-    width, height = _panel_inches(limits)
-    fig, axes = plt.subplots(1, len(projections), figsize=(width * len(projections), height), squeeze=False)
-    for i, (ax, p, label) in enumerate(zip(axes[0], projections, labels, strict=True)):
-        _draw(ax, p, statistic, None if estimates is None else estimates[i], truth, label, limits)
-        if i:
-            ax.set_ylabel("")
-    return _save(fig, Path(path), title or "VPI coronal reconstructions")
-
-
-def _panel_inches(limits: list[float]) -> tuple[float, float]:
-    """Figure inches for one panel of ``limits`` (mm) at equal aspect: ~9 in tall for a whole back."""
-    x_mm, y_mm = limits[1] - limits[0], limits[3] - limits[2]
-    image_h = 1.5 + 6.5 * min(1.0, y_mm / 250.0)
-    return max(2.8, 1.4 + image_h * x_mm / max(y_mm, 1e-9)), image_h + 1.4
-
-
-def _save(fig, path: Path, title: str) -> Path:
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    _pyplot().close(fig)
-    return path

@@ -102,6 +102,6 @@ def build_scene(phantom: Phantom) -> tuple[Arena, Scene]:
     arena.attach(body).pos = PHANTOM_ORIGIN
     arm, sensor, probe = XArm6(), FTSensor(), Probe()
     sensor.attach_tool(probe, probe.mount)
-    arm.attach(sensor, attach_site=arm.flange)
+    arm.attach(sensor, attach_site=arm.attachment_site)
     arena.attach(arm)
     return arena, Scene(arm=arm, sensor=sensor, probe=probe, phantom_body=body, phantom=phantom)

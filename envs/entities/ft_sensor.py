@@ -29,7 +29,7 @@ import numpy as np
 from dm_control import composer
 from dm_control.composer.observation import observable
 
-from capo_rl.envs.entities.base import FileEntity
+from capo_rl.envs.entities.base import Element, FileEntity
 from capo_rl.envs.physics.control import cross3
 
 ASSET = Path(__file__).parent / "assets" / "ft_sensor.xml"
@@ -57,23 +57,17 @@ class FTSensorObservables(composer.Observables):
 class FTSensor(FileEntity):
     """Sensor housing with a ``tool`` site; ``attach_tool`` mounts a probe and adds the MuJoCo sensors."""
 
-    def _build_observables(self):
-        return FTSensorObservables(self)
-
     ASSET = ASSET
+    OBSERVABLES = FTSensorObservables
+    tool = Element("site", "tool", "Tool-side mounting face of the sensor.")
 
-    def _find_elements(self):
-        self._tool = self._mjcf_root.find("site", "tool")
+    def _build(self, name: str | None = None) -> None:
+        super()._build(name)
         self._force = self._torque = None
-
-    @property
-    def tool(self):
-        """Tool-side mounting face of the sensor."""
-        return self._tool
 
     def attach_tool(self, tool: composer.Entity, mount_site) -> None:
         """Attach ``tool`` at the sensor's tool face and measure at ``mount_site`` (a site of the tool's body)."""
-        self.attach(tool, attach_site=self._tool)
+        self.attach(tool, attach_site=self.tool)
         self._force = self._mjcf_root.sensor.add("force", name="ft_force", site=mount_site)
         self._torque = self._mjcf_root.sensor.add("torque", name="ft_torque", site=mount_site)
 

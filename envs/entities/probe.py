@@ -17,9 +17,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from dm_control import composer
-from dm_control.composer.observation import observable
 
-from capo_rl.envs.entities.base import FileEntity
+from capo_rl.envs.entities.base import Element, FileEntity, MJCFObservable
 
 ASSET = Path(__file__).parent / "assets" / "probe.xml"
 
@@ -46,39 +45,15 @@ PROBE_MASS_KG = 0.1201
 class ProbeObservables(composer.Observables):
     """The lens pose (world frame): its centre and its orientation matrix (columns: aperture, elevation, beam)."""
 
-    @composer.observable
-    def face_position(self):
-        return observable.MJCFFeature("xpos", self._entity.face)
-
-    @composer.observable
-    def face_orientation(self):
-        return observable.MJCFFeature("xmat", self._entity.face)
+    face_position = MJCFObservable("xpos", "face")
+    face_orientation = MJCFObservable("xmat", "face")
 
 
 class Probe(FileEntity):
     """The probe: ``mount`` site (sensor side) and ``face`` site (lens centre; z = beam, x = aperture)."""
 
-    def _build_observables(self):
-        return ProbeObservables(self)
-
     ASSET = ASSET
-
-    def _find_elements(self):
-        self._body = self._mjcf_root.find("body", "probe")
-        self._mount = self._mjcf_root.find("site", "mount")
-        self._face = self._mjcf_root.find("site", "face")
-
-    @property
-    def body(self):
-        """The probe's rigid body (where the tissue force is applied)."""
-        return self._body
-
-    @property
-    def mount(self):
-        """Where the probe meets the F/T sensor; the force/torque sensors sit here."""
-        return self._mount
-
-    @property
-    def face(self):
-        """Lens centre: z is the beam axis into the tissue, x the aperture's lateral axis."""
-        return self._face
+    OBSERVABLES = ProbeObservables
+    body = Element("body", "probe", "The probe's rigid body (where the tissue force is applied).")
+    mount = Element("site", "mount", "Where the probe meets the F/T sensor; the force/torque sensors sit here.")
+    face = Element("site", "face", "Lens centre: z is the beam axis into the tissue, x the aperture's lateral axis.")

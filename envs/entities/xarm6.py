@@ -1,6 +1,7 @@
 """The UFACTORY xArm6 as a dm_control composer entity (MJCF in ``assets/xarm6.xml``).
 
-Kinematics from the vendor's published model (xarm_description URDF; DESIGN.md section 6):
+Kinematics from the vendor's published model (UFACTORY's xarm_description URDF, ``xarm6.urdf.xacro``;
+the values are listed in docs/facts.md, "Robot"):
 six revolute joints, each turning about its own z axis, with the joint origins below.
 
 Examples:
@@ -8,6 +9,9 @@ Examples:
     >>> arm = XArm6()
     >>> [j.name for j in arm.joints], arm.flange.name
     (['joint1', 'joint2', 'joint3', 'joint4', 'joint5', 'joint6'], 'flange')
+    >>> from dm_control.entities.manipulators.base import RobotArm
+    >>> isinstance(arm, RobotArm), arm.attachment_site is arm.flange, len(arm.actuators)
+    (True, True, 6)
 """
 
 from __future__ import annotations
@@ -17,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 from dm_control import composer
-from dm_control.composer.observation import observable
+from dm_control.entities.manipulators.base import RobotArm
 
-from capo_rl.envs.entities.base import FileEntity
+from capo_rl.envs.entities.base import Element, FileEntity, MJCFObservable
 
 ASSET = Path(__file__).parent / "assets" / "xarm6.xml"
 
@@ -75,45 +79,24 @@ def _origin(xyz, rpy) -> np.ndarray:
 
 
 class XArm6Observables(composer.Observables):
-    """Joint positions and velocities, and the flange pose."""
+    """Joint positions and velocities, and the flange position."""
 
-    @composer.observable
-    def joint_positions(self):
-        return observable.MJCFFeature("qpos", self._entity.joints)
-
-    @composer.observable
-    def joint_velocities(self):
-        return observable.MJCFFeature("qvel", self._entity.joints)
-
-    @composer.observable
-    def flange_position(self):
-        return observable.MJCFFeature("xpos", self._entity.flange)
+    joint_positions = MJCFObservable("qpos", "joints")
+    joint_velocities = MJCFObservable("qvel", "joints")
+    flange_position = MJCFObservable("xpos", "flange")
 
 
-class XArm6(FileEntity):
-    """The arm: six hinge joints, six torque motors (efforts as ctrlrange), a ``flange`` site."""
-
-    def _build_observables(self):
-        return XArm6Observables(self)
+class XArm6(FileEntity, RobotArm):
+    """The arm, a dm_control ``RobotArm``: six hinge joints, six torque motors (efforts as ctrlrange), and the
+    ``flange`` site, its wrist and attachment site (the F/T sensor and probe mount there)."""
 
     ASSET = ASSET
-
-    def _find_elements(self):
-        self._joints = tuple(self._mjcf_root.find("joint", n) for n in JOINT_NAMES)
-        self._actuators = tuple(self._mjcf_root.find("actuator", n) for n in JOINT_NAMES)
-        self._flange = self._mjcf_root.find("site", "flange")
-
-    @property
-    def joints(self) -> tuple:
-        """The six joints, base to flange."""
-        return self._joints
+    OBSERVABLES = XArm6Observables
+    joints = Element("joint", JOINT_NAMES, "The six joints, base to flange.")
+    actuators = Element("actuator", JOINT_NAMES, "The six torque motors.")
+    flange = Element("site", "flange", "The tool flange site (the F/T sensor and probe mount here).")
 
     @property
-    def actuators(self) -> tuple:
-        """The six torque motors."""
-        return self._actuators
-
-    @property
-    def flange(self):
-        """The tool flange site (the F/T sensor and probe mount here)."""
-        return self._flange
+    def wrist_site(self):
+        """``RobotArm``'s wrist site, and so its ``attachment_site``: the flange."""
+        return self.flange

@@ -174,13 +174,6 @@ def test_module_env_id_trains(tmp_path):
     assert summary["iterations"] == 2 and all(r["episode_length_mean"] <= TINY_HORIZON for r in rows)
 
 
-def test_unavailable_algorithm_names_it(tmp_path, monkeypatch):
-    monkeypatch.setitem(trainer.LOSS_REGISTRY, "cpo", ("capo_rl.objectives.not_written_yet", "CPOLoss"))
-    with pytest.raises(trainer.AlgorithmUnavailableError, match="algorithm 'cpo' is not available") as err:
-        train(_cfg("cpo", tmp_path))
-    assert "\n" not in str(err.value) and not (tmp_path / "cpo").exists()
-
-
 # ---------------------------------------------------------------------------- CLI
 def test_cli_train(tmp_path, capsys):
     out = tmp_path / "cli"

@@ -188,7 +188,7 @@ def test_composer_scan_terminates_at_the_end_with_discount_zero_and_records_ever
     while not ts.last():
         ts = env.step(np.array([3.0]))
         steps += 1
-    assert ts.discount == 0.0 and steps in (10, 11)  # 1.2 mm at 3 mm/s: 0.4 s, 10 frames of 40 ms (11 if rounding leaves it short)
+    assert ts.discount == 0.0 and steps in (10, 11)  # 1.2 mm at 3 mm/s: 0.4 s = 10 frames of 40 ms (11 if rounding falls short)
     record = env.task.scan_record()
     assert record["image"].shape == (steps, *SMALL)
     np.testing.assert_allclose(record["location"][-1], ts.observation["location"][0], atol=1e-6)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from dm_control import mjcf
+from dm_control.entities.manipulators.base import RobotArm
 
 from capo_rl.envs.entities.xarm6 import JOINT_EFFORTS, JOINT_LIMITS, XArm6, urdf_forward_kinematics
 
@@ -37,3 +38,24 @@ def test_limits_and_efforts_are_the_vendor_values(physics):
     np.testing.assert_allclose(physics.model.jnt_range, np.array(JOINT_LIMITS), atol=1e-8)
     np.testing.assert_allclose(physics.model.actuator_ctrlrange[:, 1], JOINT_EFFORTS)
     assert physics.model.nu == 6 and physics.model.njnt == 6
+
+
+def test_the_arm_is_a_dm_control_robot_arm_whose_attachment_site_is_the_flange():
+    arm = XArm6()
+    assert isinstance(arm, RobotArm) and arm.attachment_site is arm.wrist_site is arm.flange
+    assert [a.name for a in arm.actuators] == [j.name for j in arm.joints]
+    physics = mjcf.Physics.from_mjcf_model(arm.mjcf_model)
+    arm.randomize_arm_joints(physics, np.random.RandomState(0))  # RobotArm's own helpers work on it
+    lo, hi = np.array(JOINT_LIMITS).T
+    q = physics.bind(arm.joints).qpos
+    assert np.all((lo <= q) & (q <= hi))
+
+
+def test_a_missing_element_is_named():
+    from capo_rl.envs.entities.base import Element
+
+    class Broken(XArm6):
+        flange = Element("site", "no_such_site", "A site the xArm6 file lacks.")
+
+    with pytest.raises(ValueError, match="has no site named no_such_site"):
+        Broken()

@@ -156,10 +156,10 @@ def test_the_limit_binds_where_the_unconstrained_learner_ends_above_it():
 
 
 def test_two_workers_give_the_same_runs(tiny_sweep, tmp_path):
-    """Runs trained in two spawned worker processes match the sequential sweep (one torch thread each)."""
+    """Runs trained in two spawned worker processes equal the sequential sweep (one torch thread per run either way)."""
     _, results = tiny_sweep
     parallel = rp.train_all(TINY, tmp_path, workers=2)
     for a, b in zip(results["runs"], parallel, strict=True):
         assert (a["variant"], a["location"]) == (b["variant"], b["location"])
-        assert b["final_pc"] == pytest.approx(a["final_pc"], rel=1e-4)
-        assert b["final_policy_force_n"] == pytest.approx(a["final_policy_force_n"], rel=1e-4)
+        assert b["final_pc"] == a["final_pc"]
+        assert b["final_policy_force_n"] == a["final_policy_force_n"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import doctest
 import json
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -91,3 +92,19 @@ def test_scaling_exponent_fit() -> None:
 def test_module_doctests() -> None:
     result = doctest.testmod(ob)
     assert result.attempted > 0 and result.failed == 0
+
+
+def test_markdown_tables_mark_skips_and_shortened_cells(tmp_path) -> None:
+    """Both per-cell tables (timing, accuracy) come from one row builder: a capped solver reads ``skipped`` in each."""
+    report = ob.run_benchmark(out=tmp_path, dims=(40,), constraints=(1,), repeats=1, slsqp_max_dim=20, progress=False)
+    md = ob.markdown_report(report)
+    rows = [line for line in md.splitlines() if line.startswith("| 40 | 1 |")]
+    assert len(rows) == 2 and all("skipped" in row for row in rows)
+    assert "- d=40, m=1, slsqp: d=40 exceeds the cap 20" in md
+
+
+def test_a_plot_without_matplotlib_names_the_bench_extra(bench: tuple[dict, object], tmp_path, monkeypatch) -> None:
+    report, _ = bench
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # as if it were not installed
+    with pytest.raises(ImportError, match=r'pip install "capo-rl\[bench\]"'):
+        ob.plot_scaling(report, tmp_path / "scaling.png")

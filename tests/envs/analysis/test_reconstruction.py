@@ -1,5 +1,6 @@
 """VPI reconstruction: geometry against the simulator, compounding and projection against closed forms,
-clarity against force, the Cobb angle against the phantom's ground truth."""
+clarity against force, the Cobb angle (``envs/analysis/cobb.py``) against the phantom's ground truth, and
+the figures (``benchmarks/paper/figures.py``)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import pytest
 
 pytest.importorskip("scipy")
 
+from capo_rl.envs.analysis import cobb as cb  # noqa: E402
 from capo_rl.envs.analysis import reconstruction as rc  # noqa: E402
 from capo_rl.envs.entities.probe import APERTURE_M, IMAGING_DEPTH_M  # noqa: E402
 from capo_rl.envs.imaging.bmode import DYNAMIC_RANGE_DB  # noqa: E402
@@ -243,14 +245,14 @@ def test_clarity_needs_a_bone_referenced_band(thoracic):
 # ----- centreline and Cobb angle --------------------------------------------------------------------
 def test_row_centres_follow_the_true_centreline(lumbar, thoracic):
     phantom, _, projection = lumbar[5.0]
-    y, x = rc.row_centres(projection)
+    y, x = cb.row_centres(projection)
     assert y.size > 0.3 * projection.y.size
     assert np.median(np.abs(x - phantom.centreline(y))) < 0.5e-3
     phantom, _, vol = thoracic
-    y, x = rc.row_centres(rc.project(vol))
+    y, x = cb.row_centres(rc.project(vol))
     assert y.size > 0.3 * vol.values.shape[1]
     assert np.median(np.abs(x - phantom.centreline(y))) < 1.0e-3  # the tilted beam's specular point: ~0.6 mm off
-    assert rc.row_centres(lumbar[0.5][2])[0].size == 0  # nothing seen at 0.5 N: no centre made up
+    assert cb.row_centres(lumbar[0.5][2])[0].size == 0  # nothing seen at 0.5 N: no centre made up
 
 
 @pytest.mark.parametrize("deviation, apex, width", [(0.02, 0.2, 0.07), (0.035, 0.25, 0.06)])
@@ -259,7 +261,7 @@ def test_estimate_cobb_on_a_closed_form_curve(deviation, apex, width):
     curve, true_cobb = gaussian_curve(deviation, apex, width)
     rec = rc.synthetic_record(curve, 0.0, 0.45, step=1e-3, probe_x=lambda y: 0.5 * curve(y), noise=rc.SPECKLE_LOG_STD,
                               image_shape=(96, 96))
-    est = rc.estimate_cobb(rc.project(rc.compound(rec, spacing=(1e-3, 1e-3, 1e-3))))
+    est = cb.estimate_cobb(rc.project(rc.compound(rec, spacing=(1e-3, 1e-3, 1e-3))))
     assert est.angle_deg == pytest.approx(true_cobb, abs=1.0)
     assert sorted(est.end_y) == pytest.approx([apex - width, apex + width], abs=5e-3)
     assert np.abs(est.x - curve(est.y)).max() < 1e-3 and est.inlier.mean() > 0.9
@@ -269,16 +271,16 @@ def test_estimate_cobb_on_a_closed_form_curve(deviation, apex, width):
 def test_a_straight_tilted_spine_has_no_cobb_angle():
     slope = 0.1
     rec = rc.synthetic_record(lambda y: slope * (y - 0.2), 0.1, 0.3, noise=rc.SPECKLE_LOG_STD, image_shape=(96, 96))
-    est = rc.estimate_cobb(rc.project(rc.compound(rec, spacing=(1e-3, 1e-3, 1e-3))))
+    est = cb.estimate_cobb(rc.project(rc.compound(rec, spacing=(1e-3, 1e-3, 1e-3))))
     assert est.angle_deg < 1.0
     np.testing.assert_allclose(est.tilt_deg, math.degrees(math.atan(slope)), atol=0.5)
 
 
 def test_estimate_cobb_refuses_a_scan_without_echoes(lumbar):
     with pytest.raises(ValueError, match="only 0 rows"):
-        rc.estimate_cobb(lumbar[0.5][2])
+        cb.estimate_cobb(lumbar[0.5][2])
     with pytest.raises(ValueError, match="smoothing=0"):
-        rc.estimate_cobb(lumbar[5.0][2], smoothing=0)
+        cb.estimate_cobb(lumbar[5.0][2], smoothing=0)
 
 
 @pytest.mark.slow
@@ -287,24 +289,25 @@ def test_full_scan_cobb_matches_the_phantom(phantom_seed):
     """A whole S1-T1 scan at 8 N (~4000 frames, ~25 s): within 5 degrees (measured within 1)."""
     phantom, record = scan(8.0, (0.0, Phantom(phantom_seed=phantom_seed).length), phantom_seed,
                            speed=TaskConfig().scan_speed)
-    est = rc.estimate_cobb(rc.project(rc.compound(record)))
+    est = cb.estimate_cobb(rc.project(rc.compound(record)))
     assert est.angle_deg == pytest.approx(phantom.true_cobb_deg(), abs=5.0)
 
 
 # ----- figures --------------------------------------------------------------------------------------
 def test_figures_are_written(lumbar, tmp_path):
     pytest.importorskip("matplotlib")
+    from capo_rl.benchmarks.paper import figures
     phantom, _, projection = lumbar[5.0]
     rec = rc.synthetic_record(phantom.centreline, 0.0, 0.3, image_shape=(64, 64))
     synthetic = rc.project(rc.compound(rec, spacing=(1e-3, 1e-3, 1e-3)))
-    est = rc.estimate_cobb(synthetic)
-    one = rc.save_figure(synthetic, tmp_path / "one.png", title="synthetic", estimate=est, truth=phantom.centreline)
-    stages = rc.save_stages_figure([lumbar[0.5][2], projection], ["0.5 N", "5 N"], tmp_path / "sub" / "stages.png",
+    est = cb.estimate_cobb(synthetic)
+    one = figures.save_figure(synthetic, tmp_path / "one.png", title="synthetic", estimate=est, truth=phantom.centreline)
+    stages = figures.save_stages_figure([lumbar[0.5][2], projection], ["0.5 N", "5 N"], tmp_path / "sub" / "stages.png",
                                    truth=phantom.centreline)
     for path in (one, stages):
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 5000
     with pytest.raises(ValueError, match="2 projections and 1 labels"):
-        rc.save_stages_figure([projection, projection], ["a"], tmp_path / "bad.png")
+        figures.save_stages_figure([projection, projection], ["a"], tmp_path / "bad.png")
 
 
 def test_pixel_convention_is_the_simulators():

@@ -1,0 +1,81 @@
+"""The algorithms the trainer knows: each name's loss class and the :class:`~capo_rl.algos.config.TrainConfig` fields it uses.
+
+One table, :data:`ALGORITHMS`, read by the config (its ``algo`` choices and the check that no field
+an algorithm ignores was set), the trainer (which passes a loss exactly its fields) and the paper
+sweep (which gives each algorithm only its fields):
+
+| algo | loss | fields |
+|---|---|---|
+| ``capo`` | :class:`~capo_rl.objectives.capo.CAPOLoss` | cost_limit, delta, gamma, schedule, estimator, baseline |
+| ``pg`` | :class:`~capo_rl.objectives.pg.PGLoss` | lr, gamma, estimator, baseline |
+| ``trpo`` | :class:`~capo_rl.objectives.trpo.TRPOLoss` | delta, gamma, estimator, baseline |
+| ``cpo`` | :class:`~capo_rl.objectives.cpo.CPOLoss` | cost_limit, delta, gamma, estimator, baseline |
+| ``ppo_lag`` | :class:`~capo_rl.objectives.ppo_lag.PPOLagLoss` | cost_limit, lr, gamma, estimator, baseline |
+
+A field listed for no algorithm (``seed``, ``hidden``, ``iterations``, ...) belongs to the trainer and
+is used by every algorithm; :data:`LOSS_FIELDS` are those listed for some algorithm. ``cost_limit`` is
+both: the constrained losses take it, and the trainer measures every algorithm's feasibility against it.
+
+Examples:
+    >>> from capo_rl.algos.registry import ALGORITHMS, unused_fields
+    >>> ALGORITHMS["pg"].loss.__name__, ALGORITHMS["pg"].fields
+    ('PGLoss', ('lr', 'gamma', 'estimator', 'baseline'))
+    >>> unused_fields("trpo")  # cost_limit: the trainer reports feasibility against it for every algorithm
+    ('schedule', 'lr')
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from capo_rl.objectives.base import PolicyGradientLoss
+from capo_rl.objectives.capo import CAPOLoss
+from capo_rl.objectives.cpo import CPOLoss
+from capo_rl.objectives.pg import PGLoss
+from capo_rl.objectives.ppo_lag import PPOLagLoss
+from capo_rl.objectives.trpo import TRPOLoss
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """One trainable algorithm.
+
+    Attributes:
+        loss: the loss class, built as ``loss(actor, **{f: getattr(cfg, f) for f in fields})``.
+        fields: the config fields passed to ``loss`` by keyword, each one a parameter of its constructor.
+    """
+
+    loss: type[PolicyGradientLoss]
+    fields: tuple[str, ...]
+
+
+ALGORITHMS: Mapping[str, Algorithm] = {
+    "capo": Algorithm(CAPOLoss, ("cost_limit", "delta", "gamma", "schedule", "estimator", "baseline")),
+    "pg": Algorithm(PGLoss, ("lr", "gamma", "estimator", "baseline")),
+    "trpo": Algorithm(TRPOLoss, ("delta", "gamma", "estimator", "baseline")),
+    "cpo": Algorithm(CPOLoss, ("cost_limit", "delta", "gamma", "estimator", "baseline")),
+    "ppo_lag": Algorithm(PPOLagLoss, ("cost_limit", "lr", "gamma", "estimator", "baseline")),
+}
+"""algo name -> its loss class and config fields (the only list of algorithms)."""
+ALGOS = tuple(ALGORITHMS)
+"""The algorithm names, in the table's order."""
+LOSS_FIELDS = tuple(dict.fromkeys(name for algorithm in ALGORITHMS.values() for name in algorithm.fields))
+"""Every config field some loss uses; the other fields belong to the trainer (every algorithm uses them)."""
+
+
+REPORTED_FOR_EVERY_ALGORITHM = ("cost_limit",)
+"""Loss fields the trainer uses with every algorithm: each metric row's ``feasible`` compares the batch's
+``J_C`` with ``cost_limit``, so an unconstrained learner (pg, trpo) is judged against the same limit."""
+
+
+def unused_fields(algo: str) -> tuple[str, ...]:
+    """The :data:`LOSS_FIELDS` that neither ``algo``'s loss nor the trainer uses (setting one is an error in the config)."""
+    used = (*ALGORITHMS[algo].fields, *REPORTED_FOR_EVERY_ALGORITHM)
+    return tuple(name for name in LOSS_FIELDS if name not in used)
+
+
+def loss_options(algo: str, cfg: Any) -> dict[str, Any]:
+    """The keyword arguments of ``algo``'s loss: exactly its :attr:`Algorithm.fields`, read from ``cfg``."""
+    return {name: getattr(cfg, name) for name in ALGORITHMS[algo].fields}
