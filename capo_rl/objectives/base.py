@@ -22,6 +22,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
+from torchrl.collectors.utils import split_trajectories
 from torchrl.objectives import LossModule
 
 from capo_rl.objectives.functional import (
@@ -61,6 +62,20 @@ def positive_finite(name: str, value: float) -> float:
     if isinstance(value, bool) or not (isinstance(value, (int, float)) and value > 0 and math.isfinite(value)):
         raise ValueError(f"{name}={value!r} must be a positive finite number")
     return float(value)
+
+
+def require_autograd(loss_name: str) -> None:
+    """A one-line error when a loss's ``step`` runs under ``torch.no_grad()`` (it differentiates its surrogates).
+
+    >>> with torch.no_grad():
+    ...     require_autograd("CAPOLoss")
+    Traceback (most recent call last):
+    ...
+    RuntimeError: CAPOLoss.step differentiates the policy's surrogates: call it outside torch.no_grad() / inference_mode()
+    """
+    if not torch.is_grad_enabled() or torch.is_inference_mode_enabled():
+        raise RuntimeError(f"{loss_name}.step differentiates the policy's surrogates: "
+                           "call it outside torch.no_grad() / inference_mode()")
 
 
 def cost_limits(cost_limit: float | Sequence[float]) -> torch.Tensor:
@@ -170,6 +185,23 @@ class PolicyGradientLoss(LossModule):
         return [p for p in self.actor_network.parameters() if p.requires_grad]
 
     # ------------------------------------------------------------------ estimates
+    def trajectories(self, td: TensorDictBase) -> TensorDictBase:
+        """The batch as ``[I, T]`` trajectories: an ``[I, T]`` batch as it is; a flat ``[B]`` batch (what a
+        torchrl ``Collector`` yields) split at its episode boundaries by torchrl's ``split_trajectories``
+        (``("collector", "traj_ids")``, else ``("next", "done")``), padded, with ``("collector", "mask")``.
+
+        A trajectory the batch cuts off (no ``done`` at its last step) counts as truncated: ``gae``
+        bootstraps it from ``V`` of its next observation, the Monte-Carlo estimators sum what it has.
+        """
+        if td.batch_dims == 2:
+            return td
+        if td.batch_dims != 1:
+            raise ValueError(f"expected a [I, T] batch of trajectories or a flat [B] collector batch, "
+                             f"got batch_size {tuple(td.batch_size)}")
+        has_ids = td.get(("collector", "traj_ids"), None) is not None
+        return split_trajectories(td, trajectory_key=("collector", "traj_ids") if has_ids else None,
+                                  done_key=None if has_ids else ("next", "done"))
+
     def _mask(self, td: TensorDictBase) -> torch.Tensor:
         mask = td.get(self.tensor_keys.mask, None)
         if mask is None:
@@ -235,6 +267,7 @@ class PolicyGradientLoss(LossModule):
         error. Called by each loss's ``step`` after the policy update's advantages, never by ``forward``.
         Returns ``value_loss`` and ``cost_value_loss`` (before fitting); empty unless ``estimator="gae"``.
         """
+        td = self.trajectories(td)
         if self.estimator != "gae":
             return TensorDict({}, batch_size=[])
         mask = self._mask(td)
@@ -280,6 +313,7 @@ class PolicyGradientLoss(LossModule):
         ``loss_cost_<i>`` = the cost surrogates (gradients ``p_i``, eq. 18); detached
         ``return_mean`` and ``cost_value`` (``J_C(pi_n)`` per constraint).
         """
+        tensordict = self.trajectories(tensordict)
         mask = self._mask(tensordict)
         reward, cost = self._signals(tensordict)
         log_prob, _ = self._log_prob(tensordict)
@@ -292,6 +326,7 @@ class PolicyGradientLoss(LossModule):
 
     def _gradients(self, td: TensorDictBase):
         """``g`` (of the minimized ``J``), ``P`` (rows ``p_i``), ``J_C`` and the current distribution."""
+        require_autograd(type(self).__name__)
         params = self.params_list
         mask = self._mask(td)
         reward, cost = self._signals(td)

@@ -50,32 +50,54 @@ from capo_rl.objectives.base import (
 )
 from capo_rl.objectives.functional import assign_flat_params, fisher_vector_product, flat_params, mean_kl
 from capo_rl.optim import InteriorPointSolver, SolverStatus
+from capo_rl.optim.iterations import FRACTION_TO_BOUNDARY
 
 FISHER_FLOOR = 1e-12
 """``g^T F g`` below this means ``g`` is (numerically) zero: no step (eq. 17 guard)."""
 
 
+KL_BACKTRACK = 0.8
+"""Shrink factor of the KL safeguard's backtracking (TRPO's line search: Schulman et al. 2015, App. C)."""
+KL_BACKTRACK_STEPS = 15
+"""Backtracking steps of the KL safeguard before the update is refused (TRPO's reference implementation)."""
+KL_RTOL = 1e-4
+"""Relative slack of the safeguard's test ``KL <= delta (1 + KL_RTOL)``: the float32 rounding of a KL that
+equals delta exactly (a mean shift of a fixed-std Gaussian, whose KL is its quadratic model); the
+overshoots the safeguard exists for are ~25% (KL 0.062 at delta = 0.05, PendulumCost)."""
+
+
 def inner_start(c: torch.Tensor, P: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Where the interior-point iteration of eq. 20 starts: the unconstrained minimizer ``-c`` if it is strictly feasible, else 0.
+    """Where the interior-point iteration of eq. 20 starts: the largest strictly feasible fraction of the free step ``-c``.
 
     Algorithm 1 does not say where the inner iteration (eq. 26) starts. From ``D = 0`` the paper's
     fixed steps (``K = 10`` of ``eta_theta = 0.01``) cover ``1 - 0.99^10 = 9.6%`` of the way to the
-    minimizer, a KL of about ``0.096^2 delta = 0.0005`` instead of ``delta``: a constraint whose
-    gradient is never zero (the expected force) then slows every update tenfold, active or not.
-    Measured (the expected-force constraint, lumbar_2, seed 0, 2026-12-13): the policy force moved
-    0.5 -> 1.8 N in 50 updates with KL ~ 1e-4 per update. Starting at the unconstrained minimizer
-    when it satisfies every row, the iteration stays at it (an inactive barrier barely moves it);
-    otherwise 0, which is feasible whenever ``theta_n`` is (``b = -phi > 0``), and phase I repairs
-    it when not (the recovery step).
+    minimizer, a KL of about ``0.096^2 delta = 0.0005`` instead of ``delta``. Measured (the
+    expected-force constraint, lumbar_2, seed 0, 2026-12-13): the policy force moved 0.5 -> 1.8 N in
+    50 updates with KL ~ 1e-4 per update. So the iteration starts on the segment from 0 to ``-c``, at
+    ``t (-c)`` with ``t = min(1, tau * min_i b_i / (p_i^T (-c)))`` over the rows the free step moves
+    towards, ``tau`` = the solver's fraction to the boundary (0.995): the free step itself when it keeps
+    that margin to every row, else the point just inside the nearest row. ``t`` is continuous in the
+    constraint data, so the step is too: an earlier start at 0 whenever ``-c`` crossed a row made the
+    step length jump from 1.0 to 0.09 as the limit moved by 2e-3 through ``p^T (-c)``. When the start
+    violates a row (``b_i <= 0``: ``theta_n`` is infeasible) it is 0 and the solver's phase I finds a
+    strictly feasible point (the recovery step).
 
     Examples:
         >>> import torch
-        >>> c, P = torch.tensor([1.0, 0.0]), torch.tensor([[1.0, 0.0]])
-        >>> inner_start(c, P, torch.tensor([2.0])).tolist(), inner_start(c, P, torch.tensor([-2.0])).tolist()
-        ([-1.0, -0.0], [0.0, 0.0])
+        >>> c, P = torch.tensor([-1.0, 0.0]), torch.tensor([[1.0, 0.0]])  # free step (1, 0), one row x_0 <= b
+        >>> [round(float(inner_start(c, P, torch.tensor([b]))[0]), 4) for b in (2.0, 1.001, 0.999, 0.5)]
+        [1.0, 0.996, 0.994, 0.4975]
+        >>> inner_start(c, P, torch.tensor([-2.0])).tolist()  # theta_n infeasible: phase I from 0
+        [0.0, 0.0]
     """
     free = -c
-    return free if bool((P @ free < b).all()) else torch.zeros_like(c)
+    if not bool((b > 0).all()):
+        return torch.zeros_like(c)
+    towards = P @ free
+    ratios = torch.where(towards > 0, b / towards.clamp_min(torch.finfo(towards.dtype).tiny),
+                         torch.full_like(b, math.inf))
+    fraction = min(1.0, FRACTION_TO_BOUNDARY * float(ratios.min())) if ratios.numel() else 1.0
+    return fraction * free
 
 
 class CAPOLoss(PolicyGradientLoss):
@@ -119,9 +141,11 @@ class CAPOLoss(PolicyGradientLoss):
         """One CAPO update of the actor's parameters from a batch; returns its diagnostics.
 
         Diagnostics: ``eta``, ``gFg`` (``g^T F g``), ``lambda`` and ``phi`` (per constraint),
-        ``cost_value``, ``step_norm``, ``kl`` (measured after the step), ``recovery`` (the start
-        violated a constraint) and ``solver_status`` / ``solver_message`` (non-tensor).
+        ``cost_value``, ``step_norm``, ``kl`` (measured after the step: never above ``delta``, see
+        :meth:`_within_kl`), ``kl_backtracks`` (how often the safeguard shrank the step), ``recovery``
+        (the start violated a constraint) and ``solver_status`` / ``solver_message`` (non-tensor).
         """
+        tensordict = self.trajectories(tensordict)
         params = self.params_list
         theta_n = flat_params(params)
         g, P, J_C, dist, mask = self._gradients(tensordict)
@@ -150,22 +174,50 @@ class CAPOLoss(PolicyGradientLoss):
             if math.isfinite(dFd) and 0.5 * dFd > self.delta:
                 step = step * math.sqrt(2.0 * self.delta / dFd)
                 message = f"{message}; recovery step scaled into the KL bound (1/2 D^T F D was {0.5 * dFd:.3g})"
+        backtracks = 0
         if usable:
-            assign_flat_params(params, theta_n + step)
+            step, backtracks = self._within_kl(theta_n, step, old, tensordict, mask)
+            if step is None:
+                usable = False
+                message = (f"{message}; the measured KL stayed above delta = {self.delta:g} after "
+                           f"{KL_BACKTRACK_STEPS} backtracks: no step taken")
+            elif backtracks:
+                message = f"{message}; step shrunk {backtracks} time(s) by {KL_BACKTRACK} to keep the measured KL <= delta"
         else:
             message = f"{res.message}: no step taken"
         return self._report(eta=eta, gFg=gFg, phi=phi, J_C=J_C, status=res.status.name, message=message,
                             step=step if usable else None, old=old, td=tensordict, mask=mask,
-                            lam=res.lam, recovery=recovery)
+                            lam=res.lam, recovery=recovery, backtracks=backtracks)
 
-    def _report(self, eta, gFg, phi, J_C, status, message, step, old, td, mask, lam=None, recovery=False):
+    def _within_kl(self, theta_n: torch.Tensor, step: torch.Tensor, old, td: TensorDictBase,
+                   mask) -> tuple[torch.Tensor | None, int]:
+        """The trust-region safeguard: take ``theta_n + step`` if its *measured* mean KL from the batch's
+        policy is at most ``delta``, else shrink the step by :data:`KL_BACKTRACK`, at most
+        :data:`KL_BACKTRACK_STEPS` times. Eq. 17 sets ``eta`` from the quadratic model ``1/2 D^T F D``
+        of the KL, which a nonlinear policy can exceed (measured: KL 0.062 at delta = 0.05 on
+        PendulumCost). Returns the accepted step and how often it shrank, or ``(None, steps)`` with the
+        parameters left at ``theta_n``."""
+        params = self.params_list
+        for shrinks in range(KL_BACKTRACK_STEPS + 1):
+            assign_flat_params(params, theta_n + step)
+            with torch.no_grad():
+                kl = float(mean_kl(old, self.actor_network.get_dist(td), mask))
+            if math.isfinite(kl) and kl <= self.delta * (1.0 + KL_RTOL):
+                return step, shrinks
+            step = step * KL_BACKTRACK
+        assign_flat_params(params, theta_n)
+        return None, KL_BACKTRACK_STEPS
+
+    def _report(self, eta, gFg, phi, J_C, status, message, step, old, td, mask, lam=None, recovery=False,
+                backtracks=0):
         with torch.no_grad():
             kl = mean_kl(old, self.actor_network.get_dist(td), mask)
         out = TensorDict({"eta": torch.tensor(eta), "gFg": torch.tensor(gFg), "phi": phi.detach().float(),
                           "cost_value": J_C.float(),
                           "lambda": (torch.zeros_like(phi) if lam is None else lam).detach().float(),
                           "step_norm": torch.tensor(0.0 if step is None else float(step.norm())),
-                          "kl": kl.detach(), "recovery": torch.tensor(recovery)}, batch_size=[])
+                          "kl": kl.detach(), "recovery": torch.tensor(recovery),
+                          "kl_backtracks": torch.tensor(backtracks)}, batch_size=[])
         out.set_non_tensor("solver_status", status)
         out.set_non_tensor("solver_message", message)
         return out

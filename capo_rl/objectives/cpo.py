@@ -219,6 +219,7 @@ class CPOLoss(TrustRegionLoss):
         :class:`CPOCase` name), ``solver_status`` (``ACCEPTED``, ``LINE_SEARCH_FAILED``, ``ZERO_STEP`` or
         ``NUMERICAL_ERROR``) and ``solver_message``.
         """
+        tensordict = self.trajectories(tensordict)
         batch = self._prepare(tensordict)
         if batch.P.shape[0] != 1:
             raise ValueError(f"the batch has {batch.P.shape[0]} cost signals: CPOLoss handles exactly one")

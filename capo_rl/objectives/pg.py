@@ -60,6 +60,7 @@ class PGLoss(PolicyGradientLoss):
 
     def step(self, tensordict: TensorDictBase) -> TensorDictBase:
         """One vanilla gradient step; returns ``step_norm`` and ``cost_value``."""
+        tensordict = self.trajectories(tensordict)
         params = self.params_list
         theta_n = flat_params(params)
         g, _, J_C, _, _ = self._gradients(tensordict)

@@ -41,7 +41,14 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 
-from capo_rl.objectives.base import GAE_LAMBDA, PAPER_GAMMA, PolicyGradientLoss, cost_limits, positive_finite
+from capo_rl.objectives.base import (
+    GAE_LAMBDA,
+    PAPER_GAMMA,
+    PolicyGradientLoss,
+    cost_limits,
+    positive_finite,
+    require_autograd,
+)
 from capo_rl.objectives.functional import discounted_returns
 
 CLIP_EPSILON = 0.2
@@ -174,6 +181,7 @@ class PPOLagLoss(PolicyGradientLoss):
         ``rho = 1`` is the score-function gradient of ``-A``); ``return_mean``, ``cost_value`` (``J_C``
         per constraint), ``lambda``, ``approx_kl`` and ``clip_fraction`` (against ``log pi_old``).
         """
+        tensordict = self.trajectories(tensordict)
         mask = self._mask(tensordict)
         A, J_r, J_C = self._advantage(tensordict, mask)
         loss, approx_kl, clip_fraction = self._clipped(tensordict, self._old_log_prob(tensordict), A, mask)
@@ -199,6 +207,8 @@ class PPOLagLoss(PolicyGradientLoss):
         final policy against ``log pi_old``) and ``solver_status`` (non-tensor: ``"SOLVED"``, or
         ``"NUMERICAL_ERROR"`` when the surrogate is not finite: the parameters of that epoch are left alone).
         """
+        tensordict = self.trajectories(tensordict)
+        require_autograd(type(self).__name__)
         mask = self._mask(tensordict)
         A, J_r, J_C = self._advantage(tensordict, mask)
         self.fit_values(tensordict)  # after the advantages, which use the old critics

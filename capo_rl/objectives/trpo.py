@@ -52,6 +52,7 @@ class TRPOLoss(TrustRegionLoss):
         ``backtracks``, ``xHx`` and the non-tensor ``solver_status`` (``ACCEPTED``, ``LINE_SEARCH_FAILED``,
         ``ZERO_GRADIENT`` or ``NUMERICAL_ERROR``) and ``solver_message``.
         """
+        tensordict = self.trajectories(tensordict)
         batch = self._prepare(tensordict)
         g = batch.g
         if not bool(torch.isfinite(g).all()):

@@ -130,14 +130,17 @@ def test_capo_learns_the_constrained_optimum_of_the_press_bandit(schedule, seed)
     torch.manual_seed(seed)
     policy = press_policy()
     loss = CAPOLoss(policy, cost_limit=LIMIT, delta=0.05, gamma=1.0, schedule=schedule, baseline=True)
-    iterations = 40 if schedule == "converged" else 80  # the paper's 10 steps of 1% move ~10% per update
+    iterations = 40 if schedule == "converged" else 80  # the paper's 10 fixed steps do not solve eq. 20 exactly
+    batch = 256
     history = []
     for _ in range(iterations):
-        loss.step(press_batch(policy, 256))
+        loss.step(press_batch(policy, batch))
         history.append(mean_action(policy))
     tail = np.array(history[-10:])
     assert abs(tail.mean() - LIMIT) <= 0.05 * LIMIT, history[-10:]  # within 5% of mu* = 1
-    assert tail.max() <= LIMIT * 1.05
+    # each update steps to the boundary of a *sampled* J_C (std SIGMA / sqrt(batch) = 0.019 around mu): the
+    # iterates scatter around mu* by that noise; none of the last 10 passes 4 of those stds
+    assert tail.max() <= LIMIT + 4 * SIGMA / math.sqrt(batch), history[-10:]
     assert max(history) <= LIMIT * 1.1  # never far over the limit on the way
 
 
