@@ -174,7 +174,27 @@ class PolicyGradientLoss(LossModule):
 
     @property
     def out_keys(self):
-        return ["loss_objective", "return_mean", "cost_value"]
+        """What ``forward`` writes: :meth:`all_out_keys`, or the subset chosen with ``select_out_keys``."""
+        selected = self.__dict__.get("_out_keys_apparent")  # where tensordict's select_out_keys keeps a selection
+        return list(selected) if selected is not None else self.all_out_keys()
+
+    @out_keys.setter
+    def out_keys(self, keys) -> None:  # tensordict's select_out_keys / reset_out_keys set it
+        keys = list(keys)
+        unknown = [k for k in keys if k not in self.all_out_keys()]
+        if unknown:
+            raise ValueError(f"out_keys {unknown} are not written by {type(self).__name__} (it writes {self.all_out_keys()})")
+        self.__dict__.pop("_out_keys_apparent", None)
+        if keys != self.all_out_keys():
+            self.__dict__["_out_keys_apparent"] = keys
+
+    def all_out_keys(self) -> list[str]:
+        """Every entry ``forward`` writes: ``loss_objective``, ``return_mean``, ``cost_value`` and one
+        ``loss_cost_<i>`` per constraint (the limits' count; one for a loss without limits, which reads
+        whatever costs the batch has)."""
+        limits = getattr(self, "cost_limit", None)
+        costs = 1 if limits is None else int(limits.numel())
+        return ["loss_objective", "return_mean", "cost_value", *(f"loss_cost_{i}" for i in range(costs))]
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         self._set_in_keys()

@@ -127,8 +127,8 @@ class PPOLagLoss(PolicyGradientLoss):
         self.register_buffer("multiplier", init.expand(limits.numel()).clone())
         self.optimizer = torch.optim.Adam(self.params_list, lr=self.lr)
 
-    @property
-    def out_keys(self):
+    def all_out_keys(self) -> list[str]:
+        """Every entry ``forward`` writes (PPO-Lag's surrogate replaces the per-cost ``loss_cost_<i>``)."""
         return ["loss_objective", "return_mean", "cost_value", "lambda", "approx_kl", "clip_fraction"]
 
     # ------------------------------------------------------------------ pieces

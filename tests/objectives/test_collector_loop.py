@@ -63,3 +63,16 @@ def test_a_batch_of_three_dimensions_is_a_one_line_error(flat_batch):
     policy, batch = flat_batch
     with pytest.raises(ValueError, match=r"expected a \[I, T\] batch of trajectories or a flat \[B\] collector batch"):
         CAPOLoss(copy.deepcopy(policy), cost_limit=5.0).step(batch[:448].reshape(2, 4, 56))
+
+
+@pytest.mark.parametrize("name", sorted(LOSSES))
+def test_out_keys_name_every_entry_forward_writes_and_select_out_keys_keeps_a_subset(name, flat_batch):
+    policy, batch = flat_batch
+    loss = LOSSES[name](copy.deepcopy(policy))
+    out = loss(batch.clone())
+    assert sorted(loss.out_keys) == sorted(out.keys())
+    loss.select_out_keys("loss_objective", "cost_value")
+    assert loss.out_keys == ["loss_objective", "cost_value"]
+    assert set(loss(batch.clone()).keys()) == {"loss_objective", "cost_value"}
+    loss.reset_out_keys()
+    assert sorted(loss.out_keys) == sorted(out.keys())
