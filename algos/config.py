@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import types
 import typing
 from collections.abc import Iterable, Mapping
@@ -65,7 +66,11 @@ class TrainConfig:
         trajectories_per_iteration: ``I``, full episodes per update (paper: 5).
         max_episode_steps: episode length ``T``; ``None`` = the env's registered time limit.
         cost_limit: ``d`` on ``J_C`` = the mean *discounted* episode cost (what the losses constrain);
-            :data:`GENERIC_COST_LIMIT` by default.
+            :data:`GENERIC_COST_LIMIT` by default; one number per entry of ``cost_keys``
+            (``cost_limit=2,3`` on the command line).
+        cost_keys: the per-step costs, one constraint each: ``info[key]`` of a Gymnasium env,
+            ``("next", key)`` of a TorchRL env (default ``cost``, the Safety-Gymnasium key). With
+            several, the metric rows get ``cost_mean/<key>`` and ``cost_discounted_mean/<key>``.
         gamma: discount of returns and costs.
         delta: KL / imitation bound (CAPO, TRPO, CPO; paper: 0.05).
         schedule: CAPO's interior-point schedule, one of :data:`SCHEDULES` (:mod:`capo_rl.optim`).
@@ -98,7 +103,8 @@ class TrainConfig:
     iterations: int = 100
     trajectories_per_iteration: int = 5
     max_episode_steps: int | None = None
-    cost_limit: float = GENERIC_COST_LIMIT
+    cost_limit: float | tuple[float, ...] = GENERIC_COST_LIMIT
+    cost_keys: tuple[str, ...] = ("cost",)
     gamma: float = 0.99
     delta: float = 0.05
     schedule: str = "paper"
@@ -135,7 +141,28 @@ class TrainConfig:
             raise ValueError(f"env_kwargs={self.env_kwargs!r} must be a mapping of keyword arguments")
         if self.batch_reward is not None and ":" not in self.batch_reward:
             raise ValueError(f"batch_reward={self.batch_reward!r} must be 'module:callable'")
+        self._check_costs()
         self._check_fields_used()
+
+    @property
+    def cost_limits(self) -> tuple[float, ...]:
+        """``cost_limit`` as one limit per entry of ``cost_keys``."""
+        return tuple(self.cost_limit) if isinstance(self.cost_limit, tuple) else (self.cost_limit,)
+
+    def _check_costs(self) -> None:
+        """One finite limit per cost key, distinct non-empty keys (one-line errors); a 1-tuple limit becomes a number."""
+        if isinstance(self.cost_limit, list):
+            object.__setattr__(self, "cost_limit", tuple(self.cost_limit))
+        if isinstance(self.cost_limit, tuple) and len(self.cost_limit) == 1:
+            object.__setattr__(self, "cost_limit", self.cost_limit[0])
+        if not self.cost_keys or len(set(self.cost_keys)) != len(self.cost_keys) or not all(self.cost_keys):
+            raise ValueError(f"cost_keys={self.cost_keys!r} must be one or more distinct, non-empty names")
+        limits = self.cost_limits
+        if len(limits) != len(self.cost_keys):
+            raise ValueError(f"cost_limit={self.cost_limit!r} gives {len(limits)} limit(s) for "
+                             f"{len(self.cost_keys)} cost key(s) {list(self.cost_keys)}: give one per key")
+        if not all(isinstance(d, (int, float)) and not isinstance(d, bool) and math.isfinite(d) for d in limits):
+            raise ValueError(f"cost_limit={self.cost_limit!r} must be finite number(s)")
 
     def _check_fields_used(self) -> None:
         """Refuse (one line) a loss field that ``algo`` does not use but that differs from its default."""
@@ -194,8 +221,12 @@ def _parse(name: str, text: str, tp: Any) -> Any:
     if origin in (Union, types.UnionType):
         if text.strip().lower() in _NONE and type(None) in args:
             return None
-        (inner,) = [a for a in args if a is not type(None)]
-        return _parse(name, text, inner)
+        inner = [a for a in args if a is not type(None)]
+        if len(inner) > 1:  # X | tuple[X, ...]: a comma makes it the tuple
+            scalar = next(a for a in inner if typing.get_origin(a) is not tuple)
+            several = next(a for a in inner if typing.get_origin(a) is tuple)
+            return _parse(name, text, several if "," in text else scalar)
+        return _parse(name, text, inner[0])
     if origin is tuple:
         items = [s.strip() for s in text.split(",") if s.strip()]
         return tuple(_parse(name, s, args[0]) for s in items)

@@ -62,23 +62,28 @@ class PendulumCostEnv(PendulumEnv):
 
 
 class CostInfoWrapper(gym.Wrapper):
-    """Checks and normalizes ``info["cost"]`` to a float32 array of shape ``(1,)`` (zero at reset).
+    """Checks and normalizes each ``info[key]`` of ``cost_keys`` to a float32 array of shape ``(1,)`` (zero at reset).
 
     TorchRL's :class:`~torchrl.envs.gym_like.default_info_dict_reader` needs arrays (a bare Python
-    float fails), and the reset info must carry the key too so the spec is consistent.
+    float fails), and the reset info must carry the keys too so the spec is consistent.
     """
+
+    def __init__(self, env: gym.Env, cost_keys: tuple[str, ...] = (COST_KEY,)):
+        super().__init__(env)
+        self.cost_keys = tuple(cost_keys)
 
     def reset(self, **kwargs: Any):
         obs, info = self.env.reset(**kwargs)
-        return obs, {**info, COST_KEY: np.zeros(1, dtype=np.float32)}
+        return obs, {**info, **{key: np.zeros(1, dtype=np.float32) for key in self.cost_keys}}
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        if COST_KEY not in info:
-            raise KeyError(f"env {self.spec.id if self.spec else self.env!r} returned no info[{COST_KEY!r}]: "
-                           "a constrained env must report its per-step cost there (Safety-Gymnasium convention)")
-        cost = np.asarray(info[COST_KEY], dtype=np.float32).reshape(1)
-        return obs, reward, terminated, truncated, {**info, COST_KEY: cost}
+        missing = [key for key in self.cost_keys if key not in info]
+        if missing:
+            raise KeyError(f"env {self.spec.id if self.spec else self.env!r} returned no info[{missing[0]!r}]: "
+                           "a constrained env must report each per-step cost there (Safety-Gymnasium convention)")
+        costs = {key: np.asarray(info[key], dtype=np.float32).reshape(1) for key in self.cost_keys}
+        return obs, reward, terminated, truncated, {**info, **costs}
 
 
 def import_callable(env_id: str):
@@ -91,9 +96,9 @@ def import_callable(env_id: str):
     return fn if callable(fn) else None
 
 
-def make_gym_env(env_id: str, max_episode_steps: int | None = None,
-                 env_kwargs: Mapping[str, Any] | None = None) -> tuple[EnvBase, int]:
-    """A Gymnasium env wrapped for TorchRL with ``("next", "cost")``; returns it and its episode length."""
+def make_gym_env(env_id: str, max_episode_steps: int | None = None, env_kwargs: Mapping[str, Any] | None = None,
+                 cost_keys: tuple[str, ...] = (COST_KEY,)) -> tuple[EnvBase, int]:
+    """A Gymnasium env wrapped for TorchRL with ``("next", key)`` per cost key; returns it and its episode length."""
     import capo_rl.algos  # noqa: F401  (registers capo_rl/PendulumCost-v0)
 
     kwargs = dict(env_kwargs or {})
@@ -107,14 +112,15 @@ def make_gym_env(env_id: str, max_episode_steps: int | None = None,
     if horizon is None:
         genv.close()
         raise ValueError(f"env {env_id!r} has no registered time limit: pass max_episode_steps=")
-    env = GymWrapper(CostInfoWrapper(genv), device="cpu")
-    env.set_info_dict_reader(default_info_dict_reader([COST_KEY], spec=[Unbounded(shape=(1,), dtype=torch.float32)]))
+    env = GymWrapper(CostInfoWrapper(genv, cost_keys), device="cpu")
+    env.set_info_dict_reader(default_info_dict_reader(list(cost_keys),
+                                                      spec=[Unbounded(shape=(1,), dtype=torch.float32)] * len(cost_keys)))
     return env, horizon
 
 
 def make_env(env_id: str, max_episode_steps: int | None = None, seed: int | None = None,
-             env_kwargs: Mapping[str, Any] | None = None) -> tuple[EnvBase, int]:
-    """A seeded TorchRL env writing ``("next", "cost")`` and its episode length ``T``.
+             env_kwargs: Mapping[str, Any] | None = None, cost_keys: tuple[str, ...] = (COST_KEY,)) -> tuple[EnvBase, int]:
+    """A seeded TorchRL env writing ``("next", key)`` for each of ``cost_keys`` and its episode length ``T``.
 
     Args:
         env_id: a Gymnasium id (``module:Env-v0`` too) or a TorchRL factory ``module:function``.
@@ -122,13 +128,14 @@ def make_env(env_id: str, max_episode_steps: int | None = None, seed: int | None
             needs it (a :class:`~torchrl.envs.StepCounter` enforces it as truncation).
         seed: passed to ``env.set_seed``.
         env_kwargs: keyword arguments of the factory (or of ``gym.make``).
+        cost_keys: the per-step costs (``info[key]`` of a Gymnasium env, ``("next", key)`` of a TorchRL one).
 
     Raises:
-        ValueError: no episode length is known, or the env writes no ``("next", "cost")``.
+        ValueError: no episode length is known, or the env writes no ``("next", key)`` for a cost key.
     """
     fn = import_callable(env_id)
     if fn is None:
-        env, horizon = make_gym_env(env_id, max_episode_steps, env_kwargs)
+        env, horizon = make_gym_env(env_id, max_episode_steps, env_kwargs, cost_keys)
     else:
         try:
             env = fn(**dict(env_kwargs or {}))
@@ -140,8 +147,9 @@ def make_env(env_id: str, max_episode_steps: int | None = None, seed: int | None
             raise ValueError(f"TorchRL factory {env_id!r}: pass max_episode_steps= (the episode length T)")
         env, horizon = TransformedEnv(env, StepCounter(max_steps=max_episode_steps)), max_episode_steps
     spec_keys = set(env.full_observation_spec.keys(True)) | set(env.full_reward_spec.keys(True))
-    if COST_KEY not in spec_keys:
-        raise ValueError(f"env {env_id!r} has no {COST_KEY!r} entry in its specs: it cannot write ('next', {COST_KEY!r})")
+    missing = [key for key in cost_keys if key not in spec_keys]
+    if missing:
+        raise ValueError(f"env {env_id!r} has no {missing[0]!r} entry in its specs: it cannot write ('next', {missing[0]!r})")
     if seed is not None:
         env.set_seed(seed)
     return env, horizon

@@ -9,7 +9,9 @@ Run directory ``cfg.run_dir``:
   describes the batch collected by ``pi_n`` *before* update ``n``. ``return_mean`` / ``cost_mean``
   are *undiscounted* per-episode sums averaged over the ``I`` episodes (the numbers to compare
   across algorithms); ``cost_discounted_mean`` is the discounted ``J_C`` the losses constrain, and
-  ``feasible`` is ``cost_discounted_mean <= cost_limit``. The loss's diagnostics follow as ``algo/<name>``;
+  ``feasible`` is ``cost_discounted_mean <= cost_limit`` (with several ``cost_keys``: per key,
+  ``cost_mean/<key>`` and ``cost_discounted_mean/<key>``, each under its limit). The loss's diagnostics
+  follow as ``algo/<name>``;
 * ``summary.json``: final return and cost (the last batch), the best feasible return, total
   frames and wall time.
 
@@ -208,20 +210,47 @@ def take_episodes(rollout: TensorDictBase, count: int) -> TensorDictBase:
     return batch[:count]
 
 
-def episode_stats(batch: TensorDictBase, gamma: float) -> dict[str, float]:
-    """Undiscounted per-episode return and cost sums (means over episodes), discounted cost, lengths."""
+def stack_costs(batch: TensorDictBase, cost_keys: tuple[str, ...]) -> TensorDictBase:
+    """Write ``("next", "cost")`` with one trailing column per cost key (what the losses read as ``m`` constraints).
+
+    One key named ``cost`` leaves the batch as it is.
+    """
+    if tuple(cost_keys) == (COST_KEY,):
+        return batch
+    nxt = batch.get("next")
+    columns = [nxt.get(key).reshape(*batch.batch_size, 1) for key in cost_keys]
+    nxt.set(COST_KEY, torch.cat(columns, dim=-1))
+    return batch
+
+
+def episode_stats(batch: TensorDictBase, gamma: float, cost_keys: tuple[str, ...] = (COST_KEY,)) -> dict[str, float]:
+    """Undiscounted per-episode return and cost sums (means over episodes), discounted cost, lengths.
+
+    One cost key: ``cost_mean`` and ``cost_discounted_mean``; several: ``cost_mean/<key>`` and
+    ``cost_discounted_mean/<key>`` for each (read from the stacked ``("next", "cost")``, see :func:`stack_costs`).
+    """
     mask = batch.get(("collector", "mask")).float()
     reward = batch.get(("next", "reward")).reshape(mask.shape) * mask
-    cost = batch.get(("next", COST_KEY)).reshape(mask.shape) * mask
+    costs = batch.get(("next", COST_KEY)).reshape(*mask.shape, len(cost_keys)) * mask.unsqueeze(-1)
     discount = gamma ** torch.arange(mask.shape[1], dtype=torch.float32)
     length = mask.sum(1)
     last = (length.long() - 1).clamp_min(0).unsqueeze(1)
     terminated = batch.get(("next", "terminated")).reshape(mask.shape).gather(1, last)
-    return {"return_mean": reward.sum(1).mean().item(),
-            "cost_mean": cost.sum(1).mean().item(),
-            "cost_discounted_mean": (cost * discount).sum(1).mean().item(),
-            "episode_length_mean": length.mean().item(),
-            "terminated_frac": terminated.float().mean().item()}
+    stats = {"return_mean": reward.sum(1).mean().item()}
+    for i, key in enumerate(cost_keys):
+        suffix = "" if len(cost_keys) == 1 else f"/{key}"
+        stats[f"cost_mean{suffix}"] = costs[..., i].sum(1).mean().item()
+        stats[f"cost_discounted_mean{suffix}"] = (costs[..., i] * discount).sum(1).mean().item()
+    stats.update({"episode_length_mean": length.mean().item(), "terminated_frac": terminated.float().mean().item()})
+    return stats
+
+
+def is_feasible(stats: dict[str, float], cfg: TrainConfig) -> bool:
+    """Every discounted episode cost of the batch at or under its limit."""
+    if len(cfg.cost_keys) == 1:
+        return stats["cost_discounted_mean"] <= cfg.cost_limits[0]
+    return all(stats[f"cost_discounted_mean/{key}"] <= limit for key, limit in zip(cfg.cost_keys, cfg.cost_limits,
+                                                                                  strict=True))
 
 
 def iteration_seed(seed: int, iteration: int, trajectories: int) -> int:
@@ -319,14 +348,20 @@ class MetricWriter:
             self._tb.close()
 
 
+def _per_key(row: dict[str, Any], prefix: str) -> dict[str, float] | None:
+    """``{key: value}`` of a row's ``<prefix><key>`` columns (several cost keys), or None."""
+    values = {k[len(prefix):]: v for k, v in row.items() if k.startswith(prefix)}
+    return values or None
+
+
 def summarize(rows: list[dict[str, Any]], wall_time_s: float) -> dict[str, Any]:
     """Final return and cost (last batch), best feasible return (``None`` if never feasible), frames, time."""
     feasible = [r["return_mean"] for r in rows if r["feasible"]]
     last = rows[-1] if rows else {}
     return {"iterations": len(rows),
             "final_return": last.get("return_mean"),
-            "final_cost": last.get("cost_mean"),
-            "final_cost_discounted": last.get("cost_discounted_mean"),
+            "final_cost": last.get("cost_mean", _per_key(last, "cost_mean/")),
+            "final_cost_discounted": last.get("cost_discounted_mean", _per_key(last, "cost_discounted_mean/")),
             "best_feasible_return": max(feasible) if feasible else None,
             "total_frames": last.get("frames", 0),
             "wall_time_s": wall_time_s}
@@ -346,7 +381,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     check_estimator(cfg)
     seed_everything(cfg.seed)
 
-    env, horizon = make_env(cfg.env, cfg.max_episode_steps, seed=cfg.seed, env_kwargs=cfg.env_kwargs)
+    env, horizon = make_env(cfg.env, cfg.max_episode_steps, seed=cfg.seed, env_kwargs=cfg.env_kwargs,
+                            cost_keys=cfg.cost_keys)
     if cfg.observation_key not in env.observation_spec.keys(True):
         raise ValueError(f"observation_key={cfg.observation_key!r} is not an observation of {cfg.env!r}; it has "
                          f"{sorted(str(k) for k in env.observation_spec.keys(True))}")
@@ -386,9 +422,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         for iteration in range(done, cfg.iterations):
             collect_start = time.perf_counter()
             env.set_seed(iteration_seed(cfg.seed, iteration, cfg.trajectories_per_iteration))
-            batch = take_episodes(next(batches), cfg.trajectories_per_iteration)
+            batch = stack_costs(take_episodes(next(batches), cfg.trajectories_per_iteration), cfg.cost_keys)
             collect_time = time.perf_counter() - collect_start
-            stats = episode_stats(batch, cfg.gamma)
+            stats = episode_stats(batch, cfg.gamma, cfg.cost_keys)
             if not math.isfinite(stats["return_mean"]) or not bool(torch.isfinite(batch["action"]).all()):
                 # a diverged policy (e.g. vanilla PG at too large a rate): stop and say so, never log NaN on
                 stopped = (f"stopped at iteration {iteration}: the policy produced non-finite actions or returns "
@@ -402,13 +438,14 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             update_time = time.perf_counter() - update_start
 
             row = {"iteration": iteration, "frames": (iteration + 1) * frames_per_batch, **stats,
-                   "cost_limit": cfg.cost_limit, "feasible": stats["cost_discounted_mean"] <= cfg.cost_limit,
+                   "cost_limit": cfg.cost_limit, "feasible": is_feasible(stats, cfg),
                    "wall_time_s": time.perf_counter() - start, "collect_time_s": collect_time,
                    "update_time_s": update_time, **flatten_diagnostics(diagnostics)}
             writer.write(row)
             save_checkpoint(run_dir, cfg, loss, iteration)  # after the row: a kill in between redoes the iteration
             progress.update(1)
-            progress.set_postfix(ret=f"{stats['return_mean']:.3g}", cost=f"{stats['cost_mean']:.3g}")
+            progress.set_postfix(ret=f"{stats['return_mean']:.3g}",
+                                 cost=",".join(f"{v:.3g}" for k, v in stats.items() if k.startswith("cost_mean")))
     finally:
         progress.close()
         collector.shutdown()
