@@ -174,9 +174,9 @@ class CAPOLoss(PolicyGradientLoss):
             if math.isfinite(dFd) and 0.5 * dFd > self.delta:
                 step = step * math.sqrt(2.0 * self.delta / dFd)
                 message = f"{message}; recovery step scaled into the KL bound (1/2 D^T F D was {0.5 * dFd:.3g})"
-        backtracks = 0
+        backtracks, kl = 0, None
         if usable:
-            step, backtracks = self._within_kl(theta_n, step, old, tensordict, mask)
+            step, backtracks, kl = self._within_kl(theta_n, step, old, tensordict, mask)
             if step is None:
                 usable = False
                 message = (f"{message}; the measured KL stayed above delta = {self.delta:g} after "
@@ -187,31 +187,32 @@ class CAPOLoss(PolicyGradientLoss):
             message = f"{res.message}: no step taken"
         return self._report(eta=eta, gFg=gFg, phi=phi, J_C=J_C, status=res.status.name, message=message,
                             step=step if usable else None, old=old, td=tensordict, mask=mask,
-                            lam=res.lam, recovery=recovery, backtracks=backtracks)
+                            lam=res.lam, recovery=recovery, backtracks=backtracks, kl=kl)
 
     def _within_kl(self, theta_n: torch.Tensor, step: torch.Tensor, old, td: TensorDictBase,
-                   mask) -> tuple[torch.Tensor | None, int]:
+                   mask) -> tuple[torch.Tensor | None, int, torch.Tensor | None]:
         """The trust-region safeguard: take ``theta_n + step`` if its *measured* mean KL from the batch's
         policy is at most ``delta``, else shrink the step by :data:`KL_BACKTRACK`, at most
         :data:`KL_BACKTRACK_STEPS` times. Eq. 17 sets ``eta`` from the quadratic model ``1/2 D^T F D``
         of the KL, which a nonlinear policy can exceed (measured: KL 0.062 at delta = 0.05 on
-        PendulumCost). Returns the accepted step and how often it shrank, or ``(None, steps)`` with the
-        parameters left at ``theta_n``."""
+        PendulumCost). Returns the accepted step, how often it shrank and its measured KL, or
+        ``(None, steps, None)`` with the parameters left at ``theta_n``."""
         params = self.params_list
         for shrinks in range(KL_BACKTRACK_STEPS + 1):
             assign_flat_params(params, theta_n + step)
             with torch.no_grad():
-                kl = float(mean_kl(old, self.actor_network.get_dist(td), mask))
-            if math.isfinite(kl) and kl <= self.delta * (1.0 + KL_RTOL):
-                return step, shrinks
+                kl = mean_kl(old, self.actor_network.get_dist(td), mask)
+            if math.isfinite(float(kl)) and float(kl) <= self.delta * (1.0 + KL_RTOL):
+                return step, shrinks, kl
             step = step * KL_BACKTRACK
         assign_flat_params(params, theta_n)
-        return None, KL_BACKTRACK_STEPS
+        return None, KL_BACKTRACK_STEPS, None
 
     def _report(self, eta, gFg, phi, J_C, status, message, step, old, td, mask, lam=None, recovery=False,
-                backtracks=0):
-        with torch.no_grad():
-            kl = mean_kl(old, self.actor_network.get_dist(td), mask)
+                backtracks=0, kl=None):
+        if kl is None:  # no accepted step measured it: the KL of the parameters as they are
+            with torch.no_grad():
+                kl = mean_kl(old, self.actor_network.get_dist(td), mask)
         out = TensorDict({"eta": torch.tensor(eta), "gFg": torch.tensor(gFg), "phi": phi.detach().float(),
                           "cost_value": J_C.float(),
                           "lambda": (torch.zeros_like(phi) if lam is None else lam).detach().float(),

@@ -1,7 +1,7 @@
 <!-- The room: floor, lights, the phantom's table and a camera on the scene. The arm's base is the
      world origin; the table top is at z = 0 (the arm stands on the same table). Physics timestep:
      4 ms (250 Hz), set so that the stiffest tissue state stays far inside the explicit integrator's limit
-     (envs/sim.py derives and tests this). No MuJoCo contacts are used: the tissue is analytic. -->
+     (envs/simulator.py derives and tests this). No MuJoCo contacts are used: the tissue is analytic. -->
 <mujoco model="arena">
   <option timestep="0.004" gravity="0 0 -9.81" integrator="implicitfast">
     <flag contact="disable"/>

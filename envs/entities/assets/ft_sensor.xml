@@ -1,7 +1,7 @@
 <!-- Six-axis force/torque sensor between flange and probe (Robotiq FT 300: 75 mm diameter, 37.5 mm
      thick, 300 g; datasheet). MuJoCo's force/torque sensors on the tool site measure what the
      sensor body transmits to the probe subtree attached there, probe weight and inertia included:
-     envs/ft_sensor.py tares that and adds the datasheet noise (MuJoCo's noise attribute adds none). -->
+     envs/entities/ft_sensor.py tares that and adds the datasheet noise (MuJoCo's noise attribute adds none). -->
 <mujoco model="ft_sensor">
   <worldbody>
     <body name="ft_body">

@@ -1,5 +1,5 @@
 <!-- Linear ultrasound probe (7.5 MHz): a handle and a flat face. Lengths and mass are the named
-     constants in envs/probe.py (APERTURE_M, ELEVATION_M, PROBE_LENGTH_M, PROBE_MASS_KG), which a test
+     constants in envs/entities/probe.py (APERTURE_M, ELEVATION_M, PROBE_LENGTH_M, PROBE_MASS_KG), which a test
      checks against this file. The probe frame: z is the beam axis (into the tissue), x the aperture
      (lateral, the image's width), y the elevation. No MuJoCo contact: the tissue force is analytic. -->
 <mujoco model="probe">

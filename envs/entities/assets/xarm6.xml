@@ -1,8 +1,8 @@
-<!-- UFACTORY xArm6 from the vendor's published kinematics (xarm_description URDF, as tabulated in
-     DESIGN.md section 6): joint origins (m, rad), limits (rad) and efforts (N m). Each URDF joint
+<!-- UFACTORY xArm6 from the vendor's published kinematics (UFACTORY's xarm_description URDF,
+     xarm6.urdf.xacro; tabulated in docs/facts.md, "Robot"): joint origins (m, rad), limits (rad) and efforts (N m). Each URDF joint
      origin becomes the pose of a child body; each joint turns about its body's z axis. Geometry
      is primitive capsules (visual and collision stand-ins); masses are rough link masses.
-     Limits and efforts are duplicated as named constants in envs/xarm6.py, which tests them. -->
+     Limits and efforts are duplicated as named constants in envs/entities/xarm6.py, which tests them. -->
 <mujoco model="xarm6">
   <compiler angle="radian" eulerseq="XYZ" autolimits="true"/>
   <default>
