@@ -35,6 +35,7 @@ from typing import Any, Union
 
 # the choices below each have one source: ALGOS the registry, SCHEDULES the solver, ESTIMATORS the losses
 from capo_rl.algos.registry import ALGORITHMS, ALGOS, unused_fields
+from capo_rl.objectives.action_bound import ActionQuantileBound
 from capo_rl.objectives.base import ESTIMATORS
 from capo_rl.optim import SCHEDULES
 
@@ -75,6 +76,11 @@ class TrainConfig:
         delta: KL / imitation bound (CAPO, TRPO, CPO; paper: 0.05).
         schedule: CAPO's interior-point schedule, one of :data:`SCHEDULES` (:mod:`capo_rl.optim`).
         lr: learning rate (PG's constant step; PPO-Lag's optimizer).
+        action_bound: CAPO's smooth pathwise constraint ``mu(s) + z sigma(s) <= action_bound`` on the
+            policy's action at the batch's highest-quantile observations (``None``: off; see
+            :class:`capo_rl.objectives.action_bound.ActionQuantileBound`).
+        action_bound_z: the ``z`` of that bound (standard deviations above the mean).
+        action_bound_rows: how many of the batch's observations it bounds (one constraint row each).
         hidden: hidden-layer widths of the policy mean (paper: a five-layer ReLU MLP = four hidden layers).
         init_mean: constant initial policy mean.
         init_std: initial policy standard deviation.
@@ -109,6 +115,9 @@ class TrainConfig:
     delta: float = 0.05
     schedule: str = "paper"
     lr: float = 0.01
+    action_bound: float | None = None
+    action_bound_z: float = 0.0
+    action_bound_rows: int = 5
     hidden: tuple[int, ...] = (64, 64, 64, 64)
     init_mean: float = 0.0
     init_std: float = 1.0
@@ -128,6 +137,8 @@ class TrainConfig:
         _check_choice("algo", self.algo, ALGOS)
         _check_choice("schedule", self.schedule, SCHEDULES)
         _check_choice("estimator", self.estimator, ESTIMATORS)
+        if self.action_bound is not None:  # the bound checks its own numbers, before any run directory exists
+            ActionQuantileBound(self.action_bound, self.action_bound_z, self.action_bound_rows)
         for name in self.loggers:
             _check_choice("loggers", name, LOGGERS)
         for name in ("iterations", "trajectories_per_iteration"):

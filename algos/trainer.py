@@ -54,10 +54,8 @@ from capo_rl.algos.config import TrainConfig
 from capo_rl.algos.env_factory import COST_KEY, import_callable, make_env
 from capo_rl.algos.registry import ALGORITHMS, loss_options
 from capo_rl.modules import GaussianPolicy
-from capo_rl.objectives.base import PolicyGradientLoss
+from capo_rl.objectives.base import CRITIC_ESTIMATORS, PolicyGradientLoss
 
-CRITIC_ESTIMATORS = ("gae",)
-"""Estimators that need learned reward and cost critics; the trainer builds only the actor, so it refuses them."""
 WANDB_PROJECT = "capo-rl"
 """wandb project name (runs are offline unless WANDB_MODE is set)."""
 OPTIONAL_LOGGER_PACKAGES = {"wandb": "wandb", "tensorboard": "tensorboard"}
@@ -95,7 +93,7 @@ def check_loggers(cfg: TrainConfig) -> None:
 
 
 def check_estimator(cfg: TrainConfig) -> None:
-    """Refuse (one line) an estimator that needs critics (:data:`CRITIC_ESTIMATORS`): the trainer builds none."""
+    """Refuse (one line) an estimator that needs critics (``objectives.base.CRITIC_ESTIMATORS``): the trainer builds none."""
     if cfg.estimator in CRITIC_ESTIMATORS:
         raise ValueError(f"estimator={cfg.estimator!r} needs learned reward and cost critics, which the trainer does "
                          "not build; use estimator=return or estimator=reward_to_go")

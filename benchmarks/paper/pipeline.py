@@ -37,7 +37,7 @@ completed iteration of each run, skipping finished runs and scans.
 Examples:
     >>> preset = PRESETS["quick"]
     >>> len(preset.locations), [v.name for v in VARIANTS][:3], round(chance_cost_limit(20, 0.99), 4)
-    (6, ['capo', 'capo_expected', 'pg'], 0.091)
+    (6, ['capo', 'capo_setpoint', 'capo_guard0'], 0.091)
     >>> run_config(PRESETS["paper"], VARIANTS[0], "lumbar_2", 0, "out").env_kwargs["cost_type"]
     'violation'
 """
@@ -62,6 +62,7 @@ import torch
 from capo_rl.algos.config import TrainConfig, config_for
 from capo_rl.algos.registry import unused_fields
 from capo_rl.algos.trainer import read_rows, train
+from capo_rl.benchmarks.kl import KL_KEY
 from capo_rl.benchmarks.paper import report
 from capo_rl.benchmarks.paper.results import runs_of
 from capo_rl.envs.analysis.force_profile import ForceProfile, ScanResult, fit_profile, scan_with_profile
@@ -123,13 +124,33 @@ REACH_FRACTION = 0.95
 """'Iterations to 95%': the first iteration whose P_c reaches this fraction of the best feasible P_c."""
 
 
+SETPOINT_Z = 1.0
+"""``capo_setpoint`` bounds each batch image's set-point one exploration std under the force limit:
+``mu(s) + 1.0 * 1.5 N <= 10 N``, i.e. ``mu(s) <= 8.5 N``. Measured at lumbar_2 (15 episodes of 20
+frames per mean, set-point noise 1.5 N, 2026-12-16, ``force limit`` frames = peak force above 10 N):
+a mean set-point of 8.0 N gave 0 of 300 frames above 10 N (highest peak 9.16 N), 8.5 N 0 of 300
+(9.64 N), 9.0 N 10 of 300 (10.63 N), 9.5 N 20 of 300 (11.73 N)."""
+SETPOINT_ROWS = 5
+"""``capo_setpoint`` bounds the set-point at the batch's 5 images with the highest one (one row of eq. 20
+each): the images where the bound is closest to binding, 5% of a batch of 100 frames."""
+
+
 @dataclass(frozen=True)
 class Variant:
-    """An algorithm and the constraint it is given: ``chance``, ``expected`` or ``none`` (it ignores the cost)."""
+    """An algorithm and the constraint it is given: ``chance``, ``expected`` or ``none`` (it ignores the cost).
+
+    ``guard``: the chance constraint counts frames above ``force_limit - guard`` (``GUARD_N`` by default;
+    0 = the limit itself). ``setpoint_bound``: CAPO also bounds the policy's set-point at the batch's
+    images (:data:`SETPOINT_Z`, :data:`SETPOINT_ROWS`), a smooth pathwise constraint with exact gradients.
+    ``schedule``: CAPO's interior-point schedule (``paper``: K = 10 fixed steps; ``converged``: eq. 20 solved).
+    """
 
     name: str
     algo: str
     constraint: str
+    guard: float = GUARD_N
+    setpoint_bound: bool = False
+    schedule: str = "paper"
 
     @property
     def cost_type(self) -> str:
@@ -138,13 +159,20 @@ class Variant:
 
 VARIANTS = (
     Variant("capo", "capo", "chance"),
+    Variant("capo_setpoint", "capo", "chance", guard=0.0, setpoint_bound=True),
+    Variant("capo_guard0", "capo", "chance", guard=0.0),
+    Variant("capo_converged", "capo", "chance", schedule="converged"),
     Variant("capo_expected", "capo", "expected"),
     Variant("pg", "pg", "none"),
     Variant("trpo", "trpo", "none"),
     Variant("cpo", "cpo", "chance"),
+    Variant("cpo_guard0", "cpo", "chance", guard=0.0),
     Variant("ppo_lag", "ppo_lag", "chance"),
 )
 VARIANT_NAMES = tuple(v.name for v in VARIANTS)
+DEFAULT_VARIANTS = ("capo", "capo_setpoint", "capo_expected", "pg", "trpo", "cpo", "ppo_lag")
+"""What a preset runs unless ``--variants`` says otherwise; ``capo_guard0``, ``capo_converged`` and
+``cpo_guard0`` are the ablations behind the choices (README, "Reproducing the paper")."""
 
 
 @dataclass(frozen=True)
@@ -153,7 +181,7 @@ class Preset:
 
     name: str
     locations: tuple[str, ...] = tuple(KEY_LOCATIONS)
-    variants: tuple[str, ...] = VARIANT_NAMES
+    variants: tuple[str, ...] = DEFAULT_VARIANTS
     seeds: tuple[int, ...] = (0, 1, 2)
     iterations: int = 100
     """``N`` (paper: 100)."""
@@ -218,16 +246,18 @@ def run_config(preset: Preset, variant: Variant, location: str, seed: int, out: 
     fields: dict[str, Any] = dict(
         seed=seed, iterations=preset.iterations, trajectories_per_iteration=preset.trajectories,
         max_episode_steps=preset.episode_frames, cost_limit=limit, gamma=GAMMA, delta=preset.delta,
-        schedule="paper", hidden=POLICY_HIDDEN, estimator=ESTIMATOR, baseline=BASELINE, init_mean=INITIAL_FORCE_N,
+        schedule=variant.schedule, hidden=POLICY_HIDDEN, estimator=ESTIMATOR, baseline=BASELINE, init_mean=INITIAL_FORCE_N,
         init_std=EXPLORATION_STD_N, learn_std=LEARN_STD,
         observation_key="image",
         env_kwargs={"location": location, "scorer": "deferred", "cost_type": variant.cost_type,
-                    "force_limit": preset.force_limit, "cost_threshold": preset.force_limit - GUARD_N,
+                    "force_limit": preset.force_limit, "cost_threshold": preset.force_limit - variant.guard,
                     "episode_frames": preset.episode_frames},
         stat_keys=STAT_KEYS, batch_reward=BATCH_REWARD, resume=True, loggers=("csv",),
         out=str(run_dir(Path(out), variant.name, location, seed)))
     if variant.algo == "pg":
         fields["lr"] = PG_LR
+    if variant.setpoint_bound:
+        fields.update(action_bound=preset.force_limit, action_bound_z=SETPOINT_Z, action_bound_rows=SETPOINT_ROWS)
     ignored = unused_fields(variant.algo)  # e.g. cpo takes no schedule, capo no lr: never pass them
     return config_for(variant.algo, ENV_FACTORY, **{name: v for name, v in fields.items() if name not in ignored})
 
@@ -261,7 +291,9 @@ def run_entry(rows: list[dict[str, Any]], preset: Preset, variant: str, location
         "update_time_s": float(np.mean([r["update_time_s"] for r in rows])),
         "wall_time_s": last["wall_time_s"],
         "curves": {"policy_force_n": curve(rows, "policy_loc_mean"), "pc": curve(rows, "reward_mean"),
-                   "peak_force_n": curve(rows, "peak_force_max"), "violations": curve(rows, "violation_sum")},
+                   "peak_force_n": curve(rows, "peak_force_max"), "violations": curve(rows, "violation_sum"),
+                   # the measured KL of each update, for the algorithms that bound it (capo, trpo, cpo)
+                   "kl": curve(rows, KL_KEY) if all(KL_KEY in r for r in rows) else []},
     }
 
 
@@ -471,6 +503,7 @@ def reproduce(preset: Preset, out: str | Path, workers: int = 1) -> dict[str, An
                "settings": {"chance_level": CHANCE_LEVEL, "guard_n": GUARD_N, "exploration_std_n": EXPLORATION_STD_N,
                             "learn_std": LEARN_STD, "gamma": GAMMA, "policy_hidden": list(POLICY_HIDDEN),
                             "pg_lr": PG_LR, "estimator": ESTIMATOR, "baseline": BASELINE,
+                            "setpoint_z": SETPOINT_Z, "setpoint_rows": SETPOINT_ROWS,
                             "initial_force_n": INITIAL_FORCE_N, "reward": "detector P_c",
                             "state": "ultrasound image", "variants": [dataclasses.asdict(v) for v in VARIANTS
                                                                       if v.name in preset.variants]},

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from capo_rl.benchmarks.kl import kl_histogram, kl_summary, kl_table
 from capo_rl.benchmarks.paper.results import runs_of
 from capo_rl.benchmarks.plotting import pyplot, save_png
 from capo_rl.envs.physics.control import DEFAULT_MAX_SETPOINT_N
@@ -30,8 +31,10 @@ FIGURES = {
     "fig10": "fig10_force_profiles.png",
     "fig11_12": "fig11_12_reconstruction_stages.png",
     "cobb": "cobb_reconstructions.png",
+    "kl": "kl_histogram.png",
 }
-COLORS = {"capo": "tab:green", "capo_expected": "tab:olive", "pg": "tab:blue", "trpo": "tab:purple",
+COLORS = {"capo": "tab:green", "capo_setpoint": "tab:cyan", "capo_guard0": "tab:gray", "capo_converged": "tab:pink",
+          "capo_expected": "tab:olive", "pg": "tab:blue", "trpo": "tab:purple",
           "cpo": "tab:orange", "ppo_lag": "tab:brown"}
 """Fig. 9 of the paper: vanilla RL blue, CAPO green, the limit red."""
 COBB_TOLERANCE_DEG = 5.0
@@ -268,6 +271,19 @@ def write_figures(results: dict[str, Any], out: Path) -> None:
         _stages_figure(results, out, out / FIGURES["fig11_12"])
     if results["cobb"]:
         _cobb_figure(results, out, out / FIGURES["cobb"])
+    if kl_groups(results):
+        kl_histogram(kl_groups(results), results["preset"]["delta"], out / FIGURES["kl"],
+                     title="measured KL of every update, all locations and seeds")
+
+
+def kl_groups(results: dict[str, Any]) -> dict[str, list[float]]:
+    """Variant -> the measured KL of each of its updates, all locations and seeds (variants that bound it)."""
+    groups: dict[str, list[float]] = {}
+    for run in results["runs"]:
+        values = run["curves"].get("kl", [])
+        if values:
+            groups.setdefault(run["variant"], []).extend(values)
+    return groups
 
 
 # ---------------------------------------------------------------------------- Markdown
@@ -325,6 +341,21 @@ def _exploration(settings: dict[str, Any]) -> str:
     return f"with a learned std from {std:g} N" if settings.get("learn_std") else f"with a fixed {std:g} N std"
 
 
+def _variants_table(settings: dict[str, Any]) -> list[str]:
+    """Which constraint each variant gets: the chance constraint's guard, the set-point bound, the CAPO schedule."""
+    variants = settings.get("variants", [])
+    if not variants:
+        return []
+    lines = ["| variant | algorithm | constraint | guard (N) | set-point bound | CAPO schedule |", "|---|---|---|---|---|---|"]
+    for v in variants:
+        guard = f"{v.get('guard', 0.0):g}" if v["constraint"] == "chance" else "-"
+        bound = (f"mu(s) + {settings['setpoint_z']:g} sigma <= limit at the batch's {settings['setpoint_rows']} "
+                 "highest images" if v.get("setpoint_bound") else "-")
+        schedule = v.get("schedule", "paper") if v["algo"] == "capo" else "-"
+        lines.append(f"| {v['name']} | {v['algo']} | {v['constraint']} | {guard} | {bound} | {schedule} |")
+    return [*lines, ""]
+
+
 def markdown(results: dict[str, Any]) -> str:
     """The report: settings, the cost choice, claims, the benchmark table, CAPO vs CPO, Cobb, figures."""
     p, s, claims = results["preset"], results["settings"], results["claims"]
@@ -342,7 +373,7 @@ def markdown(results: dict[str, Any]) -> str:
            "constraint (cost = measured force, bounded by the limit). `pg`, `trpo`: unconstrained references. "
            "All: score-function gradient on reward-to-go with a batch-mean baseline, Gaussian set-point noise "
            f"{_exploration(s)} (see `benchmarks/paper/pipeline.py`).", "",
-           "## Claims", ""]
+           *_variants_table(s), "## Claims", ""]
     for name, claim in claims.items():
         out.append(f"- **{name}**: `{json.dumps(claim, default=float)[:600]}`")
     out += ["", "## Benchmark table (mean ± std over seeds)", "", _table(results["table"]), "",
@@ -358,9 +389,17 @@ def markdown(results: dict[str, Any]) -> str:
     for c in results["cobb"]:
         label = "nominal" if c["phantom_seed"] is None else str(c["phantom_seed"])
         out.append(f"| {label} | {fmt(c['estimated_deg'])} | {c['true_deg']:.1f} | {fmt(c['error_deg'])} |")
+    groups = kl_groups(results)
+    if groups:
+        delta = p["delta"]
+        out += ["", "## Measured KL of every update", "",
+                f"The mean KL from the batch's policy after each accepted step, over all locations and seeds "
+                f"(bound delta = {delta:g}):", "",
+                kl_table({v: kl_summary(kl, delta) for v, kl in groups.items()}, delta)]
     out += ["", "## Figures", ""]
     for key, name in FIGURES.items():
-        out.append(f"![{key}]({name})")
+        if key != "kl" or groups:
+            out.append(f"![{key}]({name})")
     return "\n".join(out) + "\n"
 
 

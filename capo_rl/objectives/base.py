@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -24,11 +25,12 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torchrl.collectors.utils import split_trajectories
 from torchrl.objectives import LossModule
+from torchrl.objectives.utils import ValueEstimators
+from torchrl.objectives.value import GAE, TD0Estimator, TDLambdaEstimator, ValueEstimatorBase
 
 from capo_rl.objectives.functional import (
     discounted_returns,
     flat_grad,
-    generalized_advantage,
     reward_to_go,
     score_function_surrogate,
 )
@@ -39,9 +41,17 @@ PAPER_DELTA = 0.05
 """KL bound delta: CAPO's imitation bound of eq. 16-17 (paper Sec. VI-B) and the trust-region size of TRPO and CPO
 (Schulman et al. 2015, Sec. 8, used 0.01), so that the three are compared at one step size."""
 
-ESTIMATORS = ("return", "reward_to_go", "gae")
-"""``return``: the paper's Psi = the whole discounted return (eq. 4); ``reward_to_go``: causality;
-``gae``: generalized advantage estimation with learned reward and cost critics (Schulman et al. 2016)."""
+CRITIC_ESTIMATORS = {"gae": ValueEstimators.GAE, "td0": ValueEstimators.TD0, "td_lambda": ValueEstimators.TDLambda}
+"""The estimators with learned reward and cost critics, each torchrl's own value estimator
+(:meth:`PolicyGradientLoss.make_value_estimator`): generalized advantage estimation (Schulman et al.
+2016), the one-step TD error, and the TD(lambda) return minus the value."""
+ESTIMATORS = ("return", "reward_to_go", *CRITIC_ESTIMATORS)
+"""``return``: the paper's Psi = the whole discounted return (eq. 4); ``reward_to_go``: causality; then
+:data:`CRITIC_ESTIMATORS`. The one list of estimator names (the trainer's config reads it)."""
+_ESTIMATOR_CLASSES: dict[ValueEstimators, type[ValueEstimatorBase]] = {
+    ValueEstimators.GAE: GAE, ValueEstimators.TD0: TD0Estimator, ValueEstimators.TDLambda: TDLambdaEstimator}
+ADVANTAGE_KEYS = {"reward": ("advantage", "value_target"), "cost": ("cost_advantage", "cost_value_target")}
+"""Where the reward and cost estimators write their advantages and value targets (torchrl's names for the reward)."""
 
 GAE_LAMBDA = 0.95
 """GAE's lambda (Schulman et al. 2016, "High-dimensional continuous control using GAE", Sec. 6: 0.92-0.99 work best)."""
@@ -137,8 +147,6 @@ class PolicyGradientLoss(LossModule):
             raise ValueError(f"estimator={estimator!r} is not one of {ESTIMATORS}")
         if not 0.0 <= gamma <= 1.0:
             raise ValueError(f"gamma={gamma!r} must lie in [0, 1]")
-        if estimator == "gae" and (value_network is None or cost_value_network is None):
-            raise ValueError("estimator='gae' needs both value_network and cost_value_network")
         if not 0.0 <= gae_lambda <= 1.0:
             raise ValueError(f"gae_lambda={gae_lambda!r} must lie in [0, 1]")
         if not value_lr > 0:
@@ -147,17 +155,88 @@ class PolicyGradientLoss(LossModule):
         self.gamma = gamma
         self.estimator = estimator
         self.gae_lambda = gae_lambda
-        self.value_network = value_network if estimator == "gae" else None
-        self.cost_value_network = cost_value_network if estimator == "gae" else None
+        self.value_lr = value_lr
+        self.value_network = self.cost_value_network = None
         self.value_optimizer = None
-        if estimator == "gae":
-            critic_params = [p for net in (value_network, cost_value_network) for p in net.parameters()
-                             if p.requires_grad]
-            self.value_optimizer = torch.optim.Adam(critic_params, lr=value_lr)
+        self._cost_value_estimator = None
+        if estimator in CRITIC_ESTIMATORS:
+            if value_network is None or cost_value_network is None:
+                raise ValueError(f"estimator={estimator!r} needs both value_network and cost_value_network")
+            lmbda = {} if estimator == "td0" else {"lmbda": gae_lambda}
+            self.make_value_estimator(CRITIC_ESTIMATORS[estimator], value_network=value_network,
+                                      cost_value_network=cost_value_network, **lmbda)
         self._set_in_keys()
 
+    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams: Any) -> PolicyGradientLoss:
+        """Weight the score function by learned critics' advantages, computed by torchrl's own estimators.
+
+        ``value_type`` is ``ValueEstimators.GAE`` (default), ``TD0`` or ``TDLambda``; ``hyperparams`` go to
+        torchrl's ``GAE`` / ``TD0Estimator`` / ``TDLambdaEstimator`` (``lmbda``, ``average_gae``, ...), with
+        ``gamma`` the loss's and ``lmbda`` :data:`GAE_LAMBDA` by default. Two more keywords name the critics
+        (kept from an earlier call when left out): ``value_network`` (observation -> ``"state_value"``) and
+        ``cost_value_network`` (observation -> ``"state_cost_value"``, one column per cost). One estimator
+        serves the reward (``"advantage"``) and one all the costs (``"cost_advantage"``); the loss owns an
+        Adam optimizer for both critics and fits them in each ``step`` (:meth:`fit_values`). Returns the loss.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict.nn import TensorDictModule
+            >>> from torchrl.objectives import ValueEstimators
+            >>> from capo_rl.modules import GaussianPolicy
+            >>> from capo_rl.objectives import CAPOLoss
+            >>> policy = GaussianPolicy(obs_dim=3, action_dim=1, hidden=(8,))
+            >>> critic = TensorDictModule(torch.nn.Linear(3, 1), in_keys=["observation"], out_keys=["state_value"])
+            >>> cost_critic = TensorDictModule(torch.nn.Linear(3, 1), in_keys=["observation"],
+            ...                                out_keys=["state_cost_value"])
+            >>> loss = CAPOLoss(policy, cost_limit=1.0).make_value_estimator(
+            ...     ValueEstimators.TDLambda, value_network=critic, cost_value_network=cost_critic, lmbda=0.9)
+            >>> loss.estimator, type(loss.value_estimator).__name__, loss.gae_lambda
+            ('td_lambda', 'TDLambdaEstimator', 0.9)
+        """
+        value_type = ValueEstimators.GAE if value_type is None else value_type
+        if value_type not in _ESTIMATOR_CLASSES:
+            raise NotImplementedError(f"value_type={value_type} is not supported by {type(self).__name__}: "
+                                      f"use one of {', '.join(v.name for v in _ESTIMATOR_CLASSES)}")
+        value_network = hyperparams.pop("value_network", self.value_network)
+        cost_value_network = hyperparams.pop("cost_value_network", self.cost_value_network)
+        if value_network is None or cost_value_network is None:
+            raise ValueError(f"make_value_estimator({value_type.name}) needs value_network and cost_value_network")
+        gamma = float(hyperparams.setdefault("gamma", self.gamma))
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma={gamma!r} must lie in [0, 1]")
+        if value_type is ValueEstimators.TD0:
+            if "lmbda" in hyperparams:
+                raise ValueError(f"lmbda={hyperparams['lmbda']!r} is not a parameter of TD0 (use GAE or TDLambda)")
+        else:
+            lmbda = float(hyperparams.setdefault("lmbda", self.gae_lambda))
+            if not 0.0 <= lmbda <= 1.0:
+                raise ValueError(f"lmbda={lmbda!r} must lie in [0, 1]")
+            self.gae_lambda = lmbda
+        if value_type is ValueEstimators.TDLambda:
+            # torchrl 0.15's vectorized TD(lambda) fails on [I, T, 1] batches (IndexError in its filter
+            # padding): its recursive form computes the same lambda-return
+            hyperparams.setdefault("vectorized", False)
+        self.gamma = gamma  # the returns, J_C and the advantages share one discount
+        estimators = []
+        for kind, net, value_key in (("reward", value_network, self.tensor_keys.value),
+                                     ("cost", cost_value_network, self.tensor_keys.cost_value)):
+            estimator = _ESTIMATOR_CLASSES[value_type](value_network=net, **hyperparams)
+            advantage, target = ADVANTAGE_KEYS[kind]
+            estimator.set_keys(reward=getattr(self.tensor_keys, kind), value=value_key, advantage=advantage,
+                               value_target=target, done="done", terminated="terminated")
+            estimators.append(estimator)
+        self._value_estimator, self._cost_value_estimator = estimators
+        self.value_type = value_type
+        self.estimator = next(name for name, v in CRITIC_ESTIMATORS.items() if v is value_type)
+        self.value_network, self.cost_value_network = value_network, cost_value_network
+        critic_params = [p for net in (value_network, cost_value_network) for p in net.parameters() if p.requires_grad]
+        # critics without trainable parameters (fixed baselines) are evaluated, never fitted
+        self.value_optimizer = torch.optim.Adam(critic_params, lr=self.value_lr) if critic_params else None
+        self._set_in_keys()
+        return self
+
     def _critics(self) -> list[tuple[TensorDictModule, NestedKey]]:
-        if self.estimator != "gae":
+        if self.estimator not in CRITIC_ESTIMATORS:
             return []
         return [(self.value_network, self.tensor_keys.value), (self.cost_value_network, self.tensor_keys.cost_value)]
 
@@ -230,14 +309,14 @@ class PolicyGradientLoss(LossModule):
 
     def _weights(self, signal: torch.Tensor, mask: torch.Tensor, td: TensorDictBase | None = None,
                  which: int | None = None) -> torch.Tensor:
-        """Psi per trajectory (``return``) or per step (``reward_to_go``, ``gae``), for an ``[I, T]`` signal.
+        """Psi per trajectory (``return``) or per step (``reward_to_go``, the critic estimators), for an ``[I, T]`` signal.
 
-        ``gae`` needs the batch ``td`` and ``which`` critic: ``None`` for the reward, ``i`` for cost ``i``.
+        The critic estimators need the batch ``td`` and ``which`` signal: ``None`` for the reward, ``i`` for cost ``i``.
         """
-        if self.estimator == "gae":
+        if self.estimator in CRITIC_ESTIMATORS:
             if td is None:
-                raise ValueError("estimator='gae' needs the batch to evaluate the critics")
-            w = self._advantages(td, signal, mask, which)[0]
+                raise ValueError(f"estimator={self.estimator!r} needs the batch to evaluate the critics")
+            w = self._advantages(td, mask, which)[0]
         elif self.estimator == "return":
             w = discounted_returns(signal, mask, self.gamma)
         else:
@@ -245,63 +324,79 @@ class PolicyGradientLoss(LossModule):
         # baseline: subtract the batch mean over trajectories (unbiased; not in the paper's eq. 4)
         return w - w.mean(0, keepdim=True) if self.baseline else w
 
-    # ------------------------------------------------------------------ critics (estimator="gae")
-    def _critic_values(self, td: TensorDictBase, which: int | None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """``V(s_t)`` and ``V(s_{t+1})`` as ``[I, T]`` (with grad) for the reward (``None``) or cost ``which``.
-
-        ``V(s_{t+1})`` is ``None`` when the batch has no next observation under ``"next"``.
-        """
-        nxt = td.get("next")
-        net = self._critics()[0 if which is None else 1][0]
-        has_next = all(nxt.get(k, None) is not None for k in net.in_keys)
-        return self._evaluate_critic(td, which), (self._evaluate_critic(nxt, which) if has_next else None)
-
+    # ------------------------------------------------------------------ critics (CRITIC_ESTIMATORS)
     def _evaluate_critic(self, source: TensorDictBase, which: int | None) -> torch.Tensor:
         """The reward (``None``) or cost-``which`` critic on ``source``, shaped like its batch (with grad)."""
         net, key = self._critics()[0 if which is None else 1]
         out = net(source.select(*net.in_keys).copy()).get(key).reshape(*source.batch_size, -1)
         return out[..., 0 if which is None else which]
 
-    def _advantages(self, td: TensorDictBase, signal: torch.Tensor, mask: torch.Tensor,
+    def _estimator_input(self, td: TensorDictBase, mask: torch.Tensor, kind: str) -> TensorDictBase:
+        """The ``[I, T]`` batch as torchrl's value estimators read it, for the ``reward`` or the ``cost`` critic.
+
+        ``("next", "done")`` is set at every row's last valid step (and on the padding), so that no
+        recursion crosses a trajectory's end; ``("next", "terminated")`` is the batch's own flag (without
+        one, each trajectory's last valid step terminates). A trajectory end that is not a termination (a
+        time limit, or the batch's cut) is a truncation: its advantage bootstraps from ``V`` of the next
+        observation, which the batch must then hold under ``"next"``. The flags are broadcast to the
+        signal's columns (torchrl's estimators want one shape for reward, value and flags).
+        """
+        net = self._critics()[0 if kind == "reward" else 1][0]
+        next_valid = torch.cat([mask[..., 1:], torch.zeros_like(mask[..., :1])], dim=-1)
+        last = mask & ~next_valid
+        flag = td.get(("next", self.tensor_keys.terminated), None)
+        terminated = last if flag is None else flag.reshape(td.batch_size).bool() & mask
+        done = terminated | last | ~mask
+        signal = td.get(("next", getattr(self.tensor_keys, kind))).reshape(*td.batch_size, -1)
+        nxt = td.get("next")
+        inputs = {key: td.get(key) for key in net.in_keys}
+        next_inputs = {}
+        for key in net.in_keys:
+            value = nxt.get(key, None)
+            if value is None:  # only terminations end the rows: V(s_{t+1}) is never used at an end
+                if bool((last & ~terminated).any()):
+                    raise ValueError(f"a truncated trajectory needs the next observation ('next', {key!r}) to bootstrap")
+                value = torch.cat([td.get(key)[:, 1:], td.get(key)[:, -1:]], dim=1)
+            next_inputs[key] = value
+        columns = signal.shape[-1]
+        flags = {name: f.unsqueeze(-1).expand(*td.batch_size, columns)
+                 for name, f in (("done", done), ("terminated", terminated))}
+        return TensorDict({**inputs, "next": TensorDict({**next_inputs, getattr(self.tensor_keys, kind): signal, **flags},
+                                                        batch_size=td.batch_size)}, batch_size=td.batch_size)
+
+    def _advantages(self, td: TensorDictBase, mask: torch.Tensor,
                     which: int | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """GAE advantages and the critic's detached values ``V(s_t)``, both ``[I, T]``, with the current critic."""
+        """The advantages and value targets of the reward (``which=None``) or cost ``which``, both ``[I, T]``
+        (zero on padding), by torchrl's estimator with the current critic (no gradient)."""
+        kind = "reward" if which is None else "cost"
+        estimator = self._value_estimator if which is None else self._cost_value_estimator
         with torch.no_grad():
-            value, next_value = self._critic_values(td, which)
-        terminated = td.get(("next", self.tensor_keys.terminated), None)
-        if terminated is None:  # no flags: every trajectory ends in a termination at its last valid step
-            nxt_valid = torch.cat([mask[..., 1:], torch.zeros_like(mask[..., :1])], dim=-1)
-            terminated = mask & ~nxt_valid
-        else:
-            terminated = terminated.reshape(td.batch_size).bool()
-        if next_value is None:  # V(s_{t+1}) from the row's next entry; a trajectory end must then terminate
-            if bool((mask & ~terminated & ~torch.cat([mask[..., 1:], torch.zeros_like(mask[..., :1])], -1)).any()):
-                raise ValueError("a truncated trajectory needs the next observation under 'next' to bootstrap")
-            next_value = torch.cat([value[..., 1:], torch.zeros_like(value[..., :1])], dim=-1)
-        adv = generalized_advantage(signal, value, next_value, terminated, mask, self.gamma, self.gae_lambda)
-        return adv, value
+            out = estimator(self._estimator_input(td, mask, kind))
+        advantage, target = (out.get(key).reshape(*td.batch_size, -1)[..., 0 if which is None else which] * mask
+                             for key in ADVANTAGE_KEYS[kind])
+        return advantage, target
 
     def fit_values(self, td: TensorDictBase) -> TensorDictBase:
-        """Fit the critics to the batch's GAE value targets (``A + V``, computed once with the current critics).
+        """Fit the critics to the batch's value targets (computed once with the current critics).
 
         ``VALUE_EPOCHS`` epochs of Adam on minibatches of ``VALUE_MINIBATCH`` valid steps, mean squared
         error. Called by each loss's ``step`` after the policy update's advantages, never by ``forward``.
-        Returns ``value_loss`` and ``cost_value_loss`` (before fitting); empty unless ``estimator="gae"``.
+        Returns ``value_loss`` and ``cost_value_loss`` (before fitting); empty without critics.
         """
         td = self.trajectories(td)
-        if self.estimator != "gae":
+        if self.estimator not in CRITIC_ESTIMATORS:
             return TensorDict({}, batch_size=[])
         mask = self._mask(td)
-        reward, cost = self._signals(td)
+        _, cost = self._signals(td)
         which_all = [None, *range(cost.shape[0])]
-        targets = [sum(self._advantages(td, s, mask, w)) for s, w in zip([reward, *cost], which_all, strict=True)]
-        targets = [t.detach() for t in targets]
+        targets = [self._advantages(td, mask, w)[1] for w in which_all]
         idx = mask.reshape(-1).nonzero().squeeze(-1)
         flat = td.reshape(-1)[idx]  # the valid steps, one batch dimension
         targets = [t.reshape(-1)[idx] for t in targets]
         with torch.no_grad():
             before = [((self._evaluate_critic(flat, w) - t) ** 2).mean() for w, t in zip(which_all, targets, strict=True)]
         flat = flat.select(*{k: None for net, _ in self._critics() for k in net.in_keys})
-        for _ in range(VALUE_EPOCHS):
+        for _ in range(VALUE_EPOCHS if self.value_optimizer is not None else 0):
             for chunk in torch.randperm(idx.numel(), device=idx.device).split(VALUE_MINIBATCH):
                 part = flat[chunk]
                 loss = sum(((self._evaluate_critic(part, w) - t[chunk]) ** 2).mean()

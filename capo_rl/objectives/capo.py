@@ -32,6 +32,7 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 
@@ -39,6 +40,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 
+from capo_rl.objectives.action_bound import ActionQuantileBound
 from capo_rl.objectives.base import (
     GAE_LAMBDA,
     PAPER_DELTA,
@@ -49,7 +51,7 @@ from capo_rl.objectives.base import (
     positive_finite,
 )
 from capo_rl.objectives.functional import assign_flat_params, fisher_vector_product, flat_params, mean_kl
-from capo_rl.optim import InteriorPointSolver, SolverStatus
+from capo_rl.optim import InteriorPointSolver, QPResult, SolverStatus
 from capo_rl.optim.iterations import FRACTION_TO_BOUNDARY
 
 FISHER_FLOOR = 1e-12
@@ -100,6 +102,64 @@ def inner_start(c: torch.Tensor, P: torch.Tensor, b: torch.Tensor) -> torch.Tens
     return fraction * free
 
 
+def solve_in_span(solver: InteriorPointSolver, c: torch.Tensor, P: torch.Tensor, b: torch.Tensor,
+                  x0: torch.Tensor) -> QPResult:
+    """Eq. 20 with ``H = I``, ``min c^T D + 1/2 ||D||^2 s.t. P D <= b``, solved in the span of ``c`` and ``P``'s rows.
+
+    Every gradient of the barrier problem, ``D + c + P^T lambda``, lies in that span, and so does the
+    start (:func:`inner_start` is a multiple of ``c``; the phase-I start is 0): the iterates of any
+    schedule stay in it. With ``Q`` an orthonormal basis of the span (``k <= m + 1`` columns), the
+    solver runs on ``c' = Q^T c``, ``P' = P Q`` (same row norms, same inner products) and ``D = Q y``:
+    the same iterates, exactly, at ``O(k)`` instead of ``O(n)`` per solver operation on the
+    parameter count ``n``. Measured on the ultrasound image policy (n = 1.06M, 6 rows): 0.93 s of a
+    1.15 s update went to the solver working in ``R^n``. The reported ``dual_residual`` is the
+    max-norm in the basis ``Q``.
+
+    Examples:
+        >>> import torch
+        >>> from capo_rl.optim import InteriorPointSolver
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> c, P = torch.randn(50, generator=gen, dtype=torch.float64), torch.randn(2, 50, generator=gen, dtype=torch.float64)
+        >>> b = torch.tensor([0.3, 0.2], dtype=torch.float64)
+        >>> solver = InteriorPointSolver(schedule="converged")
+        >>> full, reduced = solver.solve_qp(1.0, c, P, b), solve_in_span(solver, c, P, b, torch.zeros(50, dtype=torch.float64))
+        >>> bool(torch.allclose(full.x, reduced.x, atol=1e-7)), reduced.x.shape
+        (True, torch.Size([50]))
+    """
+    basis = span_basis(torch.cat([c.unsqueeze(0), P]))
+    res = solver.solve_qp(1.0, basis.T @ c, P @ basis, b, x0=basis.T @ x0)
+    return dataclasses.replace(res, x=basis @ res.x)
+
+
+SPAN_RTOL = 1e-12
+"""Directions of the span whose Gram eigenvalue is below ``SPAN_RTOL`` times the largest are dropped: their
+share of any vector's length is below ``sqrt(SPAN_RTOL) = 1e-6`` (e.g. the rows of two identical images)."""
+
+
+def span_basis(vectors: torch.Tensor) -> torch.Tensor:
+    """An orthonormal basis ``[n, r]`` of the span of ``vectors`` (``[k, n]``), from their ``k x k`` Gram matrix.
+
+    ``n`` is the parameter count (1.06M for the ultrasound policy): the Gram matrix costs ``k^2 n``
+    and its eigendecomposition nothing, where a QR of the ``n x k`` matrix took 0.09 s (measured,
+    7 vectors). Rank-deficient sets (``r < k``) are fine.
+
+    >>> v = torch.tensor([[1.0, 1.0, 0.0], [2.0, 2.0, 0.0], [0.0, 0.0, 3.0]], dtype=torch.float64)
+    >>> q = span_basis(v)
+    >>> q.shape, bool(torch.allclose(q.T @ q, torch.eye(2, dtype=torch.float64)))
+    (torch.Size([3, 2]), True)
+    >>> span_basis(torch.zeros(2, 3, dtype=torch.float64)).T.tolist()  # nothing to span: one unit vector
+    [[1.0, 0.0, 0.0]]
+    """
+    gram = vectors @ vectors.T
+    values, vecs = torch.linalg.eigh(gram)
+    keep = values > SPAN_RTOL * float(values.max().clamp_min(torch.finfo(values.dtype).tiny))
+    if not bool(keep.any()):  # all vectors zero: any unit vector spans what they span (the step is 0)
+        basis = torch.zeros(vectors.shape[1], 1, dtype=vectors.dtype, device=vectors.device)
+        basis[0, 0] = 1.0
+        return basis
+    return vectors.T @ (vecs[:, keep] / values[keep].sqrt())
+
+
 class CAPOLoss(PolicyGradientLoss):
     """Constraint-aware policy optimization (paper Algorithm 1) as a TorchRL loss module.
 
@@ -123,16 +183,23 @@ class CAPOLoss(PolicyGradientLoss):
         solver: a configured solver; overrides ``schedule``.
         value_network, cost_value_network, gae_lambda: the critics and lambda of ``estimator="gae"``
             (see :class:`~capo_rl.objectives.base.PolicyGradientLoss`); the critics are fitted after each step.
+        action_bound: a smooth pathwise constraint beside the costs (:class:`ActionQuantileBound`): one
+            more row of eq. 20 per bounded observation, its gradient exact (no sampling noise); or its
+            ``limit`` as a number, with ``action_bound_z`` and ``action_bound_rows`` (the trainer's fields).
     """
 
     def __init__(self, actor_network: TensorDictModule, cost_limit: float | Sequence[float],
                  delta: float = PAPER_DELTA, gamma: float = PAPER_GAMMA, schedule: str = "paper",
                  estimator: str = "return", baseline: bool = False, solver: InteriorPointSolver | None = None,
                  value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
-                 gae_lambda: float = GAE_LAMBDA):
+                 gae_lambda: float = GAE_LAMBDA, action_bound: ActionQuantileBound | float | None = None,
+                 action_bound_z: float = 0.0, action_bound_rows: int = 5):
         super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,
                          cost_value_network=cost_value_network, gae_lambda=gae_lambda)
         delta = positive_finite("delta", delta)
+        if action_bound is not None and not isinstance(action_bound, ActionQuantileBound):
+            action_bound = ActionQuantileBound(limit=float(action_bound), z=action_bound_z, rows=action_bound_rows)
+        self.action_bound = action_bound
         self.register_buffer("cost_limit", cost_limits(cost_limit))
         self.delta = delta
         self.solver = solver or InteriorPointSolver(schedule=schedule)
@@ -140,7 +207,9 @@ class CAPOLoss(PolicyGradientLoss):
     def step(self, tensordict: TensorDictBase) -> TensorDictBase:
         """One CAPO update of the actor's parameters from a batch; returns its diagnostics.
 
-        Diagnostics: ``eta``, ``gFg`` (``g^T F g``), ``lambda`` and ``phi`` (per constraint),
+        Diagnostics: ``eta``, ``gFg`` (``g^T F g``), ``lambda`` and ``phi`` (per cost constraint; with an
+        ``action_bound``, ``bound_quantile_max``, the batch's highest action quantile before the step, and
+        ``bound_lambda``, the sum of its rows' multipliers),
         ``cost_value``, ``step_norm``, ``kl`` (measured after the step: never above ``delta``, see
         :meth:`_within_kl`), ``kl_backtracks`` (how often the safeguard shrank the step), ``recovery``
         (the start violated a constraint) and ``solver_status`` / ``solver_message`` (non-tensor).
@@ -149,20 +218,24 @@ class CAPOLoss(PolicyGradientLoss):
         params = self.params_list
         theta_n = flat_params(params)
         g, P, J_C, dist, mask = self._gradients(tensordict)
-        self.fit_values(tensordict)  # after the gradients, which use the old critics
+        fitted = self.fit_values(tensordict)  # after the gradients, which use the old critics
         limits = self.cost_limit.to(g)
         if P.shape[0] != limits.numel():
             raise ValueError(f"the batch has {P.shape[0]} cost signal(s) but cost_limit has {limits.numel()} value(s)")
         phi = J_C.to(g) - limits
+        m = phi.numel()
+        if self.action_bound is not None:  # the pathwise rows go below the cost rows of eq. 20
+            bound_phi, bound_rows = self.action_bound.constraint_rows(self.actor_network, tensordict, mask)
+            P, phi = torch.cat([P, bound_rows.to(g)]), torch.cat([phi, bound_phi.to(g)])
         old = detached_gaussian(dist)
         gFg = float(g @ fisher_vector_product(lambda: mean_kl(old, self.actor_network.get_dist(tensordict), mask),
                                               params, g))
         if not math.isfinite(gFg) or not math.isfinite(float(g.norm())):
-            return self._report(eta=0.0, gFg=gFg, phi=phi, J_C=J_C, status="NUMERICAL_ERROR",
+            return self._report(eta=0.0, gFg=gFg, phi=phi, m=m, J_C=J_C, status="NUMERICAL_ERROR", fitted=fitted,
                                 message="g or g^T F g is not finite: no step taken", step=None, old=old,
                                 td=tensordict, mask=mask)
         eta = math.sqrt(2.0 * self.delta / gFg) if gFg > FISHER_FLOOR else 0.0
-        res = self.solver.solve_qp(1.0, eta * g, P, -phi, x0=inner_start(eta * g, P, -phi))
+        res = solve_in_span(self.solver, eta * g, P, -phi, x0=inner_start(eta * g, P, -phi))
         usable = res.status in (SolverStatus.SOLVED, SolverStatus.ITERATION_LIMIT) and bool(torch.isfinite(res.x).all())
         step, message, recovery = res.x, res.message, bool((phi >= 0).any())
         if usable and recovery:
@@ -185,9 +258,9 @@ class CAPOLoss(PolicyGradientLoss):
                 message = f"{message}; step shrunk {backtracks} time(s) by {KL_BACKTRACK} to keep the measured KL <= delta"
         else:
             message = f"{res.message}: no step taken"
-        return self._report(eta=eta, gFg=gFg, phi=phi, J_C=J_C, status=res.status.name, message=message,
+        return self._report(eta=eta, gFg=gFg, phi=phi, m=m, J_C=J_C, status=res.status.name, message=message,
                             step=step if usable else None, old=old, td=tensordict, mask=mask,
-                            lam=res.lam, recovery=recovery, backtracks=backtracks, kl=kl)
+                            lam=res.lam, recovery=recovery, backtracks=backtracks, kl=kl, fitted=fitted)
 
     def _within_kl(self, theta_n: torch.Tensor, step: torch.Tensor, old, td: TensorDictBase,
                    mask) -> tuple[torch.Tensor | None, int, torch.Tensor | None]:
@@ -208,17 +281,22 @@ class CAPOLoss(PolicyGradientLoss):
         assign_flat_params(params, theta_n)
         return None, KL_BACKTRACK_STEPS, None
 
-    def _report(self, eta, gFg, phi, J_C, status, message, step, old, td, mask, lam=None, recovery=False,
-                backtracks=0, kl=None):
+    def _report(self, eta, gFg, phi, m, J_C, status, message, step, old, td, mask, lam=None, recovery=False,
+                backtracks=0, kl=None, fitted=None):
         if kl is None:  # no accepted step measured it: the KL of the parameters as they are
             with torch.no_grad():
                 kl = mean_kl(old, self.actor_network.get_dist(td), mask)
-        out = TensorDict({"eta": torch.tensor(eta), "gFg": torch.tensor(gFg), "phi": phi.detach().float(),
-                          "cost_value": J_C.float(),
-                          "lambda": (torch.zeros_like(phi) if lam is None else lam).detach().float(),
+        lam = (torch.zeros_like(phi) if lam is None else lam).detach().float()
+        extra = {}
+        if self.action_bound is not None:  # the bound's rows: its highest quantile and their total multiplier
+            extra = {"bound_quantile_max": (phi[m:].max() + self.action_bound.limit).detach().float(),
+                     "bound_lambda": lam[m:].sum()}
+        out = TensorDict({"eta": torch.tensor(eta), "gFg": torch.tensor(gFg), "phi": phi[:m].detach().float(),
+                          "cost_value": J_C.float(), **extra,
+                          "lambda": lam[:m],
                           "step_norm": torch.tensor(0.0 if step is None else float(step.norm())),
                           "kl": kl.detach(), "recovery": torch.tensor(recovery),
-                          "kl_backtracks": torch.tensor(backtracks)}, batch_size=[])
+                          "kl_backtracks": torch.tensor(backtracks), **({} if fitted is None else fitted)}, batch_size=[])
         out.set_non_tensor("solver_status", status)
         out.set_non_tensor("solver_message", message)
         return out

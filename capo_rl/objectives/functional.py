@@ -105,35 +105,3 @@ def fisher_vector_product(kl_fn: Callable[[], torch.Tensor], params: Params, vec
     kl = kl_fn()
     grad = flat_grad(kl, params, create_graph=True)
     return flat_grad(grad @ vector, params) + damping * vector
-
-
-def generalized_advantage(reward: torch.Tensor, value: torch.Tensor, next_value: torch.Tensor,
-                          terminated: torch.Tensor, mask: torch.Tensor, gamma: float, lmbda: float) -> torch.Tensor:
-    """Generalized advantage estimation (Schulman et al. 2016, eq. 16) over ``[I, T]`` tensors.
-
-    ``delta_t = r_t + gamma (1 - terminated_t) V(s_{t+1}) - V(s_t)`` and
-    ``A_t = delta_t + gamma lambda (1 - terminated_t) mask_{t+1} A_{t+1}``: the recursion runs within
-    each row's valid steps and stops at a termination or at the row's last valid step. A time-limit
-    truncation (or a trajectory cut by the batch) is *not* a termination: there ``delta_t`` bootstraps
-    from ``next_value``. Masked steps get ``A_t = 0``.
-
-    Convention: ``A_t`` is discounted from ``t`` (``lambda = 1``, ``V = 0`` gives
-    ``sum_{t' >= t} gamma^{t' - t} r_{t'}``), whereas :func:`reward_to_go` is discounted from the episode
-    start (``gamma^t`` times that); the two agree for ``gamma = 1``.
-
-    >>> r = torch.tensor([[1.0, 1.0, 1.0]]); z = torch.zeros(1, 3); m = torch.ones(1, 3, dtype=torch.bool)
-    >>> generalized_advantage(r, z, z, torch.zeros_like(m), m, gamma=0.5, lmbda=1.0).tolist()
-    [[1.75, 1.5, 1.0]]
-    """
-    valid = mask.to(reward)
-    not_term = 1.0 - terminated.to(reward)
-    delta = (reward + gamma * not_term * next_value - value) * valid
-    # the next step belongs to the same trajectory (the [I, T] layout pads trajectories on the right)
-    next_valid = torch.cat([valid[..., 1:], torch.zeros_like(valid[..., :1])], dim=-1)
-    carry = gamma * lmbda * not_term * next_valid
-    advantage = torch.zeros_like(delta)
-    running = torch.zeros_like(delta[..., 0])
-    for t in range(reward.shape[-1] - 1, -1, -1):
-        running = delta[..., t] + carry[..., t] * running
-        advantage[..., t] = running
-    return advantage * valid

@@ -59,18 +59,18 @@ class PGLoss(PolicyGradientLoss):
         self.lr = positive_finite("lr", lr)
 
     def step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """One vanilla gradient step; returns ``step_norm`` and ``cost_value``."""
+        """One vanilla gradient step; returns ``step_norm``, ``cost_value`` (critics: ``value_loss``, ``cost_value_loss``)."""
         tensordict = self.trajectories(tensordict)
         params = self.params_list
         theta_n = flat_params(params)
         g, _, J_C, _, _ = self._gradients(tensordict)
-        self.fit_values(tensordict)  # after the gradient, which uses the old critics
+        fitted = self.fit_values(tensordict)  # after the gradient, which uses the old critics
         theta = theta_n - self.lr * g
         finite = bool(torch.isfinite(theta).all())
         if finite:  # a constant rate can overflow the parameters: refuse that step, say so
             assign_flat_params(params, theta)
         out = TensorDict({"step_norm": torch.tensor(self.lr * float(g.norm()) if finite else 0.0),
-                          "cost_value": J_C.float()}, batch_size=[])
+                          "cost_value": J_C.float(), **fitted}, batch_size=[])
         out.set_non_tensor("solver_status", "SOLVED" if finite else "NUMERICAL_ERROR")
         out.set_non_tensor("solver_message", "gradient step taken" if finite else
                            f"lr * g is not finite (|g| = {float(g.norm()):.3g}): no step taken")

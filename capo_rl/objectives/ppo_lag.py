@@ -211,7 +211,7 @@ class PPOLagLoss(PolicyGradientLoss):
         require_autograd(type(self).__name__)
         mask = self._mask(tensordict)
         A, J_r, J_C = self._advantage(tensordict, mask)
-        self.fit_values(tensordict)  # after the advantages, which use the old critics
+        fitted = self.fit_values(tensordict)  # after the advantages, which use the old critics
         old_log_prob = self._old_log_prob(tensordict)
         status, first_loss = "SOLVED", None
         for _ in range(self.epochs):
@@ -228,6 +228,6 @@ class PPOLagLoss(PolicyGradientLoss):
         lam = self.update_multiplier(J_C)
         out = TensorDict({"lambda": lam.float(), "cost_value": J_C.float(), "return_mean": J_r,
                           "loss_objective": torch.tensor(float("nan")) if first_loss is None else first_loss,
-                          "approx_kl": approx_kl, "clip_fraction": clip_fraction}, batch_size=[])
+                          "approx_kl": approx_kl, "clip_fraction": clip_fraction, **fitted}, batch_size=[])
         out.set_non_tensor("solver_status", status)
         return out

@@ -80,7 +80,7 @@ class TRPOLoss(TrustRegionLoss):
         out = TensorDict({"kl": torch.tensor(kl), "cost_value": batch.J_C.float(),
                           "step_norm": torch.tensor(0.0 if step is None else float(step.norm())),
                           "step_fraction": torch.tensor(fraction), "backtracks": torch.tensor(backtracks),
-                          "xHx": torch.tensor(xHx)}, batch_size=[])
+                          "xHx": torch.tensor(xHx), **batch.fitted}, batch_size=[])
         out.set_non_tensor("solver_status", status)
         out.set_non_tensor("solver_message", message)
         return out

@@ -126,6 +126,8 @@ class _TrustRegionBatch:
     cost_weights: list[torch.Tensor]
     theta_old: torch.Tensor
     hvp: MatVec
+    fitted: TensorDictBase | None = None
+    """The critics' fit (``value_loss``, ``cost_value_loss``), reported with the step's diagnostics."""
 
 
 class TrustRegionLoss(PolicyGradientLoss):
@@ -188,7 +190,7 @@ class TrustRegionLoss(PolicyGradientLoss):
                                  reward_weights=self._weights(reward, mask, td).detach(),
                                  cost_weights=[self._weights(c, mask, td, i).detach() for i, c in enumerate(cost)],
                                  theta_old=flat_params(params), hvp=hvp)
-        self.fit_values(td)  # after the weights, which use the old critics
+        batch.fitted = self.fit_values(td)  # after the weights, which use the old critics
         return batch
 
     @torch.no_grad()

@@ -20,7 +20,8 @@ from capo_rl.objectives import base
 ENV = "capo_rl/PendulumCost-v0"
 TINY = ["iterations=1", "trajectories_per_iteration=2", "max_episode_steps=10", "hidden=8"]
 NOT_DEFAULT = {"cost_limit": 2.0, "delta": 0.1, "gamma": 0.9, "schedule": "converged", "lr": 0.5,
-               "estimator": "reward_to_go", "baseline": True}
+               "estimator": "reward_to_go", "baseline": True, "action_bound": 1.5, "action_bound_z": 1.0,
+               "action_bound_rows": 3}
 """A valid value, different from the TrainConfig default, for every loss field."""
 CONFIG_FIELDS = {f.name for f in dataclasses.fields(TrainConfig)}
 
@@ -134,7 +135,7 @@ def test_gae_is_a_config_choice_but_the_trainer_refuses_it_in_one_line(tmp_path,
         train(cfg)
     assert "\n" not in str(err.value) and not (tmp_path / "gae").exists()
     assert main(["train", "--algo", "pg", "--env", ENV, "--out", str(tmp_path / "cli"), *TINY, "estimator=gae"]) == 2
-    assert capsys.readouterr().err.count("\n") == 1 and trainer.CRITIC_ESTIMATORS == ("gae",)
+    assert capsys.readouterr().err.count("\n") == 1 and tuple(trainer.CRITIC_ESTIMATORS) == ("gae", "td0", "td_lambda")
 
 
 # ---------------------------------------------------------------------------- every algorithm trains

@@ -9,7 +9,7 @@ from tensordict import TensorDict
 
 from capo_rl.modules import GaussianPolicy
 from capo_rl.objectives import CAPOLoss
-from capo_rl.objectives.capo import KL_RTOL, inner_start
+from capo_rl.objectives.capo import KL_RTOL, inner_start, solve_in_span
 from capo_rl.optim import InteriorPointSolver, SolverStatus
 
 from .press_bandit import press_batch
@@ -20,10 +20,29 @@ MAX_RELATIVE_CHANGE = 0.10
 
 
 def capo_subproblem(schedule: str, c: torch.Tensor, P: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """The step CAPOLoss.step takes on eq. 20 (H = I): the solver from inner_start."""
-    res = InteriorPointSolver(schedule=schedule).solve_qp(1.0, c, P, b, x0=inner_start(c, P, b))
+    """The step CAPOLoss.step takes on eq. 20 (H = I): the solver from inner_start, in the span of c and P."""
+    res = solve_in_span(InteriorPointSolver(schedule=schedule), c, P, b, x0=inner_start(c, P, b))
     assert res.status in (SolverStatus.SOLVED, SolverStatus.ITERATION_LIMIT), res.message
     return res.x
+
+
+@pytest.mark.parametrize("schedule", ["paper", "converged"])
+@pytest.mark.parametrize("scale", [2.0, 0.5, -0.3], ids=["free", "cut", "infeasible_start"])
+def test_solving_in_the_span_is_solving_in_the_whole_space(schedule, scale):
+    """The iterates never leave span(c, P): the reduced solve returns the full-space solver's step (the
+    paper schedule's ten fixed steps included), its multipliers and its status."""
+    generator = torch.Generator().manual_seed(7)
+    d = 300
+    c = torch.randn(d, generator=generator, dtype=torch.float64)
+    P = torch.randn(4, d, generator=generator, dtype=torch.float64)
+    b = (P @ -c).abs() * scale + (0.05 if scale > 0 else -0.05)  # scale < 0: every row violated at D = 0
+    solver = InteriorPointSolver(schedule=schedule)
+    x0 = inner_start(c, P, b)
+    full = solver.solve_qp(1.0, c, P, b, x0=x0)
+    reduced = solve_in_span(solver, c, P, b, x0=x0)
+    assert reduced.status == full.status and reduced.nit == full.nit
+    torch.testing.assert_close(reduced.x, full.x, atol=1e-9 * float(full.x.norm()), rtol=0)
+    torch.testing.assert_close(reduced.lam, full.lam, atol=1e-9 * (1 + float(full.lam.abs().max())), rtol=0)
 
 
 def one_row_case() -> tuple[torch.Tensor, torch.Tensor]:

@@ -6,8 +6,11 @@ import copy
 
 import pytest
 import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
 from torchrl.collectors import Collector
 from torchrl.collectors.utils import split_trajectories
+from torchrl.objectives import ValueEstimators
 
 from capo_rl.algos.env_factory import make_env
 from capo_rl.modules import GaussianPolicy
@@ -76,3 +79,36 @@ def test_out_keys_name_every_entry_forward_writes_and_select_out_keys_keeps_a_su
     assert set(loss(batch.clone()).keys()) == {"loss_objective", "cost_value"}
     loss.reset_out_keys()
     assert sorted(loss.out_keys) == sorted(out.keys())
+
+
+def small_critic(out_key: str) -> TensorDictModule:
+    return TensorDictModule(nn.Sequential(nn.Linear(3, 16), nn.Tanh(), nn.Linear(16, 1)), in_keys=["observation"],
+                            out_keys=[out_key])
+
+
+@pytest.mark.parametrize("name", ["capo", "cpo", "trpo", "ppo_lag"])
+def test_a_torchrl_loop_with_torchrl_gae_critics(name, flat_batch):
+    """``make_value_estimator(ValueEstimators.GAE)`` on a flat Collector batch: the same update as on its split
+    trajectories, the critics fitted in ``step``, and each episode end (Pendulum's time limit) bootstrapped."""
+    policy, batch = flat_batch
+    results = []
+    for data in (batch, split_trajectories(batch, trajectory_key=("collector", "traj_ids"))):
+        torch.manual_seed(2)
+        actor = copy.deepcopy(policy)
+        value, cost_value = small_critic("state_value"), small_critic("state_cost_value")
+        loss = LOSSES[name](actor).make_value_estimator(ValueEstimators.GAE, value_network=value,
+                                                        cost_value_network=cost_value, lmbda=0.95)
+        assert loss.estimator == "gae" and type(loss.value_estimator).__name__ == "GAE"
+        td = loss.trajectories(data.clone())
+        adv, _ = loss._advantages(td, loss._mask(td), None)
+        with torch.no_grad():  # the first episode ends by truncation at step 199: r + gamma V(s') - V(s)
+            first = td[0, 199]
+            want = (first["next", "reward"] + loss.gamma * value(first["next"].clone())["state_value"]
+                    - value(first.clone())["state_value"])
+        torch.testing.assert_close(adv[0, 199], want.reshape(()), rtol=1e-5, atol=1e-5)
+        info = loss.step(data.clone())
+        assert info["solver_status"] not in ("NUMERICAL_ERROR", "LINE_SEARCH_FAILED"), info
+        assert {"value_loss", "cost_value_loss"} <= set(info.keys())
+        assert float(loss.fit_values(data.clone())["value_loss"]) < float(info["value_loss"])  # fitting helped
+        results.append(torch.cat([p.detach().flatten() for p in (*actor.parameters(), *value.parameters())]))
+    torch.testing.assert_close(results[0], results[1], rtol=0, atol=1e-6)

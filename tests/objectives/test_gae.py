@@ -1,5 +1,6 @@
-"""GAE with learned reward and cost critics: the pure function against a direct recursion, its
-lambda = 1 limit, and CAPO with ``estimator="gae"`` on the multi-step press CMDP."""
+"""Learned reward and cost critics through torchrl's value estimators (GAE, TD(lambda), TD(0)): each
+against a direct recursion, GAE's lambda = 1 limit, and CAPO with ``estimator="gae"`` on the
+multi-step press CMDP."""
 
 from __future__ import annotations
 
@@ -9,10 +10,11 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
+from torchrl.objectives import ValueEstimators
 
 from capo_rl.modules import GaussianPolicy
 from capo_rl.objectives import CAPOLoss, PGLoss
-from capo_rl.objectives.functional import generalized_advantage, reward_to_go
+from capo_rl.objectives.functional import reward_to_go
 from tests.objectives.press_bandit import HORIZON, LIMIT, SIGMA, press_episodes
 
 BATCH = 256  # episodes per update
@@ -37,7 +39,57 @@ def numpy_gae(reward, value, next_value, terminated, mask, gamma, lmbda):
     return adv
 
 
-def test_gae_matches_a_direct_recursion():
+def numpy_td_lambda(reward, value, next_value, terminated, mask, gamma, lmbda):
+    """The lambda-return ``G_t = r_t + gamma ((1 - lambda) V(s_{t+1}) + lambda G_{t+1})`` minus ``V(s_t)``;
+    ``G_t = r_t + gamma V(s_{t+1})`` at a trajectory's end (0 in place of ``V`` at a termination)."""
+    I, T = reward.shape
+    adv = np.zeros((I, T))
+    for i in range(I):
+        ret = 0.0
+        for t in reversed(range(T)):
+            if not mask[i, t]:
+                continue
+            last = t + 1 == T or not mask[i, t + 1]
+            if terminated[i, t]:
+                ret = reward[i, t]
+            elif last:
+                ret = reward[i, t] + gamma * next_value[i, t]
+            else:
+                ret = reward[i, t] + gamma * ((1 - lmbda) * next_value[i, t] + lmbda * ret)
+            adv[i, t] = ret - value[i, t]
+    return adv
+
+
+def numpy_td0(reward, value, next_value, terminated, mask, gamma, lmbda):
+    """The one-step TD error ``r_t + gamma V(s_{t+1}) - V(s_t)`` (0 in place of ``V`` at a termination)."""
+    return (reward + gamma * np.where(terminated, 0.0, next_value) - value) * mask
+
+
+def identity_critic(out_key: str) -> TensorDictModule:
+    """A 'critic' that returns the batch's entry ``v``: any values, to test the estimators against oracles."""
+    return TensorDictModule(nn.Identity(), in_keys=["v"], out_keys=[out_key])
+
+
+def loss_advantages(value_type, reward, value, next_value, terminated, mask, gamma, lmbda):
+    """The reward and the cost advantages that a loss computes (torchrl's estimator) for these values."""
+    policy = GaussianPolicy(obs_dim=1, action_dim=1, hidden=())
+    hyper = {} if value_type is ValueEstimators.TD0 else {"lmbda": lmbda}
+    loss = PGLoss(policy, gamma=gamma).make_value_estimator(
+        value_type, value_network=identity_critic("state_value"), cost_value_network=identity_critic("state_cost_value"),
+        **hyper)
+    I, T = reward.shape
+    td = TensorDict({"v": value.unsqueeze(-1), "collector": {"mask": mask},
+                     "next": {"v": next_value.unsqueeze(-1), "reward": reward.unsqueeze(-1),
+                              "cost": -reward.unsqueeze(-1), "terminated": terminated.unsqueeze(-1)}}, batch_size=[I, T])
+    weights = loss._weights(reward, mask, td), loss._weights(-reward, mask, td, 0)
+    return loss, weights
+
+
+ORACLES = [(ValueEstimators.GAE, numpy_gae), (ValueEstimators.TDLambda, numpy_td_lambda), (ValueEstimators.TD0, numpy_td0)]
+
+
+@pytest.mark.parametrize(("value_type", "oracle"), ORACLES, ids=[v.name for v, _ in ORACLES])
+def test_torchrl_estimators_match_direct_recursions(value_type, oracle):
     gen = torch.Generator().manual_seed(0)
     I, T = 6, 7
     reward, value, next_value = (torch.randn(I, T, generator=gen, dtype=torch.float64) for _ in range(3))
@@ -50,11 +102,15 @@ def test_gae_matches_a_direct_recursion():
     terminated[0, T - 1] = True
     terminated[3, 2] = True  # an (odd) mid-row termination: the recursion must stop there too
     for gamma, lmbda in [(0.9, 0.95), (1.0, 0.5), (0.99, 0.0), (0.8, 1.0)]:
-        got = generalized_advantage(reward, value, next_value, terminated, mask, gamma, lmbda)
-        want = numpy_gae(*(x.numpy() for x in (reward, value, next_value, terminated, mask)), gamma, lmbda)
-        np.testing.assert_allclose(got.numpy(), want, rtol=1e-12, atol=1e-12)
-    # truncation bootstraps: row 2's last valid step carries gamma * V(s_{t+1})
-    got = generalized_advantage(reward, value, next_value, terminated, mask, 0.9, 0.95)
+        loss, (got, got_cost) = loss_advantages(value_type, reward, value, next_value, terminated, mask, gamma, lmbda)
+        assert loss.estimator == {"GAE": "gae", "TDLambda": "td_lambda", "TD0": "td0"}[value_type.name]
+        want = oracle(*(x.numpy() for x in (reward, value, next_value, terminated, mask)), gamma, lmbda)
+        # torchrl computes in float32: agreement to its rounding (a wrong recursion is off by O(0.1))
+        np.testing.assert_allclose(got.numpy(), want * mask.numpy(), rtol=1e-5, atol=2e-6)
+        want_cost = oracle(*(x.numpy() for x in (-reward, value, next_value, terminated, mask)), gamma, lmbda)
+        np.testing.assert_allclose(got_cost.numpy(), want_cost * mask.numpy(), rtol=1e-5, atol=2e-6)
+    # truncation bootstraps: row 2's last valid step carries gamma * V(s_{t+1}); a termination does not
+    _, (got, _) = loss_advantages(value_type, reward, value, next_value, terminated, mask, 0.9, 0.95)
     assert torch.isclose(got[2, 4], reward[2, 4] + 0.9 * next_value[2, 4] - value[2, 4])
     assert torch.isclose(got[1, 3], reward[1, 3] - value[1, 3])
 
@@ -68,9 +124,22 @@ def test_lambda_one_with_zero_values_is_reward_to_go(gamma):
     mask[::2, 4:] = False
     terminal = mask & ~torch.cat([mask[:, 1:], torch.zeros_like(mask[:, :1])], dim=1)
     zeros = torch.zeros_like(reward)
-    gae = generalized_advantage(reward, zeros, zeros, terminal, mask, gamma, 1.0)
+    _, (gae, _) = loss_advantages(ValueEstimators.GAE, reward, zeros, zeros, terminal, mask, gamma, 1.0)
     discount = gamma ** torch.arange(6, dtype=torch.float64)
     torch.testing.assert_close(gae * discount, reward_to_go(reward, mask, gamma) * mask)
+
+
+def test_make_value_estimator_refuses_what_it_cannot_build():
+    policy = GaussianPolicy(obs_dim=1, action_dim=1, hidden=())
+    loss = PGLoss(policy)
+    with pytest.raises(NotImplementedError, match="value_type=ValueEstimators.TD1 is not supported by PGLoss"):
+        loss.make_value_estimator(ValueEstimators.TD1)
+    with pytest.raises(ValueError, match="needs value_network and cost_value_network"):
+        loss.make_value_estimator(ValueEstimators.GAE, value_network=identity_critic("state_value"))
+    with pytest.raises(ValueError, match="lmbda=0.5 is not a parameter of TD0"):
+        loss.make_value_estimator(ValueEstimators.TD0, value_network=identity_critic("state_value"),
+                                  cost_value_network=identity_critic("state_cost_value"), lmbda=0.5)
+    assert loss.estimator == "return"  # nothing was half-built
 
 
 def critic(out_key: str) -> TensorDictModule:

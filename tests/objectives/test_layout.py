@@ -37,7 +37,7 @@ def test_importing_a_baseline_loads_no_other_loss(module):
 
 
 def test_the_package_exports_the_same_names_from_their_own_modules():
-    assert capo_rl.objectives.__all__ == ["CAPOLoss", "CPOCase", "CPOLoss", "PGLoss", "PPOLagLoss",
+    assert capo_rl.objectives.__all__ == ["ActionQuantileBound", "CAPOLoss", "CPOCase", "CPOLoss", "PGLoss", "PPOLagLoss",
                                           "PolicyGradientLoss", "TRPOLoss"]
     modules = {name: getattr(capo_rl.objectives, name).__module__ for name in capo_rl.objectives.__all__}
     assert modules["PGLoss"] == "capo_rl.objectives.pg" and modules["CAPOLoss"] == "capo_rl.objectives.capo"

@@ -30,7 +30,7 @@ def test_presets_carry_the_paper_settings():
     assert (paper.iterations, paper.trajectories, paper.delta, paper.force_limit, paper.scan_speed) == (100, 5, 0.05, 10.0, 0.003)
     assert set(paper.locations) == set(KEY_LOCATIONS) and len(paper.seeds) >= 3
     assert quick.locations == paper.locations and quick.variants == paper.variants  # the same code path, smaller
-    cfg = rp.run_config(paper, rp.VARIANTS[1], "thoracic_1", 2, "x")
+    cfg = rp.run_config(paper, next(v for v in rp.VARIANTS if v.name == "capo_expected"), "thoracic_1", 2, "x")
     assert cfg.env_kwargs["cost_type"] == "force" and cfg.hidden == (64, 64, 64, 64) and cfg.init_mean == 0.5
     assert cfg.schedule == "paper" and cfg.resume and cfg.seed == 2
     assert paper.stage_iterations == (0, 33, 66, 99)
