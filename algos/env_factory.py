@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from gymnasium.envs.classic_control.pendulum import PendulumEnv
 from torchrl.data import Unbounded
-from torchrl.envs import EnvBase, GymWrapper, StepCounter, TransformedEnv
+from torchrl.envs import DoubleToFloat, EnvBase, GymWrapper, StepCounter, TransformedEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 
 COST_KEY = "cost"
@@ -118,6 +118,22 @@ def make_gym_env(env_id: str, max_episode_steps: int | None = None, env_kwargs: 
     return env, horizon
 
 
+def float32_everywhere(env: EnvBase) -> EnvBase:
+    """``env`` with its float64 observations and rewards cast to float32 (torchrl's ``DoubleToFloat``).
+
+    Gymnasium's MuJoCo envs (and most others) return float64 observations; the policies are float32,
+    and a float64 batch fails in the first layer (``mat1 and mat2 must have the same dtype``). An env
+    without float64 entries is returned as it is.
+
+    >>> env, _ = make_env("capo_rl/PendulumCost-v0", max_episode_steps=2)  # float32 already: unchanged
+    >>> float32_everywhere(env) is env
+    True
+    """
+    specs = [*env.full_observation_spec.items(True, True), *env.full_reward_spec.items(True, True)]
+    keys = [key for key, spec in specs if spec.dtype == torch.float64]
+    return TransformedEnv(env, DoubleToFloat(in_keys=keys)) if keys else env
+
+
 def make_env(env_id: str, max_episode_steps: int | None = None, seed: int | None = None,
              env_kwargs: Mapping[str, Any] | None = None, cost_keys: tuple[str, ...] = (COST_KEY,)) -> tuple[EnvBase, int]:
     """A seeded TorchRL env writing ``("next", key)`` for each of ``cost_keys`` and its episode length ``T``.
@@ -130,8 +146,11 @@ def make_env(env_id: str, max_episode_steps: int | None = None, seed: int | None
         env_kwargs: keyword arguments of the factory (or of ``gym.make``).
         cost_keys: the per-step costs (``info[key]`` of a Gymnasium env, ``("next", key)`` of a TorchRL one).
 
+    float64 observations and rewards arrive as float32 (:func:`float32_everywhere`).
+
     Raises:
-        ValueError: no episode length is known, or the env writes no ``("next", key)`` for a cost key.
+        ValueError: no episode length is known, the action space is discrete, or the env writes no
+            ``("next", key)`` for a cost key.
     """
     fn = import_callable(env_id)
     if fn is None:
@@ -146,6 +165,10 @@ def make_env(env_id: str, max_episode_steps: int | None = None, seed: int | None
         if max_episode_steps is None:
             raise ValueError(f"TorchRL factory {env_id!r}: pass max_episode_steps= (the episode length T)")
         env, horizon = TransformedEnv(env, StepCounter(max_steps=max_episode_steps)), max_episode_steps
+    if env.full_action_spec[env.action_key].domain != "continuous":
+        raise ValueError(f"env {env_id!r} has a {type(env.action_spec).__name__} (discrete) action space: the "
+                         "losses here train Gaussian policies, which need a continuous (Box) one")
+    env = float32_everywhere(env)
     spec_keys = set(env.full_observation_spec.keys(True)) | set(env.full_reward_spec.keys(True))
     missing = [key for key in cost_keys if key not in spec_keys]
     if missing:

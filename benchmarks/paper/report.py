@@ -21,6 +21,7 @@ import numpy as np
 
 from capo_rl.benchmarks.kl import kl_histogram, kl_summary, kl_table
 from capo_rl.benchmarks.paper.results import runs_of
+from capo_rl.benchmarks.paper.tradeoff import tradeoff_figure, tradeoff_points, tradeoff_table
 from capo_rl.benchmarks.plotting import pyplot, save_png
 from capo_rl.envs.physics.control import DEFAULT_MAX_SETPOINT_N
 from capo_rl.envs.physics.phantom import KEY_LOCATIONS, Phantom
@@ -32,6 +33,7 @@ FIGURES = {
     "fig11_12": "fig11_12_reconstruction_stages.png",
     "cobb": "cobb_reconstructions.png",
     "kl": "kl_histogram.png",
+    "tradeoff": "tradeoff.png",
 }
 COLORS = {"capo": "tab:green", "capo_setpoint": "tab:cyan", "capo_guard0": "tab:gray", "capo_converged": "tab:pink",
           "capo_expected": "tab:olive", "pg": "tab:blue", "trpo": "tab:purple",
@@ -271,6 +273,7 @@ def write_figures(results: dict[str, Any], out: Path) -> None:
         _stages_figure(results, out, out / FIGURES["fig11_12"])
     if results["cobb"]:
         _cobb_figure(results, out, out / FIGURES["cobb"])
+    tradeoff_figure(tradeoff_points(results["runs"]), out / FIGURES["tradeoff"])
     if kl_groups(results):
         kl_histogram(kl_groups(results), results["preset"]["delta"], out / FIGURES["kl"],
                      title="measured KL of every update, all locations and seeds")
@@ -379,7 +382,9 @@ def markdown(results: dict[str, Any]) -> str:
     out += ["", "## Benchmark table (mean ± std over seeds)", "", _table(results["table"]), "",
             "## CAPO vs CPO", ""]
     table, sentences = capo_vs_cpo(results)
-    out += [table, "", *sentences, "", "## Scans with the learned profiles", "",
+    out += [table, "", *sentences, "", "## Quality against violations", "",
+            "Per variant, over all its locations and seeds (`tradeoff.png`):", "",
+            tradeoff_table(tradeoff_points(results["runs"])), "", "## Scans with the learned profiles", "",
             "| scan | frames | max force (N) | frames > limit | mean P_c | clarity (CNR) |", "|---|---|---|---|---|---|"]
     for v, e in results["scans"]["final"].items():
         out.append(f"| {v} | {e['frames']} | {e['max_force_n']:.2f} | {e['frames_above_limit']} | {e['mean_pc']:.3f} | "

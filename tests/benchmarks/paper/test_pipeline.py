@@ -114,6 +114,13 @@ def test_tiny_sweep_writes_everything(tiny_sweep):
     assert final["frames"] > 20 and 0.0 < final["max_force_n"] < 25.0
     assert [s["iteration"] for s in results["scans"]["stages"]["capo"]] == [0, 1]
     assert "capo_safety" in results["claims"] and "pg_exceeds_limit" in results["claims"]
+    # CAPO's runs carry the KL of each update (inside the bound), PG's none; the report tabulates them
+    for run in results["runs"]:
+        kl = run["curves"]["kl"]
+        assert (len(kl) == 2 and max(kl) <= TINY.delta * (1 + 1e-4)) if run["variant"] == "capo" else kl == []
+    assert "## Measured KL of every update" in report and "| capo | 4 |" in report
+    assert "| capo | capo | chance | 1 | - | paper |" in report  # which constraint each variant gets
+    assert "## Quality against violations" in report and "| pg | 2 (0) |" in report
 
 
 def test_rerunning_a_finished_sweep_redoes_nothing(tiny_sweep):
