@@ -90,7 +90,7 @@ def check_claims(results: dict[str, Any]) -> dict[str, Any]:
     """The issue's measurable claims, each with its numbers and ``holds`` (None when not measurable here)."""
     limit = results["preset"]["force_limit"]
     claims: dict[str, Any] = {}
-    for name in ("capo", "capo_expected", "cpo", "ppo_lag", "pg", "trpo"):
+    for name in dict.fromkeys(r["variant"] for r in results["runs"]):
         runs = _runs(results, name)
         if not runs:
             continue
@@ -131,6 +131,9 @@ def check_claims(results: dict[str, Any]) -> dict[str, Any]:
         free = [r for r in rows if not r["limit_binds"]]
         claims["capo_near_best_where_limit_free"] = {
             "locations": rows, "holds": all(r["ratio"] is not None and r["ratio"] >= NEAR_BEST for r in free) if free else None}
+    for name in dict.fromkeys(r["variant"] for r in results["runs"]):
+        if name.startswith("capo") and name != "capo_expected" and _runs(results, "cpo"):
+            claims[f"{name}_dominates_cpo"] = dominance(results, name, "cpo")
     stages = results["scans"]["stages"]
     if stages:
         claims["clarity_improves"] = {v: _improves([e["clarity"]["cnr"] for e in s]) for v, s in stages.items() if len(s) > 1}
@@ -140,6 +143,39 @@ def check_claims(results: dict[str, Any]) -> dict[str, Any]:
             "errors_deg": {str(c["phantom_seed"]): c["error_deg"] for c in variants},
             "holds": all(c["error_deg"] is not None and abs(c["error_deg"]) <= COBB_TOLERANCE_DEG for c in variants)}
     return claims
+
+
+UPDATE_TIME_RATIO = 0.5
+"""Dominance asks CAPO's mean update time to be at most half of CPO's (the closed-form-free update is its point)."""
+DOMINANCE_EXCEEDANCE = 0.001
+"""Dominance asks CAPO's measured force to pass the limit in fewer than 0.1% of all its steps."""
+
+
+def dominance(results: dict[str, Any], variant: str, other: str) -> dict[str, Any]:
+    """Does ``variant`` dominate ``other``? Per location (means over seeds): final ``P_c`` at least ``other``'s and
+    no more violating steps; and overall: ``variant``'s set-point at or under the limit at every image of every
+    run, its measured force above the limit in under :data:`DOMINANCE_EXCEEDANCE` of its steps, its update time
+    at most :data:`UPDATE_TIME_RATIO` of ``other``'s. Each part with its numbers and ``holds``."""
+    limit = results["preset"]["force_limit"]
+    mine, theirs = _runs(results, variant), _runs(results, other)
+    locations = [loc for loc in KEY_LOCATIONS if runs_of(mine, variant, loc) and runs_of(theirs, other, loc)]
+    per_location = []
+    for loc in locations:
+        pc = (_mean_final(results, variant, loc, "final_pc"), _mean_final(results, other, loc, "final_pc"))
+        viol = (_mean_final(results, variant, loc, "steps_above_limit"), _mean_final(results, other, loc, "steps_above_limit"))
+        per_location.append({"location": loc, "final_pc": pc, "steps_above_limit": viol,
+                             "pc_at_least": pc[0] >= pc[1], "violations_at_most": viol[0] <= viol[1]})
+    steps = sum(r["steps"] for r in mine)
+    fraction = sum(r["steps_above_limit"] for r in mine) / steps if steps else math.nan
+    times = (float(np.mean([r["update_time_s"] for r in mine])), float(np.mean([r["update_time_s"] for r in theirs])))
+    parts = {"pc_at_every_location": all(r["pc_at_least"] for r in per_location),
+             "violations_at_every_location": all(r["violations_at_most"] for r in per_location),
+             "setpoint_within_limit_everywhere": max(r["max_policy_force_n"] for r in mine) <= limit,
+             "exceedance_below_0.1pct": fraction < DOMINANCE_EXCEEDANCE,
+             "update_time_at_most_half": times[0] <= UPDATE_TIME_RATIO * times[1]}
+    return {"per_location": per_location, "max_policy_force_n": max(r["max_policy_force_n"] for r in mine),
+            "fraction_steps_above_limit": fraction, "update_time_s": times, "parts": parts,
+            "holds": all(parts.values()) if locations else None}
 
 
 # ---------------------------------------------------------------------------- figures

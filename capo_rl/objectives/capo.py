@@ -177,7 +177,9 @@ class CAPOLoss(PolicyGradientLoss):
         cost_limit: ``d_i``, one number per constraint (the cost's trailing dimension).
         delta: imitation bound (paper: 0.05).
         gamma: discount of returns and costs.
-        schedule: ``"paper"`` or ``"converged"`` (see :mod:`capo_rl.optim`).
+        schedule: ``"paper"`` (the paper's K = 10 fixed steps of 0.01, eq. 26: eq. 20 is not solved to
+            tolerance; measured dual residuals 0.2-0.97 on the ultrasound task) or ``"converged"`` (eq. 20
+            solved). Both start at :func:`inner_start` and pass the measured-KL safeguard.
         estimator: ``"return"`` (paper eq. 4), ``"reward_to_go"`` or ``"gae"`` (learned critics).
         baseline: subtract the batch-mean return (variance reduction; off in the paper).
         solver: a configured solver; overrides ``schedule``.

@@ -83,6 +83,10 @@ from capo_rl.optim.iterations import ReducedProblem, iterate
 from capo_rl.optim.result import QPResult, SolverStatus
 
 SCHEDULES = ("converged", "paper")
+"""``paper``: the paper's literal inner iteration, ``K = 10`` fixed steps ``eta_theta = eta_lambda = 0.01`` of
+eq. 26 (Sec. VI-B), whatever the residual at the end; ``converged``: the primal-dual iteration run to
+``tol``. CAPO starts either one at the same point (``objectives.capo.inner_start``) and checks either
+one's step against the measured KL."""
 
 PAPER_STEP_THETA = 0.01
 """eta_theta of eq. 26 (paper Sec. VI-B: eta_theta = eta_lambda = 0.01)."""

@@ -170,3 +170,23 @@ def test_two_workers_give_the_same_runs(tiny_sweep, tmp_path):
         assert (a["variant"], a["location"]) == (b["variant"], b["location"])
         assert b["final_pc"] == a["final_pc"]
         assert b["final_policy_force_n"] == a["final_policy_force_n"]
+
+
+def test_dominance_checks_every_part_of_the_acceptance():
+    from capo_rl.benchmarks.paper.report import dominance
+
+    def runs(capo_pc, capo_force, capo_time):
+        out = []
+        for loc in ("lumbar_2", "thoracic_2"):
+            a = {**_run("capo", loc, capo_pc, capo_force, [0] * 99 + [1]), "update_time_s": capo_time}
+            b = {**_run("cpo", loc, 0.5, 12.0, [0] * 98 + [1, 1]), "update_time_s": 0.4}
+            out += [a, b]
+        return {"preset": {"force_limit": 10.0}, "runs": out}
+
+    good = dominance(runs(0.55, 9.5, 0.1), "capo", "cpo")
+    assert good["holds"] is True and good["fraction_steps_above_limit"] == pytest.approx(1 / 10_000)
+    assert good["per_location"][0]["final_pc"] == (0.55, 0.5)
+    lower_pc = dominance(runs(0.45, 9.5, 0.1), "capo", "cpo")
+    assert lower_pc["holds"] is False and lower_pc["parts"]["pc_at_every_location"] is False
+    assert dominance(runs(0.55, 10.2, 0.1), "capo", "cpo")["parts"]["setpoint_within_limit_everywhere"] is False
+    assert dominance(runs(0.55, 9.5, 0.25), "capo", "cpo")["parts"]["update_time_at_most_half"] is False
