@@ -37,6 +37,7 @@ from typing import Any, Union
 from capo_rl.algos.registry import ALGORITHMS, ALGOS, unused_fields
 from capo_rl.objectives.action_bound import ActionQuantileBound
 from capo_rl.objectives.base import ESTIMATORS
+from capo_rl.objectives.capo import METRICS
 from capo_rl.optim import SCHEDULES
 
 LOGGERS = ("csv", "wandb", "tensorboard")
@@ -81,6 +82,8 @@ class TrainConfig:
             :class:`capo_rl.objectives.action_bound.ActionQuantileBound`).
         action_bound_z: the ``z`` of that bound (standard deviations above the mean).
         action_bound_rows: how many of the batch's observations it bounds (one constraint row each).
+        metric: CAPO's eq.-20 metric, one of :data:`METRICS` (``euclidean``: the paper's; ``fisher``: the
+            natural-gradient direction, ``m + 1`` conjugate-gradient solves per update).
         hidden: hidden-layer widths of the policy mean (paper: a five-layer ReLU MLP = four hidden layers).
         init_mean: constant initial policy mean.
         init_std: initial policy standard deviation.
@@ -118,6 +121,7 @@ class TrainConfig:
     action_bound: float | None = None
     action_bound_z: float = 0.0
     action_bound_rows: int = 5
+    metric: str = "euclidean"
     hidden: tuple[int, ...] = (64, 64, 64, 64)
     init_mean: float = 0.0
     init_std: float = 1.0
@@ -137,6 +141,7 @@ class TrainConfig:
         _check_choice("algo", self.algo, ALGOS)
         _check_choice("schedule", self.schedule, SCHEDULES)
         _check_choice("estimator", self.estimator, ESTIMATORS)
+        _check_choice("metric", self.metric, METRICS)
         if self.action_bound is not None:  # the bound checks its own numbers, before any run directory exists
             ActionQuantileBound(self.action_bound, self.action_bound_z, self.action_bound_rows)
         for name in self.loggers:

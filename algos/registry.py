@@ -7,7 +7,7 @@ sweep (which gives each algorithm only its fields):
 | algo | loss | fields |
 |---|---|---|
 | ``capo`` | :class:`~capo_rl.objectives.capo.CAPOLoss` | cost_limit, delta, gamma, schedule, estimator, baseline, |
-| | | action_bound, action_bound_z, action_bound_rows |
+| | | action_bound, action_bound_z, action_bound_rows, metric |
 | ``pg`` | :class:`~capo_rl.objectives.pg.PGLoss` | lr, gamma, estimator, baseline |
 | ``trpo`` | :class:`~capo_rl.objectives.trpo.TRPOLoss` | delta, gamma, estimator, baseline |
 | ``cpo`` | :class:`~capo_rl.objectives.cpo.CPOLoss` | cost_limit, delta, gamma, estimator, baseline |
@@ -22,7 +22,7 @@ Examples:
     >>> ALGORITHMS["pg"].loss.__name__, ALGORITHMS["pg"].fields
     ('PGLoss', ('lr', 'gamma', 'estimator', 'baseline'))
     >>> unused_fields("trpo")  # cost_limit: the trainer reports feasibility against it for every algorithm
-    ('schedule', 'action_bound', 'action_bound_z', 'action_bound_rows', 'lr')
+    ('schedule', 'action_bound', 'action_bound_z', 'action_bound_rows', 'metric', 'lr')
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ class Algorithm:
 
 ALGORITHMS: Mapping[str, Algorithm] = {
     "capo": Algorithm(CAPOLoss, ("cost_limit", "delta", "gamma", "schedule", "estimator", "baseline", "action_bound",
-                                 "action_bound_z", "action_bound_rows")),
+                                 "action_bound_z", "action_bound_rows", "metric")),
     "pg": Algorithm(PGLoss, ("lr", "gamma", "estimator", "baseline")),
     "trpo": Algorithm(TRPOLoss, ("delta", "gamma", "estimator", "baseline")),
     "cpo": Algorithm(CPOLoss, ("cost_limit", "delta", "gamma", "estimator", "baseline")),

@@ -140,17 +140,20 @@ class Variant:
     """An algorithm and the constraint it is given: ``chance``, ``expected`` or ``none`` (it ignores the cost).
 
     ``guard``: the chance constraint counts frames above ``force_limit - guard`` (``GUARD_N`` by default;
-    0 = the limit itself). ``setpoint_bound``: CAPO also bounds the policy's set-point at the batch's
-    images (:data:`SETPOINT_Z`, :data:`SETPOINT_ROWS`), a smooth pathwise constraint with exact gradients.
+    0 = the limit itself). ``setpoint_z``: CAPO also bounds the policy's set-point at the batch's
+    images, ``mu(s) + setpoint_z * sigma <= force limit`` (:data:`SETPOINT_ROWS` rows), a smooth pathwise
+    constraint with exact gradients; ``None``: no bound.
     ``schedule``: CAPO's interior-point schedule (``paper``: K = 10 fixed steps; ``converged``: eq. 20 solved).
+    ``metric``: CAPO's eq.-20 metric (``euclidean``: the paper's; ``fisher``: the natural-gradient direction).
     """
 
     name: str
     algo: str
     constraint: str
     guard: float = GUARD_N
-    setpoint_bound: bool = False
+    setpoint_z: float | None = None
     schedule: str = "paper"
+    metric: str = "euclidean"
 
     @property
     def cost_type(self) -> str:
@@ -159,9 +162,11 @@ class Variant:
 
 VARIANTS = (
     Variant("capo", "capo", "chance"),
-    Variant("capo_setpoint", "capo", "chance", guard=0.0, setpoint_bound=True),
+    Variant("capo_setpoint", "capo", "chance", guard=0.0, setpoint_z=SETPOINT_Z),
     Variant("capo_guard0", "capo", "chance", guard=0.0),
     Variant("capo_converged", "capo", "chance", schedule="converged"),
+    Variant("capo_fisher", "capo", "chance", metric="fisher"),
+    Variant("capo_fisher_setpoint", "capo", "chance", metric="fisher", setpoint_z=0.0),
     Variant("capo_expected", "capo", "expected"),
     Variant("pg", "pg", "none"),
     Variant("trpo", "trpo", "none"),
@@ -256,8 +261,10 @@ def run_config(preset: Preset, variant: Variant, location: str, seed: int, out: 
         out=str(run_dir(Path(out), variant.name, location, seed)))
     if variant.algo == "pg":
         fields["lr"] = PG_LR
-    if variant.setpoint_bound:
-        fields.update(action_bound=preset.force_limit, action_bound_z=SETPOINT_Z, action_bound_rows=SETPOINT_ROWS)
+    if variant.metric != "euclidean":
+        fields["metric"] = variant.metric
+    if variant.setpoint_z is not None:
+        fields.update(action_bound=preset.force_limit, action_bound_z=variant.setpoint_z, action_bound_rows=SETPOINT_ROWS)
     ignored = unused_fields(variant.algo)  # e.g. cpo takes no schedule, capo no lr: never pass them
     return config_for(variant.algo, ENV_FACTORY, **{name: v for name, v in fields.items() if name not in ignored})
 
@@ -503,7 +510,7 @@ def reproduce(preset: Preset, out: str | Path, workers: int = 1) -> dict[str, An
                "settings": {"chance_level": CHANCE_LEVEL, "guard_n": GUARD_N, "exploration_std_n": EXPLORATION_STD_N,
                             "learn_std": LEARN_STD, "gamma": GAMMA, "policy_hidden": list(POLICY_HIDDEN),
                             "pg_lr": PG_LR, "estimator": ESTIMATOR, "baseline": BASELINE,
-                            "setpoint_z": SETPOINT_Z, "setpoint_rows": SETPOINT_ROWS,
+                            "setpoint_rows": SETPOINT_ROWS,
                             "initial_force_n": INITIAL_FORCE_N, "reward": "detector P_c",
                             "state": "ultrasound image", "variants": [dataclasses.asdict(v) for v in VARIANTS
                                                                       if v.name in preset.variants]},

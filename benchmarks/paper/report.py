@@ -385,13 +385,15 @@ def _variants_table(settings: dict[str, Any]) -> list[str]:
     variants = settings.get("variants", [])
     if not variants:
         return []
-    lines = ["| variant | algorithm | constraint | guard (N) | set-point bound | CAPO schedule |", "|---|---|---|---|---|---|"]
+    lines = ["| variant | algorithm | constraint | guard (N) | set-point bound | CAPO schedule | CAPO metric |",
+             "|---|---|---|---|---|---|---|"]
     for v in variants:
         guard = f"{v.get('guard', 0.0):g}" if v["constraint"] == "chance" else "-"
-        bound = (f"mu(s) + {settings['setpoint_z']:g} sigma <= limit at the batch's {settings['setpoint_rows']} "
-                 "highest images" if v.get("setpoint_bound") else "-")
-        schedule = v.get("schedule", "paper") if v["algo"] == "capo" else "-"
-        lines.append(f"| {v['name']} | {v['algo']} | {v['constraint']} | {guard} | {bound} | {schedule} |")
+        bound = ("-" if v.get("setpoint_z") is None else
+                 f"mu(s) + {v['setpoint_z']:g} sigma <= limit at the batch's {settings['setpoint_rows']} highest images")
+        schedule, metric = ((v.get("schedule", "paper"), v.get("metric", "euclidean")) if v["algo"] == "capo"
+                            else ("-", "-"))
+        lines.append(f"| {v['name']} | {v['algo']} | {v['constraint']} | {guard} | {bound} | {schedule} | {metric} |")
     return [*lines, ""]
 
 

@@ -51,7 +51,7 @@ from capo_rl.objectives.base import (
     positive_finite,
 )
 from capo_rl.objectives.functional import assign_flat_params, fisher_vector_product, flat_params, mean_kl
-from capo_rl.optim import InteriorPointSolver, QPResult, SolverStatus
+from capo_rl.optim import InteriorPointSolver, QPResult, SolverStatus, conjugate_gradient
 from capo_rl.optim.iterations import FRACTION_TO_BOUNDARY
 
 FISHER_FLOOR = 1e-12
@@ -160,6 +160,34 @@ def span_basis(vectors: torch.Tensor) -> torch.Tensor:
     return vectors.T @ (vecs[:, keep] / values[keep].sqrt())
 
 
+METRICS = ("euclidean", "fisher")
+"""The metric of eq. 20's quadratic term. ``euclidean``: the paper's ``1/2 ||D||^2`` (H = I), with eta from the
+KL along the plain gradient (eq. 17). ``fisher``: ``1/2 D^T F D``, the KL's own quadratic model, so that the
+free step is the natural gradient ``-eta F^-1 g`` (TRPO's and CPO's direction) and the constraints act on it."""
+FISHER_DAMPING = 0.1
+"""Damping of the Fisher-vector products for ``metric="fisher"`` (TRPO's, Schulman et al. 2015, App. C)."""
+FISHER_CG_ITERS = 10
+"""Conjugate-gradient iterations per ``F^-1 v`` for ``metric="fisher"`` (TRPO's k = 10)."""
+
+
+def fisher_basis(vectors: torch.Tensor, hvp) -> torch.Tensor:
+    """An ``F``-orthonormal basis ``Q`` (``Q^T F Q = I``) of the span of ``F^-1 v`` for the rows ``v`` of ``vectors``.
+
+    Eq. 20 with ``H = F`` has its solution in that span (KKT: ``D = -F^-1 (eta g + P^T lambda)``); in the
+    coordinates ``y`` of ``D = Q y`` its quadratic term is ``1/2 ||y||^2`` again, so the same solver, start
+    and schedules apply. ``F^-1 v`` by conjugate gradient (:data:`FISHER_CG_ITERS`), the Gram matrix
+    ``B^T F B`` by one exact Fisher-vector product per row (directions below ``SPAN_RTOL`` dropped).
+    """
+    directions = torch.stack([conjugate_gradient(hvp, v, max_iter=FISHER_CG_ITERS).x for v in vectors])
+    images = torch.stack([hvp(d) for d in directions])
+    gram = 0.5 * (directions @ images.T + images @ directions.T)
+    values, vecs = torch.linalg.eigh(gram)
+    keep = values > SPAN_RTOL * float(values.max().clamp_min(torch.finfo(values.dtype).tiny))
+    if not bool(keep.any()):
+        return span_basis(torch.zeros_like(vectors))
+    return directions.T @ (vecs[:, keep] / values[keep].sqrt())
+
+
 class CAPOLoss(PolicyGradientLoss):
     """Constraint-aware policy optimization (paper Algorithm 1) as a TorchRL loss module.
 
@@ -188,6 +216,8 @@ class CAPOLoss(PolicyGradientLoss):
         action_bound: a smooth pathwise constraint beside the costs (:class:`ActionQuantileBound`): one
             more row of eq. 20 per bounded observation, its gradient exact (no sampling noise); or its
             ``limit`` as a number, with ``action_bound_z`` and ``action_bound_rows`` (the trainer's fields).
+        metric: one of :data:`METRICS`: ``euclidean`` (the paper's eq. 20) or ``fisher`` (eq. 20 with the
+            KL's quadratic model; ``m + 1`` conjugate-gradient solves per update).
     """
 
     def __init__(self, actor_network: TensorDictModule, cost_limit: float | Sequence[float],
@@ -195,13 +225,16 @@ class CAPOLoss(PolicyGradientLoss):
                  estimator: str = "return", baseline: bool = False, solver: InteriorPointSolver | None = None,
                  value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
                  gae_lambda: float = GAE_LAMBDA, action_bound: ActionQuantileBound | float | None = None,
-                 action_bound_z: float = 0.0, action_bound_rows: int = 5):
+                 action_bound_z: float = 0.0, action_bound_rows: int = 5, metric: str = "euclidean"):
         super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,
                          cost_value_network=cost_value_network, gae_lambda=gae_lambda)
         delta = positive_finite("delta", delta)
         if action_bound is not None and not isinstance(action_bound, ActionQuantileBound):
             action_bound = ActionQuantileBound(limit=float(action_bound), z=action_bound_z, rows=action_bound_rows)
         self.action_bound = action_bound
+        if metric not in METRICS:
+            raise ValueError(f"metric={metric!r} is not one of {METRICS}")
+        self.metric = metric
         self.register_buffer("cost_limit", cost_limits(cost_limit))
         self.delta = delta
         self.solver = solver or InteriorPointSolver(schedule=schedule)
@@ -209,9 +242,9 @@ class CAPOLoss(PolicyGradientLoss):
     def step(self, tensordict: TensorDictBase) -> TensorDictBase:
         """One CAPO update of the actor's parameters from a batch; returns its diagnostics.
 
-        Diagnostics: ``eta``, ``gFg`` (``g^T F g``), ``lambda`` and ``phi`` (per cost constraint; with an
-        ``action_bound``, ``bound_quantile_max``, the batch's highest action quantile before the step, and
-        ``bound_lambda``, the sum of its rows' multipliers),
+        Diagnostics: ``eta``, ``gFg`` (``g^T F g``; ``g^T F^-1 g`` with ``metric="fisher"``), ``lambda``
+        and ``phi`` (per cost constraint; with an ``action_bound``, ``bound_quantile_max``, the batch's
+        highest action quantile before the step, and ``bound_lambda``, the sum of its rows' multipliers),
         ``cost_value``, ``step_norm``, ``kl`` (measured after the step: never above ``delta``, see
         :meth:`_within_kl`), ``kl_backtracks`` (how often the safeguard shrank the step), ``recovery``
         (the start violated a constraint) and ``solver_status`` / ``solver_message`` (non-tensor).
@@ -230,22 +263,39 @@ class CAPOLoss(PolicyGradientLoss):
             bound_phi, bound_rows = self.action_bound.constraint_rows(self.actor_network, tensordict, mask)
             P, phi = torch.cat([P, bound_rows.to(g)]), torch.cat([phi, bound_phi.to(g)])
         old = detached_gaussian(dist)
-        gFg = float(g @ fisher_vector_product(lambda: mean_kl(old, self.actor_network.get_dist(tensordict), mask),
-                                              params, g))
+
+        def kl_fn():
+            return mean_kl(old, self.actor_network.get_dist(tensordict), mask)
+
+        if self.metric == "euclidean":
+            basis = None
+            gFg = float(g @ fisher_vector_product(kl_fn, params, g))
+        else:  # eq. 20 in F-orthonormal coordinates of span(F^-1 g, F^-1 p_i): H = I there
+            if not bool(torch.isfinite(g).all() & torch.isfinite(P).all()):
+                gFg = math.nan
+            else:
+                basis = fisher_basis(torch.cat([g.unsqueeze(0), P]),
+                                     lambda v: fisher_vector_product(kl_fn, params, v, FISHER_DAMPING))
+                g_reduced = basis.T @ g
+                gFg = float(g_reduced @ g_reduced)  # g^T F^-1 g: the squared natural-gradient norm
         if not math.isfinite(gFg) or not math.isfinite(float(g.norm())):
             return self._report(eta=0.0, gFg=gFg, phi=phi, m=m, J_C=J_C, status="NUMERICAL_ERROR", fitted=fitted,
                                 message="g or g^T F g is not finite: no step taken", step=None, old=old,
                                 td=tensordict, mask=mask)
         eta = math.sqrt(2.0 * self.delta / gFg) if gFg > FISHER_FLOOR else 0.0
-        res = solve_in_span(self.solver, eta * g, P, -phi, x0=inner_start(eta * g, P, -phi))
+        if basis is None:
+            res = solve_in_span(self.solver, eta * g, P, -phi, x0=inner_start(eta * g, P, -phi))
+        else:
+            c, rows = eta * g_reduced, P @ basis
+            res = self.solver.solve_qp(1.0, c, rows, -phi, x0=inner_start(c, rows, -phi))
+            res = dataclasses.replace(res, x=basis @ res.x)
         usable = res.status in (SolverStatus.SOLVED, SolverStatus.ITERATION_LIMIT) and bool(torch.isfinite(res.x).all())
         step, message, recovery = res.x, res.message, bool((phi >= 0).any())
         if usable and recovery:
             # eq. 20 bounds a feasible step through eta (eq. 17), but a recovery step D ~ phi / |p| has no
             # such bound: keep it inside the same imitation bound, 1/2 D^T F D <= delta (as CPO's
             # recovery does); later updates finish the recovery
-            dFd = float(step @ fisher_vector_product(
-                lambda: mean_kl(old, self.actor_network.get_dist(tensordict), mask), params, step))
+            dFd = float(step @ fisher_vector_product(kl_fn, params, step))
             if math.isfinite(dFd) and 0.5 * dFd > self.delta:
                 step = step * math.sqrt(2.0 * self.delta / dFd)
                 message = f"{message}; recovery step scaled into the KL bound (1/2 D^T F D was {0.5 * dFd:.3g})"

@@ -21,7 +21,7 @@ ENV = "capo_rl/PendulumCost-v0"
 TINY = ["iterations=1", "trajectories_per_iteration=2", "max_episode_steps=10", "hidden=8"]
 NOT_DEFAULT = {"cost_limit": 2.0, "delta": 0.1, "gamma": 0.9, "schedule": "converged", "lr": 0.5,
                "estimator": "reward_to_go", "baseline": True, "action_bound": 1.5, "action_bound_z": 1.0,
-               "action_bound_rows": 3}
+               "action_bound_rows": 3, "metric": "fisher"}
 """A valid value, different from the TrainConfig default, for every loss field."""
 CONFIG_FIELDS = {f.name for f in dataclasses.fields(TrainConfig)}
 

@@ -119,7 +119,7 @@ def test_tiny_sweep_writes_everything(tiny_sweep):
         kl = run["curves"]["kl"]
         assert (len(kl) == 2 and max(kl) <= TINY.delta * (1 + 1e-4)) if run["variant"] == "capo" else kl == []
     assert "## Measured KL of every update" in report and "| capo | 4 |" in report
-    assert "| capo | capo | chance | 1 | - | paper |" in report  # which constraint each variant gets
+    assert "| capo | capo | chance | 1 | - | paper | euclidean |" in report  # which constraint each variant gets
     assert "## Quality against violations" in report and "| pg | 2 (0) |" in report
 
 

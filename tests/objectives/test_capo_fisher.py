@@ -1,0 +1,89 @@
+"""CAPO with ``metric="fisher"``: eq. 20 with the KL's quadratic model, against the damped natural gradient and
+the one-row projection in the Fisher metric, both in closed form for a linear-Gaussian policy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from capo_rl.modules import GaussianPolicy
+from capo_rl.objectives import CAPOLoss
+from capo_rl.objectives.capo import FISHER_DAMPING
+from capo_rl.objectives.functional import flat_params
+
+SIGMA = 0.5
+DELTA = 0.02
+
+
+def anisotropic_batch(policy: GaussianPolicy, n: int = 512) -> TensorDict:
+    """One-step episodes with observations of scales 1 and 3 (so F is far from a multiple of I)."""
+    gen = torch.Generator().manual_seed(3)
+    obs = torch.randn(n, 1, 2, generator=gen) * torch.tensor([1.0, 3.0])
+    td = TensorDict({"observation": obs}, batch_size=[n, 1])
+    with torch.no_grad():
+        td = policy(td)
+    a = td["action"]
+    td["next"] = TensorDict({"reward": -(a - 1.0 - obs[..., :1]) ** 2, "cost": a}, batch_size=[n, 1])
+    return td
+
+
+def exact_fisher(td: TensorDict) -> np.ndarray:
+    """The Hessian of the mean KL of a fixed-std Gaussian with mean w^T x + b: E[[x, 1][x, 1]^T] / sigma^2."""
+    x = td["observation"].reshape(-1, 2).double().numpy()
+    feats = np.concatenate([x, np.ones((x.shape[0], 1))], axis=1)
+    return feats.T @ feats / feats.shape[0] / SIGMA ** 2
+
+
+def setup(cost_limit: float):
+    torch.manual_seed(0)
+    policy = GaussianPolicy(obs_dim=2, action_dim=1, hidden=(), init_mean=0.0, init_std=SIGMA, learn_std=False)
+    loss = CAPOLoss(policy, cost_limit=cost_limit, delta=DELTA, schedule="converged", metric="fisher")
+    td = anisotropic_batch(policy)
+    g, P, J_C, _, _ = loss._gradients(td)
+    return policy, loss, td, g.double().numpy(), P.double().numpy(), float(J_C[0])
+
+
+def test_the_free_step_is_the_damped_natural_gradient():
+    policy, loss, td, g, P, _ = setup(cost_limit=1e6)  # the constraint never binds
+    H = exact_fisher(td) + FISHER_DAMPING * np.eye(3)
+    natural = np.linalg.solve(H, g)
+    eta = np.sqrt(2 * DELTA / (g @ natural))
+    theta = flat_params(loss.params_list).double().numpy()
+    info = loss.step(td)
+    step = flat_params(loss.params_list).double().numpy() - theta
+    np.testing.assert_allclose(step, -eta * natural, rtol=2e-3, atol=1e-7)
+    euclid = -np.sqrt(2 * DELTA / (g @ exact_fisher(td) @ g)) * g
+    assert np.linalg.norm(step - euclid) > 0.3 * np.linalg.norm(euclid)  # a different direction from eq. 20's
+    assert int(info["kl_backtracks"]) == 0 and float(info["kl"]) <= DELTA * (1 + 1e-4)
+
+
+def test_a_binding_row_projects_the_step_in_the_fisher_metric():
+    """min eta g^T D + 1/2 D^T H D s.t. p^T D <= b: D = -H^-1 (eta g + nu p), nu = max(0, (-eta p^T H^-1 g - b) / p^T H^-1 p)."""
+    _, _, td, g, P, J_C = setup(cost_limit=1e6)
+    H = exact_fisher(td) + FISHER_DAMPING * np.eye(3)
+    natural = np.linalg.solve(H, g)
+    eta = np.sqrt(2 * DELTA / (g @ natural))
+    p = P[0]
+    free_move = float(p @ (-eta * natural))  # how far the free step moves the linearized cost
+    assert free_move > 0
+    limit = J_C + 0.3 * free_move  # feasible now, but the free step would cross it
+    policy, loss, td, g, P, J_C = setup(cost_limit=limit)
+    b = limit - J_C
+    Hp = np.linalg.solve(H, p)
+    nu = max(0.0, (-eta * (p @ natural) - b) / (p @ Hp))
+    expected = -(eta * natural + nu * Hp)
+    theta = flat_params(loss.params_list).double().numpy()
+    info = loss.step(td)
+    step = flat_params(loss.params_list).double().numpy() - theta
+    assert nu > 0
+    np.testing.assert_allclose(step, expected, rtol=5e-3, atol=1e-6)
+    assert float(p @ step) <= b * (1 + 1e-3)  # on the linearized boundary, not across it
+    assert float(info["lambda"][0]) > 0
+
+
+def test_an_unknown_metric_is_a_one_line_error():
+    policy = GaussianPolicy(obs_dim=1, action_dim=1, hidden=())
+    with pytest.raises(ValueError, match=r"metric='riemann' is not one of \('euclidean', 'fisher'\)"):
+        CAPOLoss(policy, cost_limit=1.0, metric="riemann")
