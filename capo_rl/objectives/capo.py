@@ -6,6 +6,13 @@ layout with the ``("collector", "mask")`` of valid steps; a batch without it cou
 the explicit :meth:`CAPOLoss.step`, which changes the actor's parameters and returns the
 update's diagnostics. The paper's "vanilla RL" baseline is :class:`capo_rl.objectives.pg.PGLoss`.
 
+Beyond Algorithm 1 (each an argument, the paper's choice the default): the inner iteration starts at
+the largest strictly feasible fraction of the free step (:func:`inner_start`), every step is checked
+against the measured KL (:meth:`CAPOLoss._within_kl`), eq. 20 is solved in the span of ``g`` and the
+``p_i`` (:func:`solve_in_span`), ``action_bound`` adds smooth pathwise rows
+(:mod:`capo_rl.objectives.action_bound`), and ``metric="fisher"`` uses the KL's quadratic model in
+eq. 20 (:func:`fisher_basis`).
+
 Sign convention (README, "Notation"): the paper minimizes ``J = E[sum gamma^t (1 - P_c)]``; we
 read ``("next", "reward") = P_c``, so ``g = grad J = -grad J_reward``.
 
