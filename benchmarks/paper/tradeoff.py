@@ -84,6 +84,9 @@ def main(argv: list[str] | None = None) -> int:
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("dirs", nargs="+", help="finished reproduce directories (each with results.json)")
     parser.add_argument("--out", required=True, help="folder for tradeoff.md, tradeoff.json and tradeoff.png")
+    parser.add_argument("--locations", default=None, help="only these key locations (comma-separated): compare "
+                        "variants on the same ones")
+    parser.add_argument("--seeds", default=None, help="only these seeds (comma-separated)")
     args = parser.parse_args(argv)
     runs = []
     for d in args.dirs:
@@ -92,6 +95,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"tradeoff: no results.json in {d} (run capo-rl reproduce there first)", file=sys.stderr)
             return 2
         runs += json.loads(path.read_text())["runs"]
+    if args.locations:
+        runs = [r for r in runs if r["location"] in args.locations.split(",")]
+    if args.seeds:
+        runs = [r for r in runs if str(r["seed"]) in args.seeds.split(",")]
+    if not runs:
+        print("tradeoff: no run matches --locations / --seeds", file=sys.stderr)
+        return 2
     points = tradeoff_points(runs)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
