@@ -163,7 +163,9 @@ def load_checkpoint(run_dir: Path, cfg: TrainConfig) -> dict[str, Any] | None:
         return None
     state = torch.load(path, weights_only=False)  # our own file: it holds numpy RNG state, not only tensors
     saved, current = state["config"], _resumable_config(cfg)
-    differ = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
+    # a field the saved config lacks (a run from before the field existed) holds its default
+    defaults = _resumable_config(TrainConfig(algo=cfg.algo, env=cfg.env))
+    differ = sorted(k for k in set(saved) | set(current) if saved.get(k, defaults.get(k)) != current.get(k))
     if differ:
         raise ValueError(f"cannot resume {str(run_dir)!r}: its config differs in {differ}; "
                          f"only {list(RESUMABLE_CHANGES)} may change on resume")

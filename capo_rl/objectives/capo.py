@@ -213,9 +213,11 @@ class CAPOLoss(PolicyGradientLoss):
         delta: imitation bound (paper: 0.05).
         gamma: discount of returns and costs.
         schedule: ``"paper"`` (the paper's K = 10 fixed steps of 0.01, eq. 26: eq. 20 is not solved to
-            tolerance; measured dual residuals 0.2-0.97 on the ultrasound task) or ``"converged"`` (eq. 20
-            solved). Both start at :func:`inner_start` and pass the measured-KL safeguard.
-        estimator: ``"return"`` (paper eq. 4), ``"reward_to_go"`` or ``"gae"`` (learned critics).
+            tolerance; the paper sweep's dual residuals had median 0.04, 95th percentile 0.09) or
+            ``"converged"`` (eq. 20 solved). Both start at :func:`inner_start` and pass the KL safeguard.
+        estimator: ``"return"`` (paper eq. 4), ``"reward_to_go"``, or a learned-critic one of
+            ``objectives.base.CRITIC_ESTIMATORS`` (``gae``, ``td0``, ``td_lambda``; or
+            :meth:`~capo_rl.objectives.base.PolicyGradientLoss.make_value_estimator`).
         baseline: subtract the batch-mean return (variance reduction; off in the paper).
         solver: a configured solver; overrides ``schedule``.
         value_network, cost_value_network, gae_lambda: the critics and lambda of ``estimator="gae"``

@@ -264,6 +264,19 @@ def test_resume_refuses_a_different_config(tmp_path):
     assert "\n" not in str(err.value)
 
 
+def test_a_run_from_before_a_new_field_resumes_with_its_default(tmp_path):
+    """A checkpoint whose config lacks a field added since (say ``metric``) holds that field's default."""
+    train(_cfg("capo", tmp_path, "iterations=1", "resume=true"))
+    path = tmp_path / "capo" / trainer.CHECKPOINT
+    state = torch.load(path, weights_only=False)
+    del state["config"]["metric"]  # as written before the field existed
+    torch.save(state, path)
+    train(_cfg("capo", tmp_path, "iterations=2", "resume=true"))
+    assert len(trainer.read_rows(tmp_path / "capo")) == 2
+    with pytest.raises(ValueError, match=r"config differs in \['metric'\]"):  # not the default: a real change
+        train(_cfg("capo", tmp_path, "iterations=3", "resume=true", "metric=fisher"))
+
+
 def test_env_kwargs_and_stat_keys(tmp_path):
     """``env_kwargs`` reach the factory; ``stat_keys`` add per-step summaries; an unknown key or kwarg is one line."""
     cfg = config_for("pg", "capo_rl.envs.torchrl_env:make_key_location_env",
