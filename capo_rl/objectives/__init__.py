@@ -40,7 +40,7 @@ Examples:
     >>> cost_critic = TensorDictModule(torch.nn.Linear(3, 1), in_keys=["observation"], out_keys=["state_cost_value"])
     >>> loss = CAPOLoss(policy, cost_limit=5.0, delta=0.05).make_value_estimator(
     ...     ValueEstimators.GAE, value_network=critic, cost_value_network=cost_critic, lmbda=0.95)
-    >>> collector = Collector(env, policy, frames_per_batch=250, total_frames=500)
+    >>> collector = Collector(env, policy, frames_per_batch=250, total_frames=500, auto_register_policy_transforms=False)
     >>> metrics = []
     >>> for batch in collector:  # flat [250] batches: 2.5 episodes each
     ...     info = loss.step(batch)  # one CAPO update, then one fit of both critics

@@ -22,7 +22,7 @@ Examples:
     >>> policy = GaussianPolicy(obs_dim=1, action_dim=1, hidden=(), init_mean=2.0, init_std=0.5)
     >>> td = TensorDict({"observation": torch.randn(4, 3, 1)}, batch_size=[4, 3])
     >>> bound = ActionQuantileBound(limit=3.0, z=1.0, rows=2)
-    >>> q = bound.quantiles(policy.get_dist(td))
+    >>> q = bound.quantiles(policy.get_dist(td)).detach()
     >>> q.shape, round(float(q.max()), 4)
     (torch.Size([4, 3]), 2.5)
     >>> phi, rows = bound.constraint_rows(policy, td, torch.ones(4, 3, dtype=torch.bool))
