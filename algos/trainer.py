@@ -147,7 +147,7 @@ def save_checkpoint(run_dir: Path, cfg: TrainConfig, loss: Any, iteration: int) 
     """Write ``checkpoint.pt`` for a completed ``iteration`` (atomically: a kill never leaves half a file)."""
     state = {"iteration": iteration, "config": _resumable_config(cfg), "loss": loss.state_dict(),
              "optimizers": {name: opt.state_dict() for name, opt in optimizers_of(loss).items()},
-             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}}
+             "rng": rng_states()}
     tmp = run_dir / (CHECKPOINT + ".tmp")
     torch.save(state, tmp)
     os.replace(tmp, run_dir / CHECKPOINT)
@@ -161,7 +161,10 @@ def load_checkpoint(run_dir: Path, cfg: TrainConfig) -> dict[str, Any] | None:
             raise ValueError(f"cannot resume {str(run_dir)!r}: it holds a finished run without {CHECKPOINT}; "
                              "pass overwrite=true (and resume=false) to train it again")
         return None
-    state = torch.load(path, weights_only=False)  # our own file: it holds numpy RNG state, not only tensors
+    # tensors, numbers and lists only (no code runs on load); LEGACY_NUMPY_GLOBALS admits the numpy RNG
+    # arrays that checkpoints written before 2026-12-16 hold
+    with torch.serialization.safe_globals(LEGACY_NUMPY_GLOBALS):
+        state = torch.load(path, weights_only=True)
     saved, current = state["config"], _resumable_config(cfg)
     # a field the saved config lacks (a run from before the field existed) holds its default
     defaults = _resumable_config(TrainConfig(algo=cfg.algo, env=cfg.env))
@@ -177,9 +180,40 @@ def restore_checkpoint(state: dict[str, Any], loss: Any) -> None:
     loss.load_state_dict(state["loss"])
     for name, opt in optimizers_of(loss).items():
         opt.load_state_dict(state["optimizers"][name])
-    torch.set_rng_state(state["rng"]["torch"])
-    np.random.set_state(state["rng"]["numpy"])
-    random.setstate(state["rng"]["python"])
+    set_rng_states(state["rng"])
+
+
+_NUMPY_CORE = getattr(np, "_core", None) or np.core  # numpy 2 renamed numpy.core (a deprecated alias now)
+LEGACY_NUMPY_GLOBALS = [_NUMPY_CORE.multiarray._reconstruct, np.ndarray, np.dtype, type(np.dtype(np.uint32))]
+"""What a checkpoint from before 2026-12-16 needs beyond tensors: numpy's array reconstruction (its RNG key)."""
+
+
+def rng_states() -> dict[str, Any]:
+    """torch's, numpy's and Python's RNG states as tensors, numbers and lists (loadable with ``weights_only=True``).
+
+    >>> states = rng_states()
+    >>> set_rng_states(states); a = (random.random(), float(np.random.rand()), float(torch.rand(())))
+    >>> set_rng_states(states); a == (random.random(), float(np.random.rand()), float(torch.rand(())))
+    True
+    """
+    name, key, pos, has_gauss, cached = np.random.get_state()
+    version, internal, gauss_next = random.getstate()
+    return {"torch": torch.get_rng_state(),
+            "numpy": {"name": name, "key": torch.from_numpy(key.astype(np.int64)), "pos": int(pos),
+                      "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+            "python": [version, list(internal), gauss_next]}
+
+
+def set_rng_states(states: dict[str, Any]) -> None:
+    """Restore what :func:`rng_states` saved (or an older checkpoint's numpy tuple and Python tuple)."""
+    torch.set_rng_state(states["torch"])
+    numpy_state = states["numpy"]
+    if isinstance(numpy_state, dict):
+        numpy_state = (numpy_state["name"], numpy_state["key"].numpy().astype(np.uint32), numpy_state["pos"],
+                       numpy_state["has_gauss"], numpy_state["cached_gaussian"])
+    np.random.set_state(numpy_state)
+    version, internal, gauss_next = states["python"]
+    random.setstate((version, tuple(internal), gauss_next))
 
 
 def read_rows(run_dir: str | Path) -> list[dict[str, Any]]:

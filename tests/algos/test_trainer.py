@@ -6,6 +6,7 @@ import csv
 import dataclasses
 import json
 import math
+import random
 
 import gymnasium as gym
 import numpy as np
@@ -151,7 +152,7 @@ def test_tiny_run_writes_the_run_directory(algo, tmp_path):
 @pytest.mark.parametrize("learn_std", [True, False])
 def test_learn_std_decides_whether_the_exploration_noise_moves(learn_std, tmp_path):
     train(_cfg("capo", tmp_path, "init_std=0.7", f"learn_std={str(learn_std).lower()}", "resume=true"))
-    state = torch.load(tmp_path / "capo" / "checkpoint.pt", weights_only=False)["loss"]
+    state = torch.load(tmp_path / "capo" / "checkpoint.pt", weights_only=True)["loss"]  # tensors and lists only
     (log_std,) = [v for k, v in state.items() if k.endswith("log_std")]
     assert (float(log_std) != pytest.approx(math.log(0.7), abs=1e-6)) is learn_std
 
@@ -268,13 +269,31 @@ def test_a_run_from_before_a_new_field_resumes_with_its_default(tmp_path):
     """A checkpoint whose config lacks a field added since (say ``metric``) holds that field's default."""
     train(_cfg("capo", tmp_path, "iterations=1", "resume=true"))
     path = tmp_path / "capo" / trainer.CHECKPOINT
-    state = torch.load(path, weights_only=False)
+    state = torch.load(path, weights_only=True)
     del state["config"]["metric"]  # as written before the field existed
     torch.save(state, path)
     train(_cfg("capo", tmp_path, "iterations=2", "resume=true"))
     assert len(trainer.read_rows(tmp_path / "capo")) == 2
     with pytest.raises(ValueError, match=r"config differs in \['metric'\]"):  # not the default: a real change
         train(_cfg("capo", tmp_path, "iterations=3", "resume=true", "metric=fisher"))
+
+
+def test_checkpoints_load_without_running_code_and_old_ones_still_resume(tmp_path):
+    """New checkpoints hold tensors, numbers and lists only; one written before (numpy's RNG tuple, Python's
+    RNG tuple) loads under the numpy allowlist and resumes to the rows of an uninterrupted run."""
+    whole = train(_cfg("capo", tmp_path / "whole", "iterations=2"))
+    train(_cfg("capo", tmp_path, "iterations=1", "resume=true"))
+    path = tmp_path / "capo" / trainer.CHECKPOINT
+    state = torch.load(path, weights_only=True)  # raises if anything but tensors and plain data is inside
+    trainer.set_rng_states(state["rng"])
+    state["rng"] = {"torch": state["rng"]["torch"], "numpy": np.random.get_state(), "python": random.getstate()}
+    torch.save(state, path)  # the format of checkpoints written before 2026-12-16
+    with pytest.raises(Exception, match="Weights only load failed"):
+        torch.load(path, weights_only=True)
+    train(_cfg("capo", tmp_path, "iterations=2", "resume=true"))
+    resumed = trainer.read_rows(tmp_path / "capo")
+    assert [r["return_mean"] for r in resumed] == [r["return_mean"] for r in trainer.read_rows(tmp_path / "whole" / "capo")]
+    assert whole["iterations"] == 2
 
 
 def test_env_kwargs_and_stat_keys(tmp_path):
