@@ -110,7 +110,7 @@ def inner_start(c: torch.Tensor, P: torch.Tensor, b: torch.Tensor) -> torch.Tens
 
 
 def solve_in_span(solver: InteriorPointSolver, c: torch.Tensor, P: torch.Tensor, b: torch.Tensor,
-                  x0: torch.Tensor) -> QPResult:
+                  x0: torch.Tensor | None = None, basis: torch.Tensor | None = None) -> QPResult:
     """Eq. 20 with ``H = I``, ``min c^T D + 1/2 ||D||^2 s.t. P D <= b``, solved in the span of ``c`` and ``P``'s rows.
 
     Every gradient of the barrier problem, ``D + c + P^T lambda``, lies in that span, and so does the
@@ -121,6 +121,10 @@ def solve_in_span(solver: InteriorPointSolver, c: torch.Tensor, P: torch.Tensor,
     parameter count ``n``. Measured on the ultrasound image policy (n = 1.06M, 6 rows): 0.93 s of a
     1.15 s update went to the solver working in ``R^n``. The reported ``dual_residual`` is the
     max-norm in the basis ``Q``.
+
+    ``basis``: another ``Q`` whose coordinates make the quadratic term ``1/2 ||y||^2``
+    (:func:`fisher_basis`); default :func:`span_basis` of ``c`` and ``P``. ``x0``: the start in
+    ``R^n``; default :func:`inner_start` in the basis' coordinates.
 
     Examples:
         >>> import torch
@@ -133,8 +137,11 @@ def solve_in_span(solver: InteriorPointSolver, c: torch.Tensor, P: torch.Tensor,
         >>> bool(torch.allclose(full.x, reduced.x, atol=1e-7)), reduced.x.shape
         (True, torch.Size([50]))
     """
-    basis = span_basis(torch.cat([c.unsqueeze(0), P]))
-    res = solver.solve_qp(1.0, basis.T @ c, P @ basis, b, x0=basis.T @ x0)
+    if basis is None:
+        basis = span_basis(torch.cat([c.unsqueeze(0), P]))
+    c_reduced, rows = basis.T @ c, P @ basis
+    start = inner_start(c_reduced, rows, b) if x0 is None else basis.T @ x0
+    res = solver.solve_qp(1.0, c_reduced, rows, b, x0=start)
     return dataclasses.replace(res, x=basis @ res.x)
 
 
@@ -157,10 +164,16 @@ def span_basis(vectors: torch.Tensor) -> torch.Tensor:
     >>> span_basis(torch.zeros(2, 3, dtype=torch.float64)).T.tolist()  # nothing to span: one unit vector
     [[1.0, 0.0, 0.0]]
     """
-    gram = vectors @ vectors.T
+    return orthonormalize(vectors, vectors @ vectors.T)
+
+
+def orthonormalize(vectors: torch.Tensor, gram: torch.Tensor) -> torch.Tensor:
+    """``Q = vectors^T V Lambda^-1/2`` from the eigendecomposition of ``gram`` (the vectors' inner products in
+    some metric): orthonormal in that metric; directions below :data:`SPAN_RTOL` dropped; one unit vector
+    when nothing is left (all vectors zero: the step is 0)."""
     values, vecs = torch.linalg.eigh(gram)
     keep = values > SPAN_RTOL * float(values.max().clamp_min(torch.finfo(values.dtype).tiny))
-    if not bool(keep.any()):  # all vectors zero: any unit vector spans what they span (the step is 0)
+    if not bool(keep.any()):
         basis = torch.zeros(vectors.shape[1], 1, dtype=vectors.dtype, device=vectors.device)
         basis[0, 0] = 1.0
         return basis
@@ -187,12 +200,7 @@ def fisher_basis(vectors: torch.Tensor, hvp) -> torch.Tensor:
     """
     directions = torch.stack([conjugate_gradient(hvp, v, max_iter=FISHER_CG_ITERS).x for v in vectors])
     images = torch.stack([hvp(d) for d in directions])
-    gram = 0.5 * (directions @ images.T + images @ directions.T)
-    values, vecs = torch.linalg.eigh(gram)
-    keep = values > SPAN_RTOL * float(values.max().clamp_min(torch.finfo(values.dtype).tiny))
-    if not bool(keep.any()):
-        return span_basis(torch.zeros_like(vectors))
-    return directions.T @ (vecs[:, keep] / values[keep].sqrt())
+    return orthonormalize(directions, 0.5 * (directions @ images.T + images @ directions.T))
 
 
 class CAPOLoss(PolicyGradientLoss):
@@ -292,12 +300,7 @@ class CAPOLoss(PolicyGradientLoss):
                                 message="g or g^T F g is not finite: no step taken", step=None, old=old,
                                 td=tensordict, mask=mask)
         eta = math.sqrt(2.0 * self.delta / gFg) if gFg > FISHER_FLOOR else 0.0
-        if basis is None:
-            res = solve_in_span(self.solver, eta * g, P, -phi, x0=inner_start(eta * g, P, -phi))
-        else:
-            c, rows = eta * g_reduced, P @ basis
-            res = self.solver.solve_qp(1.0, c, rows, -phi, x0=inner_start(c, rows, -phi))
-            res = dataclasses.replace(res, x=basis @ res.x)
+        res = solve_in_span(self.solver, eta * g, P, -phi, basis=basis)
         usable = res.status in (SolverStatus.SOLVED, SolverStatus.ITERATION_LIMIT) and bool(torch.isfinite(res.x).all())
         step, message, recovery = res.x, res.message, bool((phi >= 0).any())
         if usable and recovery:
