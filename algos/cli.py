@@ -1,6 +1,7 @@
 """The ``capo-rl`` command line.
 
 ``capo-rl train --algo capo --env capo_rl/PendulumCost-v0 --out runs/demo iterations=20 hidden=32,32``
+``capo-rl train --algo cpo --env capo_rl/SafetyHalfCheetahVelocity-v1 --preset standard seed=1``
 ``capo-rl train-detector --size small --out runs/detector --seed 0``
 ``capo-rl reproduce --preset quick --out runs/reproduce_quick``
 
@@ -17,7 +18,7 @@ import json
 import sys
 from collections.abc import Sequence
 
-from capo_rl.algos.config import ALGOS, TrainConfig, config_for
+from capo_rl.algos.config import ALGOS, PRESET_NAMES, TrainConfig, config_for
 from capo_rl.algos.detector_training import DetectorTrainConfig, train_detector
 from capo_rl.algos.trainer import train
 from capo_rl.envs.imaging.dataset import parse_seeds
@@ -57,6 +58,10 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--algo", required=True, choices=ALGOS, help="the policy-optimization algorithm")
     train.add_argument("--env", required=True,
                        help="a Gymnasium id (also module:Env-v0) or a TorchRL env factory module:function")
+    train.add_argument("--preset", default="paper", choices=PRESET_NAMES,
+                       help="starting settings: 'paper' (the paper's Sec. VI-B) or 'standard' (continuous-control "
+                            "safe RL as OmniSafe configures it: GAE critics, 10000-step batches, observation "
+                            "normalization, cost limit 25 on the undiscounted episode cost); key=value overrides win")
     train.add_argument("--out", default=None, help="run directory (default runs/<algo>_<env>_s<seed>)")
     train.add_argument("--overwrite", action="store_true", help="reuse an existing non-empty run directory")
     train.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. seed=1 hidden=32,32")
@@ -103,7 +108,7 @@ def _train(args: argparse.Namespace) -> int:
     if args.out is not None:
         fields["out"] = args.out
     try:
-        cfg = config_for(args.algo, args.env, args.overrides, **fields)
+        cfg = config_for(args.algo, args.env, args.overrides, preset=args.preset, **fields)
         summary = train(cfg)
     except (ValueError, FileExistsError) as err:
         print(f"capo-rl: error: {err}", file=sys.stderr)

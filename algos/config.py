@@ -19,7 +19,7 @@ Examples:
     >>> config_for("cpo", "Pendulum-v1", ["schedule=converged"])
     Traceback (most recent call last):
     ...
-    ValueError: schedule='converged' is not used by algo 'cpo' (it uses: cost_limit, delta, gamma, estimator, baseline)
+    ValueError: schedule='converged' is not used by algo 'cpo' (it uses: cost_limit, delta, gamma, estimator, baseline, ...)
 """
 
 from __future__ import annotations
@@ -35,8 +35,17 @@ from typing import Any, Union
 
 # the choices below each have one source: ALGOS the registry, SCHEDULES the solver, ESTIMATORS the losses
 from capo_rl.algos.registry import ALGORITHMS, ALGOS, unused_fields
+from capo_rl.modules import ACTIVATIONS
 from capo_rl.objectives.action_bound import ActionQuantileBound
-from capo_rl.objectives.base import ESTIMATORS
+from capo_rl.objectives.base import (
+    CRITIC_ESTIMATORS,
+    ESTIMATORS,
+    GAE_LAMBDA,
+    SURROGATE_MEANS,
+    VALUE_EPOCHS,
+    VALUE_LR,
+    VALUE_MINIBATCH,
+)
 from capo_rl.objectives.capo import METRICS
 from capo_rl.optim import SCHEDULES
 
@@ -45,8 +54,12 @@ LOGGERS = ("csv", "wandb", "tensorboard")
 GENERIC_COST_LIMIT = 0.5
 """Default ``d`` on the discounted episode cost ``J_C``: a placeholder for generic envs, not a
 paper value; set ``cost_limit=`` per environment (its scale depends on the env's cost)."""
+COST_MEASURES = ("discounted", "episode")
+"""What ``cost_limit`` bounds: ``discounted`` = ``J_C``, the mean discounted episode cost (the paper's eq. 18);
+``episode`` = the mean *undiscounted* episode cost (Safety-Gymnasium's and OmniSafe's convention)."""
 DEFAULT_RUNS_DIR = "runs"
 """Parent of the default run directory ``runs/<algo>_<env>_s<seed>``."""
+CRITIC_ESTIMATOR_NAMES = tuple(CRITIC_ESTIMATORS)
 _TRUE = ("1", "true", "yes", "on")
 _FALSE = ("0", "false", "no", "off")
 _NONE = ("none", "null")
@@ -65,11 +78,24 @@ class TrainConfig:
         env: a Gymnasium id (``module:Env-v0`` ids too) or a TorchRL env factory ``module:function``.
         seed: seeds torch, numpy, Python's ``random`` and the env.
         iterations: ``N``, policy updates (one batch each).
-        trajectories_per_iteration: ``I``, full episodes per update (paper: 5).
+        preset: the :data:`PRESETS` entry the config started from (``paper`` or ``standard``; recorded).
+        trajectories_per_iteration: ``I``, full episodes per update (paper: 5), each from a reset.
+        steps_per_iteration: when set, every update instead takes this many env steps, collected across
+            episode boundaries (OmniSafe's ``steps_per_epoch``): episodes run on from batch to batch, and one
+            the batch cuts is bootstrapped by the critics (a critic estimator is required).
+        num_envs: environments stepped side by side (torchrl ``SerialEnv``; ``ParallelEnv`` with
+            ``parallel_envs``); ``steps_per_iteration`` is split evenly among them.
+        parallel_envs: one process per environment (torchrl ``ParallelEnv``) instead of one process for all.
+        normalize_observations: running mean / standard deviation normalization of the observation inside the
+            policy and critics (:class:`capo_rl.modules.RunningNorm`, exact cumulative statistics, updated after
+            each update from the batch's observations); saved with the policy in the checkpoint.
+        clip_actions: actions reach the env clipped to its action space's bounds (the batch keeps the
+            sampled action, whose log-probability the losses use).
         max_episode_steps: episode length ``T``; ``None`` = the env's registered time limit.
         cost_limit: ``d`` on ``J_C`` = the mean *discounted* episode cost (what the losses constrain);
             :data:`GENERIC_COST_LIMIT` by default; one number per entry of ``cost_keys``
             (``cost_limit=2,3`` on the command line).
+        cost_measure: one of :data:`COST_MEASURES`: what ``cost_limit`` bounds, and what the losses get as ``J_C``.
         cost_keys: the per-step costs, one constraint each: ``info[key]`` of a Gymnasium env,
             ``("next", key)`` of a TorchRL env (default ``cost``, the Safety-Gymnasium key). With
             several, the metric rows get ``cost_mean/<key>`` and ``cost_discounted_mean/<key>``.
@@ -85,12 +111,18 @@ class TrainConfig:
         metric: CAPO's eq.-20 metric, one of :data:`METRICS` (``euclidean``: the paper's; ``fisher``: the
             natural-gradient direction, ``m + 1`` conjugate-gradient solves per update).
         hidden: hidden-layer widths of the policy mean (paper: a five-layer ReLU MLP = four hidden layers).
+        activation: the policy's and critics' hidden nonlinearity, one of :data:`capo_rl.modules.ACTIVATIONS`.
+        critic_hidden: hidden-layer widths of the reward and cost critics (critic estimators only).
+        gae_lambda: GAE's / TD(lambda)'s lambda.
+        value_lr, value_epochs, value_minibatch: the critics' Adam rate, epochs and minibatch size per update.
+        standardize_advantages: per-batch standardized reward and cost advantages (OmniSafe's default).
+        surrogate_mean: one of :data:`capo_rl.objectives.base.SURROGATE_MEANS` (``step``: the mean over steps).
         init_mean: constant initial policy mean.
         init_std: initial policy standard deviation.
         learn_std: train ``log sigma`` with the mean (``False``: the exploration noise stays ``init_std``).
         baseline: subtract the batch-mean return (off in the paper).
-        estimator: one of :data:`ESTIMATORS` (paper: ``return``; ``gae`` needs critics, which the trainer
-            does not build: it refuses ``gae``).
+        estimator: one of :data:`ESTIMATORS` (paper: ``return``; ``gae``, ``td0`` and ``td_lambda`` get a
+            reward critic and a cost critic, :class:`capo_rl.modules.ValueNetwork`, built by the trainer).
         out: run directory; ``None`` = ``runs/<algo>_<env>_s<seed>``.
         overwrite: allow writing into an existing non-empty run directory.
         loggers: metric sinks from :data:`LOGGERS` (``wandb`` runs offline unless ``WANDB_MODE`` is set).
@@ -109,10 +141,17 @@ class TrainConfig:
     algo: str
     env: str
     seed: int = 0
+    preset: str = "paper"
     iterations: int = 100
     trajectories_per_iteration: int = 5
+    steps_per_iteration: int | None = None
+    num_envs: int = 1
+    parallel_envs: bool = False
+    normalize_observations: bool = False
+    clip_actions: bool = True
     max_episode_steps: int | None = None
     cost_limit: float | tuple[float, ...] = GENERIC_COST_LIMIT
+    cost_measure: str = "discounted"
     cost_keys: tuple[str, ...] = ("cost",)
     gamma: float = 0.99
     delta: float = 0.05
@@ -123,6 +162,14 @@ class TrainConfig:
     action_bound_rows: int = 5
     metric: str = "euclidean"
     hidden: tuple[int, ...] = (64, 64, 64, 64)
+    activation: str = "relu"
+    critic_hidden: tuple[int, ...] = (64, 64)
+    gae_lambda: float = GAE_LAMBDA
+    value_lr: float = VALUE_LR
+    value_epochs: int = VALUE_EPOCHS
+    value_minibatch: int = VALUE_MINIBATCH
+    standardize_advantages: bool = False
+    surrogate_mean: str = "trajectory"
     init_mean: float = 0.0
     init_std: float = 1.0
     learn_std: bool = True
@@ -142,13 +189,18 @@ class TrainConfig:
         _check_choice("schedule", self.schedule, SCHEDULES)
         _check_choice("estimator", self.estimator, ESTIMATORS)
         _check_choice("metric", self.metric, METRICS)
+        _check_choice("preset", self.preset, PRESET_NAMES)
+        _check_choice("cost_measure", self.cost_measure, COST_MEASURES)
+        _check_choice("activation", self.activation, ACTIVATIONS)
+        _check_choice("surrogate_mean", self.surrogate_mean, SURROGATE_MEANS)
         if self.action_bound is not None:  # the bound checks its own numbers, before any run directory exists
             ActionQuantileBound(self.action_bound, self.action_bound_z, self.action_bound_rows)
         for name in self.loggers:
             _check_choice("loggers", name, LOGGERS)
-        for name in ("iterations", "trajectories_per_iteration"):
+        for name in ("iterations", "trajectories_per_iteration", "num_envs", "value_epochs", "value_minibatch"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be >= 1")
+        self._check_batching()
         if self.max_episode_steps is not None and self.max_episode_steps < 1:
             raise ValueError(f"max_episode_steps={self.max_episode_steps!r} must be >= 1 or None")
         if not self.env:
@@ -159,6 +211,23 @@ class TrainConfig:
             raise ValueError(f"batch_reward={self.batch_reward!r} must be 'module:callable'")
         self._check_costs()
         self._check_fields_used()
+
+    def _check_batching(self) -> None:
+        """``steps_per_iteration`` (one line each): >= 1, split evenly over ``num_envs``, with a critic estimator."""
+        steps = self.steps_per_iteration
+        if steps is None:
+            if self.num_envs != 1:
+                raise ValueError(f"num_envs={self.num_envs} needs steps_per_iteration= (batches of whole episodes "
+                                 "from a reset, trajectories_per_iteration, step one env)")
+            return
+        if steps < 1 or steps % self.num_envs:
+            raise ValueError(f"steps_per_iteration={steps!r} must be a positive multiple of num_envs={self.num_envs}")
+        if self.trajectories_per_iteration != TrainConfig.trajectories_per_iteration:
+            raise ValueError(f"trajectories_per_iteration={self.trajectories_per_iteration} and steps_per_iteration="
+                             f"{steps} both size the batch: set one")
+        if self.estimator not in CRITIC_ESTIMATOR_NAMES:
+            raise ValueError(f"steps_per_iteration={steps} cuts episodes at batch ends, which only critics can "
+                             f"bootstrap: use estimator= one of {CRITIC_ESTIMATOR_NAMES}, not {self.estimator!r}")
 
     @property
     def cost_limits(self) -> tuple[float, ...]:
@@ -202,8 +271,41 @@ class TrainConfig:
         d = dataclasses.asdict(self)
         d["out"] = self.run_dir
         d["env_kwargs"] = dict(self.env_kwargs)
+        d["cost_limit_bounds"] = COST_LIMIT_MEANING[self.cost_measure]
         return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
+
+COST_LIMIT_MEANING = {
+    "discounted": "the mean discounted episode cost J_C (sum_t gamma^t c_t; the paper's eq. 18)",
+    "episode": "the mean undiscounted episode cost (sum_t c_t over the episodes that ended in the batch; "
+               "Safety-Gymnasium / OmniSafe)",
+}
+"""The words ``config.json`` carries (``cost_limit_bounds``) for each :data:`COST_MEASURES` entry."""
+
+OMNISAFE_STEPS_PER_EPOCH = 20000
+"""OmniSafe 0.5's on-policy ``steps_per_epoch`` (``omnisafe/configs/on-policy/CPO.yaml``)."""
+PRESETS: Mapping[str, Mapping[str, Any]] = {
+    # TrainConfig's defaults are the paper's (Sec. VI-B: five-layer ReLU MLP, I = 5 episodes, delta 0.05, the
+    # whole discounted return as Psi, the discounted cost constrained)
+    "paper": {},
+    # continuous-control safe RL as OmniSafe 0.5 configures its on-policy algorithms (CPO.yaml, PPOLag.yaml):
+    # 64x64 tanh MLPs, std 1 (log_std 0), GAE gamma 0.99 lambda 0.95, target KL 0.01, observation
+    # normalization, standardized advantages averaged over steps, critics Adam 1e-3, 10 epochs of 128-step
+    # minibatches, cost limit 25 on the undiscounted episode cost; the sampled action reaches the env as it is
+    # (OmniSafe's and Safety-Gymnasium's way: MuJoCo clamps the control, Gymnasium's control cost charges the
+    # sampled action, which drives the policy's std down; measured on HalfCheetah, 28 updates of 10000 steps:
+    # clipped, std 0.75-0.94 and return -69; OmniSafe unclipped, std 0.36 and return 795); CAPO's eq. 20 in the Fisher metric (the
+    # natural-gradient direction TRPO and CPO take; the Euclidean one learned far slower on HalfCheetah, see
+    # docs/benchmarks.md). Batches of 10000 steps (OmniSafe's default
+    # is OMNISAFE_STEPS_PER_EPOCH; the side-by-side runs give both libraries 10000)
+    "standard": {"steps_per_iteration": 10000, "iterations": 100, "hidden": (64, 64), "activation": "tanh",
+                 "critic_hidden": (64, 64), "init_std": 1.0, "estimator": "gae", "gamma": 0.99, "gae_lambda": 0.95,
+                 "delta": 0.01, "normalize_observations": True, "clip_actions": False, "standardize_advantages": True,
+                 "surrogate_mean": "step", "value_lr": 1e-3, "value_epochs": 10, "value_minibatch": 128,
+                 "cost_measure": "episode", "cost_limit": 25.0, "metric": "fisher"},
+}
+"""Named starting points for :func:`config_for` (``capo-rl train --preset NAME``); ``key=value`` overrides win."""
+PRESET_NAMES = tuple(PRESETS)
 
 ALGO_OVERRIDES: Mapping[str, Mapping[str, Any]] = {
     # PPO-Lag steps an Adam-style optimizer: a smaller rate than PG's plain 0.01 gradient step
@@ -279,9 +381,17 @@ def apply_overrides(cfg: TrainConfig, overrides: Iterable[str]) -> TrainConfig:
     return dataclasses.replace(cfg, **changes)
 
 
-def config_for(algo: str, env: str, overrides: Iterable[str] = (), **fields: Any) -> TrainConfig:
-    """Defaults, then :data:`ALGO_OVERRIDES` for ``algo``, then ``fields``, then ``key=value`` overrides."""
+def config_for(algo: str, env: str, overrides: Iterable[str] = (), preset: str = "paper", **fields: Any) -> TrainConfig:
+    """Defaults, then :data:`PRESETS` ``[preset]``, then :data:`ALGO_OVERRIDES` for ``algo``, then ``fields``, then
+    ``key=value`` overrides.
+
+    >>> cfg = config_for("cpo", "capo_rl/SafetyHopperVelocity-v1", ["seed=1"], preset="standard")
+    >>> cfg.steps_per_iteration, cfg.estimator, cfg.cost_measure, cfg.cost_limit, cfg.hidden, cfg.seed
+    (10000, 'gae', 'episode', 25.0, (64, 64), 1)
+    """
     _check_choice("algo", algo, ALGOS)
-    cfg = TrainConfig(algo=algo, env=env)
+    _check_choice("preset", preset, PRESET_NAMES)
+    unused = unused_fields(algo)  # a preset sets an algorithm only the fields it uses (pg takes no delta)
+    cfg = TrainConfig(algo=algo, env=env, preset=preset, **{k: v for k, v in PRESETS[preset].items() if k not in unused})
     cfg = dataclasses.replace(cfg, **{**ALGO_OVERRIDES.get(algo, {}), **fields})
     return apply_overrides(cfg, overrides)

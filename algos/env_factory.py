@@ -22,6 +22,7 @@ Examples:
 
 from __future__ import annotations
 
+import functools
 import importlib
 from collections.abc import Mapping
 from typing import Any
@@ -31,11 +32,13 @@ import numpy as np
 import torch
 from gymnasium.envs.classic_control.pendulum import PendulumEnv
 from torchrl.data import Unbounded
-from torchrl.envs import DoubleToFloat, EnvBase, GymWrapper, StepCounter, TransformedEnv
+from torchrl.envs import DoubleToFloat, EnvBase, GymWrapper, ParallelEnv, SerialEnv, StepCounter, Transform, TransformedEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 
 COST_KEY = "cost"
 """The info key (Safety-Gymnasium convention) and the tensordict key under ``"next"``."""
+CAPO_RL_NAMESPACE = "capo_rl/"
+"""Gymnasium namespace of this package's ids (``capo_rl.envs`` registers most of them on import)."""
 PENDULUM_SPEED_LIMIT = 4.0
 """rad/s: ``capo_rl/PendulumCost-v0`` costs 1 per step with ``|theta_dot|`` above this (Pendulum's cap is 8)."""
 
@@ -97,10 +100,16 @@ def import_callable(env_id: str):
 
 
 def make_gym_env(env_id: str, max_episode_steps: int | None = None, env_kwargs: Mapping[str, Any] | None = None,
-                 cost_keys: tuple[str, ...] = (COST_KEY,)) -> tuple[EnvBase, int]:
-    """A Gymnasium env wrapped for TorchRL with ``("next", key)`` per cost key; returns it and its episode length."""
+                 cost_keys: tuple[str, ...] = (COST_KEY,), clip_actions: bool = False) -> tuple[EnvBase, int]:
+    """A Gymnasium env wrapped for TorchRL with ``("next", key)`` per cost key; returns it and its episode length.
+
+    ``clip_actions``: Gymnasium's ``ClipAction`` inside the wrapper (the env gets the action clipped to its
+    ``Box``; the tensordict keeps the sampled one), cheaper per step than :class:`ClipAction` in TorchRL.
+    """
     import capo_rl.algos  # noqa: F401  (registers capo_rl/PendulumCost-v0)
 
+    if env_id.startswith(CAPO_RL_NAMESPACE) and env_id not in gym.registry:
+        import capo_rl.envs  # noqa: F401  (registers the ultrasound ids and the Safety velocity suite)
     kwargs = dict(env_kwargs or {})
     if max_episode_steps is not None:
         kwargs["max_episode_steps"] = max_episode_steps
@@ -112,10 +121,27 @@ def make_gym_env(env_id: str, max_episode_steps: int | None = None, env_kwargs: 
     if horizon is None:
         genv.close()
         raise ValueError(f"env {env_id!r} has no registered time limit: pass max_episode_steps=")
-    env = GymWrapper(CostInfoWrapper(genv, cost_keys), device="cpu")
+    if clip_actions and isinstance(genv.action_space, gym.spaces.Box):
+        bounds = genv.action_space
+        genv = gym.wrappers.ClipAction(genv)
+        genv.action_space = bounds  # keep the Box in the spec (gymnasium's wrapper widens it to +-inf)
+    env = GymWrapper(CostInfoWrapper(float32_observations(genv), cost_keys), device="cpu")
     env.set_info_dict_reader(default_info_dict_reader(list(cost_keys),
                                                       spec=[Unbounded(shape=(1,), dtype=torch.float32)] * len(cost_keys)))
     return env, horizon
+
+
+def float32_observations(env: gym.Env) -> gym.Env:
+    """A Gymnasium env whose float64 ``Box`` observations arrive as float32, cast in Gymnasium (cheaper per step than
+    a TorchRL transform); any other observation space is left to :func:`float32_everywhere`.
+
+    >>> float32_observations(gym.make("HalfCheetah-v5")).observation_space.dtype
+    dtype('float32')
+    """
+    space = env.observation_space
+    if isinstance(space, gym.spaces.Box) and space.dtype == np.float64:
+        return gym.wrappers.DtypeObservation(env, np.float32)
+    return env
 
 
 def float32_everywhere(env: EnvBase) -> EnvBase:
@@ -135,7 +161,8 @@ def float32_everywhere(env: EnvBase) -> EnvBase:
 
 
 def make_env(env_id: str, max_episode_steps: int | None = None, seed: int | None = None,
-             env_kwargs: Mapping[str, Any] | None = None, cost_keys: tuple[str, ...] = (COST_KEY,)) -> tuple[EnvBase, int]:
+             env_kwargs: Mapping[str, Any] | None = None, cost_keys: tuple[str, ...] = (COST_KEY,),
+             clip_actions: bool = False) -> tuple[EnvBase, int]:
     """A seeded TorchRL env writing ``("next", key)`` for each of ``cost_keys`` and its episode length ``T``.
 
     Args:
@@ -145,6 +172,8 @@ def make_env(env_id: str, max_episode_steps: int | None = None, seed: int | None
         seed: passed to ``env.set_seed``.
         env_kwargs: keyword arguments of the factory (or of ``gym.make``).
         cost_keys: the per-step costs (``info[key]`` of a Gymnasium env, ``("next", key)`` of a TorchRL one).
+        clip_actions: the env gets each action clipped to its action space's bounds; the tensordict keeps the
+            sampled one (Gymnasium's ``ClipAction`` for a Gymnasium env, :class:`ClipAction` for a TorchRL one).
 
     float64 observations and rewards arrive as float32 (:func:`float32_everywhere`).
 
@@ -154,7 +183,7 @@ def make_env(env_id: str, max_episode_steps: int | None = None, seed: int | None
     """
     fn = import_callable(env_id)
     if fn is None:
-        env, horizon = make_gym_env(env_id, max_episode_steps, env_kwargs, cost_keys)
+        env, horizon = make_gym_env(env_id, max_episode_steps, env_kwargs, cost_keys, clip_actions)
     else:
         try:
             env = fn(**dict(env_kwargs or {}))
@@ -165,6 +194,9 @@ def make_env(env_id: str, max_episode_steps: int | None = None, seed: int | None
         if max_episode_steps is None:
             raise ValueError(f"TorchRL factory {env_id!r}: pass max_episode_steps= (the episode length T)")
         env, horizon = TransformedEnv(env, StepCounter(max_steps=max_episode_steps)), max_episode_steps
+        space = getattr(env.full_action_spec[env.action_key], "space", None)
+        if clip_actions and space is not None and hasattr(space, "low"):  # a Bounded spec; an unbounded one needs none
+            env.append_transform(ClipAction(space.low, space.high, action_key=env.action_key))
     if env.full_action_spec[env.action_key].domain != "continuous":
         raise ValueError(f"env {env_id!r} has a {type(env.action_spec).__name__} (discrete) action space: the "
                          "losses here train Gaussian policies, which need a continuous (Box) one")
@@ -176,3 +208,53 @@ def make_env(env_id: str, max_episode_steps: int | None = None, seed: int | None
     if seed is not None:
         env.set_seed(seed)
     return env, horizon
+
+
+class ClipAction(Transform):
+    """Clips the action on its way into the env to ``[low, high]`` (per dimension); the tensordict keeps the
+    sampled action, whose log-probability the losses score.
+
+    >>> env, _ = make_env("capo_rl/PendulumCost-v0", max_episode_steps=2, seed=0)
+    >>> spec = env.action_spec.space
+    >>> clipped = TransformedEnv(env, ClipAction(spec.low, spec.high))  # Pendulum's torque is in [-2, 2]
+    >>> td = clipped.reset(); td["action"] = torch.tensor([5.0])
+    >>> clipped.transform.inv(td.clone())["action"].item(), clipped.step(td)["action"].item()  # env gets 2, batch keeps 5
+    (2.0, 5.0)
+    """
+
+    def __init__(self, low: torch.Tensor | float, high: torch.Tensor | float, action_key: str = "action"):
+        super().__init__(in_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key])
+        low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
+        if not bool((low <= high).all()):
+            raise ValueError(f"ClipAction bounds low={low.tolist()} must not exceed high={high.tolist()}")
+        self.register_buffer("low", low)
+        self.register_buffer("high", high)
+
+    def _inv_apply_transform(self, action: torch.Tensor) -> torch.Tensor:
+        return torch.maximum(torch.minimum(action, self.high.to(action)), self.low.to(action))
+
+
+def make_training_env(env_id: str, num_envs: int = 1, parallel: bool = False, max_episode_steps: int | None = None,
+                      seed: int | None = None, env_kwargs: Mapping[str, Any] | None = None,
+                      cost_keys: tuple[str, ...] = (COST_KEY,), clip_actions: bool = True) -> tuple[EnvBase, int]:
+    """:func:`make_env`, ``num_envs`` side by side (torchrl ``SerialEnv``, or ``ParallelEnv`` with ``parallel``).
+
+    >>> env, T = make_training_env("capo_rl/PendulumCost-v0", num_envs=2, max_episode_steps=5, seed=0)
+    >>> td = env.rollout(5)
+    >>> tuple(td.batch_size), T, type(env).__name__
+    ((2, 5), 5, 'SerialEnv')
+    """
+    make_one = functools.partial(_make_one_env, env_id, max_episode_steps, env_kwargs, cost_keys, clip_actions)
+    env, horizon = make_env(env_id, max_episode_steps, env_kwargs=env_kwargs, cost_keys=cost_keys,
+                            clip_actions=clip_actions)
+    if num_envs > 1:
+        env.close()
+        env = (ParallelEnv if parallel else SerialEnv)(num_envs, make_one)
+    if seed is not None:
+        env.set_seed(seed)
+    return env, horizon
+
+
+def _make_one_env(env_id: str, max_episode_steps: int | None, env_kwargs: Mapping[str, Any] | None,
+                  cost_keys: tuple[str, ...], clip_actions: bool) -> EnvBase:
+    return make_env(env_id, max_episode_steps, env_kwargs=env_kwargs, cost_keys=cost_keys, clip_actions=clip_actions)[0]

@@ -6,12 +6,15 @@ sweep (which gives each algorithm only its fields):
 
 | algo | loss | fields |
 |---|---|---|
-| ``capo`` | :class:`~capo_rl.objectives.capo.CAPOLoss` | cost_limit, delta, gamma, schedule, estimator, baseline, |
-| | | action_bound, action_bound_z, action_bound_rows, metric |
-| ``pg`` | :class:`~capo_rl.objectives.pg.PGLoss` | lr, gamma, estimator, baseline |
-| ``trpo`` | :class:`~capo_rl.objectives.trpo.TRPOLoss` | delta, gamma, estimator, baseline |
-| ``cpo`` | :class:`~capo_rl.objectives.cpo.CPOLoss` | cost_limit, delta, gamma, estimator, baseline |
-| ``ppo_lag`` | :class:`~capo_rl.objectives.ppo_lag.PPOLagLoss` | cost_limit, lr, gamma, estimator, baseline |
+| ``capo`` | :class:`~capo_rl.objectives.capo.CAPOLoss` | cost_limit, delta, schedule, action_bound, action_bound_z, |
+| | | action_bound_rows, metric, + :data:`ADVANTAGE_FIELDS` |
+| ``pg`` | :class:`~capo_rl.objectives.pg.PGLoss` | lr, + :data:`ADVANTAGE_FIELDS` |
+| ``trpo`` | :class:`~capo_rl.objectives.trpo.TRPOLoss` | delta, + :data:`ADVANTAGE_FIELDS` |
+| ``cpo`` | :class:`~capo_rl.objectives.cpo.CPOLoss` | cost_limit, delta, + :data:`ADVANTAGE_FIELDS` |
+| ``ppo_lag`` | :class:`~capo_rl.objectives.ppo_lag.PPOLagLoss` | cost_limit, lr, + :data:`ADVANTAGE_FIELDS` |
+
+:data:`ADVANTAGE_FIELDS` (every loss): gamma, estimator, baseline, gae_lambda, value_lr, value_epochs,
+value_minibatch, standardize_advantages, surrogate_mean.
 
 A field listed for no algorithm (``seed``, ``hidden``, ``iterations``, ...) belongs to the trainer and
 is used by every algorithm; :data:`LOSS_FIELDS` are those listed for some algorithm. ``cost_limit`` is
@@ -19,7 +22,7 @@ both: the constrained losses take it, and the trainer measures every algorithm's
 
 Examples:
     >>> from capo_rl.algos.registry import ALGORITHMS, unused_fields
-    >>> ALGORITHMS["pg"].loss.__name__, ALGORITHMS["pg"].fields
+    >>> ALGORITHMS["pg"].loss.__name__, ALGORITHMS["pg"].fields[:4]
     ('PGLoss', ('lr', 'gamma', 'estimator', 'baseline'))
     >>> unused_fields("trpo")  # cost_limit: the trainer reports feasibility against it for every algorithm
     ('schedule', 'action_bound', 'action_bound_z', 'action_bound_rows', 'metric', 'lr')
@@ -52,13 +55,17 @@ class Algorithm:
     fields: tuple[str, ...]
 
 
+ADVANTAGE_FIELDS = ("gamma", "estimator", "baseline", "gae_lambda", "value_lr", "value_epochs", "value_minibatch",
+                    "standardize_advantages", "surrogate_mean")
+"""The fields every loss takes (:class:`~capo_rl.objectives.base.PolicyGradientLoss`'s options: discount,
+estimator, critics, advantage scaling)."""
 ALGORITHMS: Mapping[str, Algorithm] = {
-    "capo": Algorithm(CAPOLoss, ("cost_limit", "delta", "gamma", "schedule", "estimator", "baseline", "action_bound",
-                                 "action_bound_z", "action_bound_rows", "metric")),
-    "pg": Algorithm(PGLoss, ("lr", "gamma", "estimator", "baseline")),
-    "trpo": Algorithm(TRPOLoss, ("delta", "gamma", "estimator", "baseline")),
-    "cpo": Algorithm(CPOLoss, ("cost_limit", "delta", "gamma", "estimator", "baseline")),
-    "ppo_lag": Algorithm(PPOLagLoss, ("cost_limit", "lr", "gamma", "estimator", "baseline")),
+    "capo": Algorithm(CAPOLoss, ("cost_limit", "delta", "schedule", "action_bound", "action_bound_z",
+                                 "action_bound_rows", "metric", *ADVANTAGE_FIELDS)),
+    "pg": Algorithm(PGLoss, ("lr", *ADVANTAGE_FIELDS)),
+    "trpo": Algorithm(TRPOLoss, ("delta", *ADVANTAGE_FIELDS)),
+    "cpo": Algorithm(CPOLoss, ("cost_limit", "delta", *ADVANTAGE_FIELDS)),
+    "ppo_lag": Algorithm(PPOLagLoss, ("cost_limit", "lr", *ADVANTAGE_FIELDS)),
 }
 """algo name -> its loss class and config fields (the only list of algorithms)."""
 ALGOS = tuple(ALGORITHMS)

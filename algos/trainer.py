@@ -51,9 +51,10 @@ from torchrl.collectors.utils import split_trajectories
 from tqdm.auto import tqdm
 
 from capo_rl.algos.config import TrainConfig
-from capo_rl.algos.env_factory import COST_KEY, import_callable, make_env
+from capo_rl.algos.env_factory import COST_KEY, import_callable, make_training_env
+from capo_rl.algos.episodes import EndedEpisodes, EpisodeTracker
 from capo_rl.algos.registry import ALGORITHMS, loss_options
-from capo_rl.modules import GaussianPolicy
+from capo_rl.modules import GaussianPolicy, RunningNorm, ValueNetwork
 from capo_rl.objectives.base import CRITIC_ESTIMATORS, PolicyGradientLoss
 
 WANDB_PROJECT = "capo-rl"
@@ -92,13 +93,6 @@ def check_loggers(cfg: TrainConfig) -> None:
             raise ValueError(f"logger {name!r} needs the {package!r} package: pip install {package}")
 
 
-def check_estimator(cfg: TrainConfig) -> None:
-    """Refuse (one line) an estimator that needs critics (``objectives.base.CRITIC_ESTIMATORS``): the trainer builds none."""
-    if cfg.estimator in CRITIC_ESTIMATORS:
-        raise ValueError(f"estimator={cfg.estimator!r} needs learned reward and cost critics, which the trainer does "
-                         "not build; use estimator=return or estimator=reward_to_go")
-
-
 def seed_everything(seed: int) -> None:
     """Seed Python's ``random``, numpy and torch (the env is seeded by :func:`make_env`)."""
     random.seed(seed)
@@ -106,10 +100,23 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def make_loss(cfg: TrainConfig, actor: GaussianPolicy) -> PolicyGradientLoss:
-    """``cfg.algo``'s loss class (:data:`~capo_rl.algos.registry.ALGORITHMS`) on ``actor``, given exactly its fields."""
-    check_estimator(cfg)
-    return ALGORITHMS[cfg.algo].loss(actor, **loss_options(cfg.algo, cfg))
+def make_critics(cfg: TrainConfig, obs_shape: tuple[int, ...], normalizer: RunningNorm | None = None) -> dict[str, ValueNetwork]:
+    """The reward and cost critics a critic estimator needs (``{}`` for the Monte-Carlo ones): ``critic_hidden``
+    MLPs with ``activation`` on ``observation_key`` (after ``normalizer``, the actor's), the cost critic with one
+    output per cost key."""
+    if cfg.estimator not in CRITIC_ESTIMATORS:
+        return {}
+    options = {"hidden": cfg.critic_hidden, "activation": cfg.activation, "obs_key": cfg.observation_key,
+               "normalizer": normalizer}
+    return {"value_network": ValueNetwork(obs_shape, 1, out_key="state_value", **options),
+            "cost_value_network": ValueNetwork(obs_shape, len(cfg.cost_keys), out_key="state_cost_value", **options)}
+
+
+def make_loss(cfg: TrainConfig, actor: GaussianPolicy, obs_shape: tuple[int, ...],
+              normalizer: RunningNorm | None = None) -> PolicyGradientLoss:
+    """``cfg.algo``'s loss class (:data:`~capo_rl.algos.registry.ALGORITHMS`) on ``actor``, given exactly its fields
+    (and the critics of :func:`make_critics`)."""
+    return ALGORITHMS[cfg.algo].loss(actor, **loss_options(cfg.algo, cfg), **make_critics(cfg, obs_shape, normalizer))
 
 
 def load_batch_reward(spec: str | None):
@@ -144,7 +151,10 @@ def optimizers_of(loss: Any) -> dict[str, torch.optim.Optimizer]:
 
 
 def save_checkpoint(run_dir: Path, cfg: TrainConfig, loss: Any, iteration: int) -> None:
-    """Write ``checkpoint.pt`` for a completed ``iteration`` (atomically: a kill never leaves half a file)."""
+    """Write ``checkpoint.pt`` for a completed ``iteration`` (atomically: a kill never leaves half a file).
+
+    The loss's state holds the actor, the critics and the observation normalizer's statistics (buffers of both).
+    """
     state = {"iteration": iteration, "config": _resumable_config(cfg), "loss": loss.state_dict(),
              "optimizers": {name: opt.state_dict() for name, opt in optimizers_of(loss).items()},
              "rng": rng_states()}
@@ -176,7 +186,7 @@ def load_checkpoint(run_dir: Path, cfg: TrainConfig) -> dict[str, Any] | None:
 
 
 def restore_checkpoint(state: dict[str, Any], loss: Any) -> None:
-    """Load the loss (actor included), its optimizers and the RNG states saved by :func:`save_checkpoint`."""
+    """Load the loss (actor, critics, normalizer), its optimizers and the RNG states saved by :func:`save_checkpoint`."""
     loss.load_state_dict(state["loss"])
     for name, opt in optimizers_of(loss).items():
         opt.load_state_dict(state["optimizers"][name])
@@ -279,12 +289,22 @@ def episode_stats(batch: TensorDictBase, gamma: float, cost_keys: tuple[str, ...
     return stats
 
 
-def is_feasible(stats: dict[str, float], cfg: TrainConfig) -> bool:
-    """Every discounted episode cost of the batch at or under its limit."""
-    if len(cfg.cost_keys) == 1:
-        return stats["cost_discounted_mean"] <= cfg.cost_limits[0]
-    return all(stats[f"cost_discounted_mean/{key}"] <= limit for key, limit in zip(cfg.cost_keys, cfg.cost_limits,
-                                                                                  strict=True))
+def measured_cost(stats: Mapping[str, Any], cfg: TrainConfig) -> list[float] | None:
+    """What ``cfg.cost_limit`` bounds, per cost key, from a metric row's stats: the mean discounted episode cost
+    (``cost_measure="discounted"``) or the mean undiscounted one (``"episode"``); ``None`` when the batch ended
+    no episode."""
+    name = "cost_discounted_mean" if cfg.cost_measure == "discounted" else "cost_mean"
+    keys = [name] if len(cfg.cost_keys) == 1 else [f"{name}/{key}" for key in cfg.cost_keys]
+    values = [stats.get(key) for key in keys]
+    return None if any(v is None for v in values) else [float(v) for v in values]
+
+
+def is_feasible(stats: dict[str, float], cfg: TrainConfig) -> bool | None:
+    """Every measured episode cost of the batch (:func:`measured_cost`) at or under its limit (``None``: unmeasured)."""
+    measured = measured_cost(stats, cfg)
+    if measured is None:
+        return None
+    return all(value <= limit for value, limit in zip(measured, cfg.cost_limits, strict=True))
 
 
 def iteration_seed(seed: int, iteration: int, trajectories: int) -> int:
@@ -402,6 +422,32 @@ def summarize(rows: list[dict[str, Any]], wall_time_s: float) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------- the loop
+def check_steps_per_iteration(cfg: TrainConfig, horizon: int) -> None:
+    """Each env's share of a fixed-size batch must hold a whole episode (>= ``T`` steps), so that every batch
+    measures the episode cost it constrains on episodes that ended in it (one-line error otherwise)."""
+    steps = cfg.steps_per_iteration
+    if steps is not None and steps // cfg.num_envs < horizon:
+        raise ValueError(f"steps_per_iteration={steps} gives each of num_envs={cfg.num_envs} env(s) "
+                         f"{steps // cfg.num_envs} steps, fewer than one episode (T={horizon}): a batch "
+                         "must end an episode in every env to measure the episode cost")
+
+
+def collect(cfg: TrainConfig, env, batches, iteration: int, tracker: EpisodeTracker | None):
+    """The next batch as ``[I, T]`` trajectories with ``("collector", "mask")``, and its episode stats.
+
+    Whole episodes (``trajectories_per_iteration``): a reset with :func:`iteration_seed`, the first ``I``
+    episodes. Fixed-size batches (``steps_per_iteration``): the collector's batch split at episode ends; the
+    stats are those of the episodes that ended in it, whole (:class:`~capo_rl.algos.episodes.EpisodeTracker`).
+    """
+    if tracker is None:
+        env.set_seed(iteration_seed(cfg.seed, iteration, cfg.trajectories_per_iteration))
+        batch = stack_costs(take_episodes(next(batches), cfg.trajectories_per_iteration), cfg.cost_keys)
+        return batch, episode_stats(batch, cfg.gamma, cfg.cost_keys)
+    raw = stack_costs(next(batches), cfg.cost_keys)
+    ended: EndedEpisodes = tracker.update(raw)
+    return split_trajectories(raw), ended.stats(cfg.cost_keys)
+
+
 def train(cfg: TrainConfig) -> dict[str, Any]:
     """Train ``cfg.algo`` on ``cfg.env`` for ``cfg.iterations`` updates; returns ``summary.json``'s content."""
     run_dir = Path(cfg.run_dir)
@@ -412,22 +458,27 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if done >= cfg.iterations and (run_dir / "summary.json").exists():
         return json.loads((run_dir / "summary.json").read_text())  # a finished run: nothing to redo
     check_loggers(cfg)
-    check_estimator(cfg)
     seed_everything(cfg.seed)
 
-    env, horizon = make_env(cfg.env, cfg.max_episode_steps, seed=cfg.seed, env_kwargs=cfg.env_kwargs,
-                            cost_keys=cfg.cost_keys)
+    steps_mode = cfg.steps_per_iteration is not None
+    # a resumed fixed-size-batch run restarts its envs (their simulator state is not saved) on a fresh seed
+    env_seed = cfg.seed if done == 0 or not steps_mode else iteration_seed(cfg.seed, done, cfg.num_envs)
+    env, horizon = make_training_env(cfg.env, cfg.num_envs, cfg.parallel_envs, cfg.max_episode_steps, seed=env_seed,
+                                     env_kwargs=cfg.env_kwargs, cost_keys=cfg.cost_keys, clip_actions=cfg.clip_actions)
     if cfg.observation_key not in env.observation_spec.keys(True):
         raise ValueError(f"observation_key={cfg.observation_key!r} is not an observation of {cfg.env!r}; it has "
                          f"{sorted(str(k) for k in env.observation_spec.keys(True))}")
     check_stat_keys(cfg, env)
+    check_steps_per_iteration(cfg, horizon)
     batch_reward = load_batch_reward(cfg.batch_reward)
-    obs_dim = tuple(env.observation_spec[cfg.observation_key].shape)  # a vector or an image: the policy flattens
+    # a vector or an image: the policy flattens; a batched env's leading dimension is not the observation's
+    obs_dim = tuple(env.observation_spec[cfg.observation_key].shape)[len(env.batch_size):]
     action_dim = env.action_spec.shape[-1]
+    normalizer = RunningNorm(obs_dim) if cfg.normalize_observations else None  # shared by the actor and critics
     actor = GaussianPolicy(obs_dim, action_dim, hidden=cfg.hidden, init_mean=cfg.init_mean, init_std=cfg.init_std,
-                           learn_std=cfg.learn_std,
-                           obs_key=cfg.observation_key)
-    loss = make_loss(cfg, actor)
+                           learn_std=cfg.learn_std, obs_key=cfg.observation_key, activation=cfg.activation,
+                           normalizer=normalizer)
+    loss = make_loss(cfg, actor, obs_dim, normalizer)
     if state is None:
         create_run_dir(run_dir, cfg)  # only once the env and the loss exist: a bad config leaves no directory
         rows: list[dict[str, Any]] = []
@@ -435,17 +486,18 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
         rows = completed_rows(run_dir, done)
 
-    # I full episodes per batch: a reset at each batch, I*T frames, episodes capped at T steps
-    frames_per_batch = cfg.trajectories_per_iteration * horizon
-    # a factory env's StepCounter (make_env) already enforces T; torchrl refuses a second limit
-    has_step_counter = "step_count" in env.observation_spec.keys(True)
+    # whole episodes: a reset at each batch, I*T frames, episodes capped at T steps; fixed-size batches run on
+    frames_per_batch = cfg.steps_per_iteration if steps_mode else cfg.trajectories_per_iteration * horizon
+    # T is enforced by the env itself: a Gymnasium env's TimeLimit, a factory env's StepCounter (make_env); a second
+    # limit in the collector would only add a per-step transform
     remaining = max(cfg.iterations - done, 0)
     collector = Collector(env, actor, frames_per_batch=frames_per_batch,
-                          total_frames=max(remaining, 1) * frames_per_batch, reset_at_each_iter=True,
-                          max_frames_per_traj=0 if has_step_counter else horizon, postproc=batch_reward,
+                          total_frames=max(remaining, 1) * frames_per_batch, reset_at_each_iter=not steps_mode,
+                          max_frames_per_traj=0, postproc=batch_reward,
                           auto_register_policy_transforms=False)  # the actor needs no env transforms
     if state is not None:
         restore_checkpoint(state, loss)  # after building the collector, which draws random numbers
+    tracker = EpisodeTracker(cfg.num_envs, len(cfg.cost_keys), cfg.gamma) if steps_mode else None
     writer = MetricWriter(run_dir, cfg, rows)
     stopped: str | None = None  # why training ended early, if it did
     elapsed = rows[-1]["wall_time_s"] if rows else 0.0  # a resumed run's clock continues
@@ -455,20 +507,24 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     try:
         for iteration in range(done, cfg.iterations):
             collect_start = time.perf_counter()
-            env.set_seed(iteration_seed(cfg.seed, iteration, cfg.trajectories_per_iteration))
-            batch = stack_costs(take_episodes(next(batches), cfg.trajectories_per_iteration), cfg.cost_keys)
+            batch, stats = collect(cfg, env, batches, iteration, tracker)
             collect_time = time.perf_counter() - collect_start
-            stats = episode_stats(batch, cfg.gamma, cfg.cost_keys)
-            if not math.isfinite(stats["return_mean"]) or not bool(torch.isfinite(batch["action"]).all()):
+            returns_ok = stats["return_mean"] is None or math.isfinite(stats["return_mean"])
+            if not returns_ok or not bool(torch.isfinite(batch["action"]).all()):
                 # a diverged policy (e.g. vanilla PG at too large a rate): stop and say so, never log NaN on
                 stopped = (f"stopped at iteration {iteration}: the policy produced non-finite actions or returns "
                            "(diverged parameters); see the last rows of metrics.jsonl")
                 print(f"capo-rl: {stopped}", file=sys.stderr)
                 break
             stats.update(step_stats(batch, cfg.stat_keys))
+            # steps mode: J_C always from whole episodes (the batch's pieces of episodes would each restart the
+            # discount); whole-episode batches: the losses' own discounted estimate equals it
+            measured = measured_cost(stats, cfg) if cfg.cost_measure == "episode" or steps_mode else None
 
             update_start = time.perf_counter()
-            diagnostics = loss.step(batch)
+            diagnostics = loss.step(batch, cost_value=measured)
+            if normalizer is not None:  # after the update, which scored the batch under the statistics it was sampled with
+                normalizer.update(batch.get(cfg.observation_key)[batch.get(("collector", "mask"))])
             update_time = time.perf_counter() - update_start
 
             row = {"iteration": iteration, "frames": (iteration + 1) * frames_per_batch, **stats,
@@ -478,8 +534,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             writer.write(row)
             save_checkpoint(run_dir, cfg, loss, iteration)  # after the row: a kill in between redoes the iteration
             progress.update(1)
-            progress.set_postfix(ret=f"{stats['return_mean']:.3g}",
-                                 cost=",".join(f"{v:.3g}" for k, v in stats.items() if k.startswith("cost_mean")))
+            progress.set_postfix(ret=_short(stats["return_mean"]),
+                                 cost=",".join(_short(v) for k, v in stats.items() if k.startswith("cost_mean")))
     finally:
         progress.close()
         collector.shutdown()
@@ -489,3 +545,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     summary["stopped"] = stopped
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _short(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3g}"

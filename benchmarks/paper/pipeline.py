@@ -48,7 +48,6 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 import sys
 import time
 from collections.abc import Sequence
@@ -57,7 +56,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from capo_rl.algos.config import TrainConfig, config_for
 from capo_rl.algos.registry import unused_fields
@@ -65,6 +63,7 @@ from capo_rl.algos.trainer import read_rows, train
 from capo_rl.benchmarks.kl import KL_KEY
 from capo_rl.benchmarks.paper import report
 from capo_rl.benchmarks.paper.results import runs_of
+from capo_rl.benchmarks.workers import map_jobs
 from capo_rl.envs.analysis.force_profile import ForceProfile, ScanResult, fit_profile, scan_with_profile
 from capo_rl.envs.physics.control import DEFAULT_MAX_SETPOINT_N
 from capo_rl.envs.physics.phantom import KEY_LOCATIONS, Phantom
@@ -404,17 +403,6 @@ def scan_cached(out: Path, name: str, profile: ForceProfile, preset: Preset, pha
 
 
 # ---------------------------------------------------------------------------- the sweep
-RUN_THREADS = 1
-"""Torch threads per training run, sequential or in a worker: a run's numbers then do not depend on
-``--workers``. Measured (tiny sweep, 2026-12-16): two threads instead of one changed a CAPO run's final
-``P_c`` by 6e-4 relative after two updates (the detector's float sums in another order)."""
-
-
-def _init_worker() -> None:
-    """A sweep worker: :data:`RUN_THREADS` torch threads (the workers share the cores)."""
-    torch.set_num_threads(RUN_THREADS)
-
-
 def _train_job(cfg: TrainConfig) -> str | None:
     return train(cfg).get("stopped")
 
@@ -424,45 +412,13 @@ def train_all(preset: Preset, out: Path, workers: int = 1) -> list[dict[str, Any
 
     ``workers > 1`` trains that many runs at once in spawned processes (the env steps in
     single-threaded Python, so two workers use two cores better than one). Every run trains on
-    :data:`RUN_THREADS` torch threads either way, so the runs equal the sequential ones exactly.
+    :data:`~capo_rl.benchmarks.workers.RUN_THREADS` torch threads either way, so the runs equal the
+    sequential ones exactly (:func:`capo_rl.benchmarks.workers.map_jobs`).
     """
-    from tqdm.auto import tqdm
-
     variants = [v for v in VARIANTS if v.name in preset.variants]
     jobs = [(seed, v, loc) for seed in preset.seeds for v in variants for loc in preset.locations]
     configs = [run_config(preset, v, loc, seed, out) for seed, v, loc in jobs]
-    bar = tqdm(total=len(jobs), desc=f"reproduce {preset.name}: runs", unit="run")
-    if workers <= 1:
-        stopped = []
-        threads = torch.get_num_threads()
-        torch.set_num_threads(RUN_THREADS)
-        try:
-            for cfg in configs:
-                stopped.append(_train_job(cfg))
-                bar.update(1)
-        finally:
-            torch.set_num_threads(threads)
-    else:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
-        # no per-run progress bars from the workers: tqdm reads TQDM_DISABLE when it is imported, which in a
-        # spawned worker happens before any initializer runs, so the workers inherit it from this process
-        previous = os.environ.get("TQDM_DISABLE")
-        os.environ["TQDM_DISABLE"] = "1"
-        try:
-            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                     initializer=_init_worker) as pool:
-                futures = [pool.submit(_train_job, cfg) for cfg in configs]
-                for future in futures:
-                    future.add_done_callback(lambda _: bar.update(1))
-                stopped = [f.result() for f in futures]
-        finally:
-            if previous is None:
-                os.environ.pop("TQDM_DISABLE", None)
-            else:
-                os.environ["TQDM_DISABLE"] = previous
-    bar.close()
+    stopped = map_jobs(_train_job, configs, workers, desc=f"reproduce {preset.name}: runs")
     runs = []
     for (seed, variant, location), cfg, why in zip(jobs, configs, stopped, strict=True):
         if why:

@@ -7,6 +7,7 @@ Examples:
     0.5
 """
 
-from capo_rl.modules.policies import GaussianPolicy
+from capo_rl.modules.normalization import RunningNorm
+from capo_rl.modules.policies import ACTIVATIONS, GaussianPolicy, ValueNetwork, mlp
 
-__all__ = ["GaussianPolicy"]
+__all__ = ["ACTIVATIONS", "GaussianPolicy", "RunningNorm", "ValueNetwork", "mlp"]

@@ -33,23 +33,51 @@ from tensordict.nn import InteractionType, TensorDictModule
 from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor, TanhNormal
 
+from capo_rl.modules.normalization import RunningNorm
+
+ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
+"""Hidden-layer activations by name (the paper's policy: ReLU; OmniSafe's on-policy default: tanh)."""
+
+
+def mlp(obs_shape: tuple[int, ...], out_dim: int, hidden: Sequence[int], activation: str = "relu",
+        normalizer: RunningNorm | None = None) -> nn.Sequential:
+    """An MLP from an observation of ``obs_shape`` (an image is flattened) to ``out_dim`` outputs, after
+    ``normalizer`` when given (shared modules: the policy and its critics normalize alike).
+
+    >>> net = mlp((1, 4, 4), 2, hidden=(8,), activation="tanh")
+    >>> net(torch.zeros(5, 1, 4, 4)).shape, type(net[2]).__name__
+    (torch.Size([5, 2]), 'Tanh')
+    """
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"activation={activation!r} is not one of {tuple(ACTIVATIONS)}")
+    # an image (e.g. the 1 x H x W B-mode frame) is flattened: the paper's policy is an MLP on it
+    layers: list[nn.Module] = [] if normalizer is None else [normalizer]
+    layers += [nn.Flatten(start_dim=-len(obs_shape))] if len(obs_shape) > 1 else []
+    width = math.prod(obs_shape)
+    for h in hidden:
+        layers += [nn.Linear(width, h), ACTIVATIONS[activation]()]
+        width = h
+    return nn.Sequential(*layers, nn.Linear(width, out_dim))
+
+
+def obs_shape_of(obs_dim: int | Sequence[int]) -> tuple[int, ...]:
+    """``obs_dim`` (a size or a shape) as a shape; a one-line error for an empty or non-positive one."""
+    shape = (int(obs_dim),) if isinstance(obs_dim, int) else tuple(int(n) for n in obs_dim)
+    if not shape or min(shape) < 1:
+        raise ValueError(f"obs_dim={obs_dim} must be >= 1 (or a shape of sizes >= 1)")
+    return shape
+
 
 class _MeanStd(nn.Module):
-    """An MLP mean (ReLU hidden layers) and a state-independent log standard deviation."""
+    """An MLP mean and a state-independent log standard deviation."""
 
     def __init__(self, obs_shape: tuple[int, ...], action_dim: int, hidden: Sequence[int], init_mean: float,
-                 init_std: float, learn_std: bool):
+                 init_std: float, learn_std: bool, activation: str = "relu", normalizer: RunningNorm | None = None):
         super().__init__()
-        # an image (e.g. the 1 x H x W B-mode frame) is flattened: the paper's policy is an MLP on it
-        layers: list[nn.Module] = [nn.Flatten(start_dim=-len(obs_shape))] if len(obs_shape) > 1 else []
-        width = math.prod(obs_shape)
-        for h in hidden:
-            layers += [nn.Linear(width, h), nn.ReLU()]
-            width = h
-        head = nn.Linear(width, action_dim)
+        self.mean = mlp(obs_shape, action_dim, hidden, activation, normalizer)
+        head = self.mean[-1]
         nn.init.zeros_(head.weight)  # the initial policy is the constant init_mean (paper: 0.5 N)
         nn.init.constant_(head.bias, init_mean)
-        self.mean = nn.Sequential(*layers, head)
         log_std = torch.full((action_dim,), math.log(init_std))
         self.log_std = nn.Parameter(log_std, requires_grad=learn_std)
 
@@ -72,17 +100,22 @@ class GaussianPolicy(ProbabilisticActor):
         obs_key: observation key.
         action_bounds: ``(low, high)`` to squash actions into them with a tanh (TorchRL's
             ``TanhNormal``); ``mu`` and ``sigma`` then live before the squashing. ``None``: unsquashed.
+        activation: the hidden layers' nonlinearity, one of :data:`ACTIVATIONS`.
+        normalizer: a :class:`~capo_rl.modules.normalization.RunningNorm` applied to the observation first
+            (its statistics are buffers of this module: saved and loaded with it).
     """
 
     def __init__(self, obs_dim: int | Sequence[int], action_dim: int, hidden: Sequence[int] = (64, 64, 64, 64),
                  init_mean: float = 0.0, init_std: float = 1.0, learn_std: bool = True,
-                 obs_key: str = "observation", action_bounds: tuple[float, float] | None = None):
-        obs_shape = (int(obs_dim),) if isinstance(obs_dim, int) else tuple(int(n) for n in obs_dim)
-        if not obs_shape or min(obs_shape) < 1 or action_dim < 1:
-            raise ValueError(f"obs_dim={obs_dim} and action_dim={action_dim} must be >= 1 (obs_dim may be a shape)")
+                 obs_key: str = "observation", action_bounds: tuple[float, float] | None = None,
+                 activation: str = "relu", normalizer: RunningNorm | None = None):
+        obs_shape = obs_shape_of(obs_dim)
+        if action_dim < 1:
+            raise ValueError(f"action_dim={action_dim} must be >= 1")
         if not init_std > 0:
             raise ValueError(f"init_std={init_std!r} must be > 0")
-        net = TensorDictModule(_MeanStd(obs_shape, action_dim, hidden, init_mean, init_std, learn_std),
+        net = TensorDictModule(_MeanStd(obs_shape, action_dim, hidden, init_mean, init_std, learn_std, activation,
+                                        normalizer),
                                in_keys=[obs_key], out_keys=["loc", "scale"])
         if action_bounds is None:
             dist_class, dist_kwargs = IndependentNormal, {}
@@ -99,3 +132,24 @@ class GaussianPolicy(ProbabilisticActor):
     def mean_of(self, obs: torch.Tensor) -> torch.Tensor:
         """The policy mean ``mu(s)`` for a batch of observations."""
         return self.module[0].module.mean(obs)
+
+
+class ValueNetwork(TensorDictModule):
+    """A critic: an MLP from the observation to ``out_dim`` values at ``out_key``.
+
+    The reward critic writes ``"state_value"`` (one column), the cost critic ``"state_cost_value"`` (one
+    column per constraint): the keys the losses' value estimators read.
+
+    >>> critic = ValueNetwork(obs_dim=3, out_dim=2, hidden=(8,), out_key="state_cost_value")
+    >>> from tensordict import TensorDict
+    >>> critic(TensorDict({"observation": torch.zeros(4, 3)}, batch_size=[4]))["state_cost_value"].shape
+    torch.Size([4, 2])
+    """
+
+    def __init__(self, obs_dim: int | Sequence[int], out_dim: int = 1, hidden: Sequence[int] = (64, 64),
+                 activation: str = "tanh", obs_key: str = "observation", out_key: str = "state_value",
+                 normalizer: RunningNorm | None = None):
+        if out_dim < 1:
+            raise ValueError(f"out_dim={out_dim} must be >= 1")
+        super().__init__(mlp(obs_shape_of(obs_dim), out_dim, hidden, activation, normalizer), in_keys=[obs_key],
+                         out_keys=[out_key])

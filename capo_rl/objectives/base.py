@@ -61,6 +61,15 @@ VALUE_EPOCHS = 10
 """Epochs of critic fitting per :meth:`PolicyGradientLoss.fit_values` (PPO, Table 3, MuJoCo)."""
 VALUE_MINIBATCH = 64
 """Steps per critic minibatch (PPO, Table 3, MuJoCo)."""
+SURROGATE_MEANS = ("trajectory", "step")
+"""How the per-step score terms are averaged: ``trajectory`` = summed over each trajectory's steps and
+averaged over trajectories (the gradient of the expected discounted return, paper eq. 4); ``step`` =
+averaged over the batch's valid steps (PPO's and OmniSafe's convention: with standardized advantages a
+gradient whose scale does not grow with the episode length)."""
+
+
+STANDARDIZE_EPS = 1e-8
+"""Added to the standard deviation when advantages are standardized (OmniSafe's ``1e-8``)."""
 
 
 def positive_finite(name: str, value: float) -> float:
@@ -132,14 +141,22 @@ class PolicyGradientLoss(LossModule):
 
     def __init__(self, actor_network: TensorDictModule, gamma: float, estimator: str, baseline: bool = False,
                  value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
-                 gae_lambda: float = GAE_LAMBDA, value_lr: float = VALUE_LR):
-        """Args beyond the actor, ``gamma``, ``estimator`` and ``baseline`` (``gae`` only).
+                 gae_lambda: float = GAE_LAMBDA, value_lr: float = VALUE_LR, value_epochs: int = VALUE_EPOCHS,
+                 value_minibatch: int = VALUE_MINIBATCH, standardize_advantages: bool = False,
+                 surrogate_mean: str = "trajectory"):
+        """Args beyond the actor, ``gamma``, ``estimator`` and ``baseline`` (the critic ones: critic estimators only).
 
         Args:
             value_network: observation -> ``"state_value"`` (the reward critic).
             cost_value_network: observation -> ``"state_cost_value"``, one column per cost.
             gae_lambda: GAE's lambda, in ``[0, 1]``.
             value_lr: the critics' Adam learning rate (the optimizer is owned by the loss).
+            value_epochs: epochs of critic fitting per update.
+            value_minibatch: steps per critic minibatch.
+            standardize_advantages: shift and scale each batch's per-step advantages (reward and each cost)
+                to mean 0 and standard deviation 1 over its valid steps (OmniSafe's ``standardized_rew_adv``
+                and ``standardized_cost_adv``); per-step estimators only.
+            surrogate_mean: one of :data:`SURROGATE_MEANS`; ``step`` needs a per-step estimator.
         """
         super().__init__()
         self.baseline = baseline
@@ -151,6 +168,17 @@ class PolicyGradientLoss(LossModule):
             raise ValueError(f"gae_lambda={gae_lambda!r} must lie in [0, 1]")
         if not value_lr > 0:
             raise ValueError(f"value_lr={value_lr!r} must be positive")
+        for name, value in (("value_epochs", value_epochs), ("value_minibatch", value_minibatch)):
+            if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+                raise ValueError(f"{name}={value!r} must be an integer >= 1")
+        if surrogate_mean not in SURROGATE_MEANS:
+            raise ValueError(f"surrogate_mean={surrogate_mean!r} is not one of {SURROGATE_MEANS}")
+        if estimator == "return" and (surrogate_mean == "step" or standardize_advantages):
+            raise ValueError("surrogate_mean='step' and standardize_advantages=True need a per-step estimator "
+                             f"(reward_to_go or one of {tuple(CRITIC_ESTIMATORS)}), not estimator='return'")
+        self.value_epochs, self.value_minibatch = value_epochs, value_minibatch
+        self.standardize_advantages = bool(standardize_advantages)
+        self.surrogate_mean = surrogate_mean
         self.actor_network = actor_network
         self.gamma = gamma
         self.estimator = estimator
@@ -322,7 +350,21 @@ class PolicyGradientLoss(LossModule):
         else:
             w = reward_to_go(signal, mask, self.gamma)
         # baseline: subtract the batch mean over trajectories (unbiased; not in the paper's eq. 4)
-        return w - w.mean(0, keepdim=True) if self.baseline else w
+        w = w - w.mean(0, keepdim=True) if self.baseline else w
+        if self.standardize_advantages:
+            valid = w[mask]
+            w = (w - valid.mean()) / (valid.std(correction=0) + STANDARDIZE_EPS) * mask
+        return w
+
+    def _surrogate_weights(self, weights: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """``weights`` rescaled so that a trajectory-averaged surrogate averages over steps (``surrogate_mean="step"``).
+
+        The surrogates here sum each trajectory's steps and average over the ``I`` trajectories; scaling
+        per-step weights by ``I / (valid steps)`` turns that into the mean over the valid steps.
+        """
+        if self.surrogate_mean == "trajectory":
+            return weights
+        return weights * (mask.shape[0] / mask.sum().clamp_min(1))
 
     # ------------------------------------------------------------------ critics (CRITIC_ESTIMATORS)
     def _evaluate_critic(self, source: TensorDictBase, which: int | None) -> torch.Tensor:
@@ -379,8 +421,9 @@ class PolicyGradientLoss(LossModule):
     def fit_values(self, td: TensorDictBase) -> TensorDictBase:
         """Fit the critics to the batch's value targets (computed once with the current critics).
 
-        ``VALUE_EPOCHS`` epochs of Adam on minibatches of ``VALUE_MINIBATCH`` valid steps, mean squared
-        error. Called by each loss's ``step`` after the policy update's advantages, never by ``forward``.
+        ``value_epochs`` epochs of Adam on minibatches of ``value_minibatch`` valid steps (defaults
+        :data:`VALUE_EPOCHS`, :data:`VALUE_MINIBATCH`), mean squared error. Called by each loss's ``step``
+        after the policy update's advantages, never by ``forward``.
         Returns ``value_loss`` and ``cost_value_loss`` (before fitting); empty without critics.
         """
         td = self.trajectories(td)
@@ -396,8 +439,8 @@ class PolicyGradientLoss(LossModule):
         with torch.no_grad():
             before = [((self._evaluate_critic(flat, w) - t) ** 2).mean() for w, t in zip(which_all, targets, strict=True)]
         flat = flat.select(*{k: None for net, _ in self._critics() for k in net.in_keys})
-        for _ in range(VALUE_EPOCHS if self.value_optimizer is not None else 0):
-            for chunk in torch.randperm(idx.numel(), device=idx.device).split(VALUE_MINIBATCH):
+        for _ in range(self.value_epochs if self.value_optimizer is not None else 0):
+            for chunk in torch.randperm(idx.numel(), device=idx.device).split(self.value_minibatch):
                 part = flat[chunk]
                 loss = sum(((self._evaluate_critic(part, w) - t[chunk]) ** 2).mean()
                            for w, t in zip(which_all, targets, strict=True))
@@ -432,26 +475,39 @@ class PolicyGradientLoss(LossModule):
         mask = self._mask(tensordict)
         reward, cost = self._signals(tensordict)
         log_prob, _ = self._log_prob(tensordict)
-        out = {"loss_objective": -score_function_surrogate(log_prob, self._weights(reward, mask, tensordict), mask),
+        sw = self._surrogate_weights
+        out = {"loss_objective": -score_function_surrogate(log_prob, sw(self._weights(reward, mask, tensordict), mask),
+                                                           mask),
                "return_mean": discounted_returns(reward, mask, self.gamma).mean().detach(),
                "cost_value": torch.stack([discounted_returns(c, mask, self.gamma).mean() for c in cost]).detach()}
         for i, c in enumerate(cost):
-            out[f"loss_cost_{i}"] = score_function_surrogate(log_prob, self._weights(c, mask, tensordict, i), mask)
+            out[f"loss_cost_{i}"] = score_function_surrogate(log_prob, sw(self._weights(c, mask, tensordict, i), mask), mask)
         return TensorDict(out, batch_size=[])
 
-    def _gradients(self, td: TensorDictBase):
-        """``g`` (of the minimized ``J``), ``P`` (rows ``p_i``), ``J_C`` and the current distribution."""
+    def _gradients(self, td: TensorDictBase, cost_value: torch.Tensor | Sequence[float] | None = None):
+        """``g`` (of the minimized ``J``), ``P`` (rows ``p_i``), ``J_C`` (:meth:`_cost_value`) and the current distribution."""
         require_autograd(type(self).__name__)
         params = self.params_list
         mask = self._mask(td)
         reward, cost = self._signals(td)
         log_prob, dist = self._log_prob(td)
-        g = -flat_grad(score_function_surrogate(log_prob, self._weights(reward, mask, td), mask), params,
+        sw = self._surrogate_weights
+        g = -flat_grad(score_function_surrogate(log_prob, sw(self._weights(reward, mask, td), mask), mask), params,
                        retain_graph=True)
-        rows = [flat_grad(score_function_surrogate(log_prob, self._weights(c, mask, td, i), mask), params,
+        rows = [flat_grad(score_function_surrogate(log_prob, sw(self._weights(c, mask, td, i), mask), mask), params,
                           retain_graph=True) for i, c in enumerate(cost)]
-        J_C = torch.stack([discounted_returns(c, mask, self.gamma).mean() for c in cost]).detach()
-        return g, torch.stack(rows), J_C, dist, mask
+        return g, torch.stack(rows), self._cost_value(cost, mask, cost_value), dist, mask
+
+    def _cost_value(self, cost: torch.Tensor, mask: torch.Tensor,
+                    measured: torch.Tensor | Sequence[float] | None = None) -> torch.Tensor:
+        """``J_C`` per constraint: ``measured`` when given (e.g. the trainer's mean undiscounted episode cost, the
+        Safety-Gymnasium / OmniSafe convention), else the batch's mean discounted trajectory cost."""
+        if measured is None:
+            return torch.stack([discounted_returns(c, mask, self.gamma).mean() for c in cost]).detach()
+        value = torch.as_tensor(measured, dtype=torch.float32).reshape(-1)
+        if value.numel() != cost.shape[0] or not bool(torch.isfinite(value).all()):
+            raise ValueError(f"cost_value={measured!r} must be {cost.shape[0]} finite number(s), one per cost signal")
+        return value.to(cost.device)
 
 
 def detached_gaussian(dist: torch.distributions.Distribution) -> torch.distributions.Distribution:

@@ -42,6 +42,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -242,9 +243,10 @@ class CAPOLoss(PolicyGradientLoss):
                  estimator: str = "return", baseline: bool = False, solver: InteriorPointSolver | None = None,
                  value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
                  gae_lambda: float = GAE_LAMBDA, action_bound: ActionQuantileBound | float | None = None,
-                 action_bound_z: float = 0.0, action_bound_rows: int = 5, metric: str = "euclidean"):
+                 action_bound_z: float = 0.0, action_bound_rows: int = 5, metric: str = "euclidean", **advantage_options: Any):
         super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,
-                         cost_value_network=cost_value_network, gae_lambda=gae_lambda)
+                         cost_value_network=cost_value_network, gae_lambda=gae_lambda,
+                         **advantage_options)
         delta = positive_finite("delta", delta)
         if action_bound is not None and not isinstance(action_bound, ActionQuantileBound):
             action_bound = ActionQuantileBound(limit=float(action_bound), z=action_bound_z, rows=action_bound_rows)
@@ -256,8 +258,11 @@ class CAPOLoss(PolicyGradientLoss):
         self.delta = delta
         self.solver = solver or InteriorPointSolver(schedule=schedule)
 
-    def step(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def step(self, tensordict: TensorDictBase, cost_value: torch.Tensor | Sequence[float] | None = None) -> TensorDictBase:
         """One CAPO update of the actor's parameters from a batch; returns its diagnostics.
+
+        ``cost_value``: ``J_C`` per constraint measured by the caller (e.g. the mean undiscounted episode
+        cost, Safety-Gymnasium's convention); ``None``: the batch's mean discounted trajectory cost.
 
         Diagnostics: ``eta``, ``gFg`` (``g^T F g``; ``g^T F^-1 g`` with ``metric="fisher"``), ``lambda``
         and ``phi`` (per cost constraint; with an ``action_bound``, ``bound_quantile_max``, the batch's
@@ -269,7 +274,7 @@ class CAPOLoss(PolicyGradientLoss):
         tensordict = self.trajectories(tensordict)
         params = self.params_list
         theta_n = flat_params(params)
-        g, P, J_C, dist, mask = self._gradients(tensordict)
+        g, P, J_C, dist, mask = self._gradients(tensordict, cost_value)
         fitted = self.fit_values(tensordict)  # after the gradients, which use the old critics
         limits = self.cost_limit.to(g)
         if P.shape[0] != limits.numel():

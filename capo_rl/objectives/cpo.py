@@ -211,8 +211,11 @@ class CPOLoss(TrustRegionLoss):
             raise ValueError(f"cost_limit={cost_limit!r}: CPOLoss handles exactly one constraint")
         self.register_buffer("cost_limit", limits)
 
-    def step(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def step(self, tensordict: TensorDictBase, cost_value: torch.Tensor | Sequence[float] | None = None) -> TensorDictBase:
         """One CPO update of the actor's parameters from a batch; returns its diagnostics.
+
+        ``cost_value``: ``J_C`` per constraint measured by the caller (e.g. the mean undiscounted episode
+        cost, Safety-Gymnasium's convention); ``None``: the batch's mean discounted trajectory cost.
 
         Diagnostics: ``lambda``, ``nu``, ``kl`` (measured after the step), ``cost_value``, ``step_norm``,
         ``c``, ``q``, ``r``, ``s``, ``step_fraction``, ``backtracks`` and the non-tensor ``case`` (a
@@ -220,7 +223,7 @@ class CPOLoss(TrustRegionLoss):
         ``NUMERICAL_ERROR``) and ``solver_message``.
         """
         tensordict = self.trajectories(tensordict)
-        batch = self._prepare(tensordict)
+        batch = self._prepare(tensordict, cost_value)
         if batch.P.shape[0] != 1:
             raise ValueError(f"the batch has {batch.P.shape[0]} cost signals: CPOLoss handles exactly one")
         g, b = batch.g, batch.P[0]

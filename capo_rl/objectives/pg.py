@@ -24,6 +24,9 @@ Examples:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Any
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
@@ -53,17 +56,22 @@ class PGLoss(PolicyGradientLoss):
     def __init__(self, actor_network: TensorDictModule, lr: float = PG_LR, gamma: float = PAPER_GAMMA,
                  estimator: str = "return", baseline: bool = False,
                  value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
-                 gae_lambda: float = GAE_LAMBDA):
+                 gae_lambda: float = GAE_LAMBDA, **advantage_options: Any):
         super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,
-                         cost_value_network=cost_value_network, gae_lambda=gae_lambda)
+                         cost_value_network=cost_value_network, gae_lambda=gae_lambda,
+                         **advantage_options)
         self.lr = positive_finite("lr", lr)
 
-    def step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """One vanilla gradient step; returns ``step_norm``, ``cost_value`` (critics: ``value_loss``, ``cost_value_loss``)."""
+    def step(self, tensordict: TensorDictBase, cost_value: torch.Tensor | Sequence[float] | None = None) -> TensorDictBase:
+        """One vanilla gradient step; returns ``step_norm``, ``cost_value`` (critics: ``value_loss``, ``cost_value_loss``).
+
+        ``cost_value``: ``J_C`` per constraint measured by the caller (e.g. the mean undiscounted episode
+        cost, Safety-Gymnasium's convention); ``None``: the batch's mean discounted trajectory cost.
+        """
         tensordict = self.trajectories(tensordict)
         params = self.params_list
         theta_n = flat_params(params)
-        g, _, J_C, _, _ = self._gradients(tensordict)
+        g, _, J_C, _, _ = self._gradients(tensordict, cost_value)
         fitted = self.fit_values(tensordict)  # after the gradient, which uses the old critics
         theta = theta_n - self.lr * g
         finite = bool(torch.isfinite(theta).all())

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -110,9 +111,10 @@ class PPOLagLoss(PolicyGradientLoss):
                  multiplier_lr: float = MULTIPLIER_LR, multiplier_init: float | Sequence[float] = MULTIPLIER_INIT,
                  gamma: float = PAPER_GAMMA, estimator: str = "return", baseline: bool = False,
                  value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
-                 gae_lambda: float = GAE_LAMBDA):
+                 gae_lambda: float = GAE_LAMBDA, **advantage_options: Any):
         super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,
-                         cost_value_network=cost_value_network, gae_lambda=gae_lambda)
+                         cost_value_network=cost_value_network, gae_lambda=gae_lambda,
+                         **advantage_options)
         self.clip_epsilon = positive_finite("clip_epsilon", clip_epsilon)
         if not (isinstance(epochs, int) and not isinstance(epochs, bool) and epochs >= 1):
             raise ValueError(f"epochs={epochs!r} must be an integer >= 1")
@@ -140,7 +142,8 @@ class PPOLagLoss(PolicyGradientLoss):
         with torch.no_grad():
             return self._log_prob(td)[0].detach()
 
-    def _advantage(self, td: TensorDictBase, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _advantage(self, td: TensorDictBase, mask: torch.Tensor,
+                   cost_value: torch.Tensor | Sequence[float] | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The combined advantage ``(A_r - lambda . A_c) / (1 + sum lambda)`` as ``[I, T]``, with ``J_r`` and ``J_C``."""
         reward, cost = self._signals(td)
         if cost.shape[0] != self.cost_limit.numel():
@@ -153,7 +156,7 @@ class PPOLagLoss(PolicyGradientLoss):
         if A.ndim == 1:  # one Psi per trajectory: the same weight on every step
             A = A.unsqueeze(-1).expand(td.batch_size)
         J_r = discounted_returns(reward, mask, self.gamma).mean()
-        J_C = torch.stack([discounted_returns(c, mask, self.gamma).mean() for c in cost])
+        J_C = self._cost_value(cost, mask, cost_value)
         return A.detach(), J_r.detach(), J_C.detach()
 
     def _clipped(self, td: TensorDictBase, old_log_prob: torch.Tensor, A: torch.Tensor,
@@ -198,8 +201,11 @@ class PPOLagLoss(PolicyGradientLoss):
         self.multiplier.copy_((self.multiplier + self.multiplier_lr * (J_C - self.cost_limit)).clamp_min(0.0))
         return self.multiplier.clone()
 
-    def step(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def step(self, tensordict: TensorDictBase, cost_value: torch.Tensor | Sequence[float] | None = None) -> TensorDictBase:
         """``epochs`` Adam steps on the clipped surrogate, then :meth:`update_multiplier`; returns diagnostics.
+
+        ``cost_value``: ``J_C`` per constraint measured by the caller (e.g. the mean undiscounted episode
+        cost, Safety-Gymnasium's convention); ``None``: the batch's mean discounted trajectory cost.
 
         The advantage is combined with the multiplier before this update and ``J_C`` is the batch's (the
         policy that collected it). Diagnostics: ``lambda`` (after the update), ``cost_value``,
@@ -210,7 +216,7 @@ class PPOLagLoss(PolicyGradientLoss):
         tensordict = self.trajectories(tensordict)
         require_autograd(type(self).__name__)
         mask = self._mask(tensordict)
-        A, J_r, J_C = self._advantage(tensordict, mask)
+        A, J_r, J_C = self._advantage(tensordict, mask, cost_value)
         fitted = self.fit_values(tensordict)  # after the advantages, which use the old critics
         old_log_prob = self._old_log_prob(tensordict)
         status, first_loss = "SOLVED", None

@@ -30,6 +30,7 @@ Examples:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -45,15 +46,18 @@ class TRPOLoss(TrustRegionLoss):
     ``backtrack_steps`` and the critics of ``estimator="gae"``, each with its default there.
     """
 
-    def step(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def step(self, tensordict: TensorDictBase, cost_value: torch.Tensor | Sequence[float] | None = None) -> TensorDictBase:
         """One TRPO update of the actor's parameters from a batch; returns its diagnostics.
+
+        ``cost_value``: ``J_C`` per constraint measured by the caller (e.g. the mean undiscounted episode
+        cost, Safety-Gymnasium's convention); ``None``: the batch's mean discounted trajectory cost.
 
         Diagnostics: ``kl`` (measured after the step), ``cost_value``, ``step_norm``, ``step_fraction``,
         ``backtracks``, ``xHx`` and the non-tensor ``solver_status`` (``ACCEPTED``, ``LINE_SEARCH_FAILED``,
         ``ZERO_GRADIENT`` or ``NUMERICAL_ERROR``) and ``solver_message``.
         """
         tensordict = self.trajectories(tensordict)
-        batch = self._prepare(tensordict)
+        batch = self._prepare(tensordict, cost_value)
         g = batch.g
         if not bool(torch.isfinite(g).all()):
             return self._report(batch, "NUMERICAL_ERROR", "g is not finite: no step taken")

@@ -24,8 +24,9 @@ Examples:
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -155,9 +156,10 @@ class TrustRegionLoss(PolicyGradientLoss):
                  cg_iters: int = DEFAULT_CG_ITERS, backtrack_decay: float = DEFAULT_BACKTRACK_DECAY,
                  backtrack_steps: int = DEFAULT_BACKTRACK_STEPS,
                  value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
-                 gae_lambda: float = GAE_LAMBDA):
+                 gae_lambda: float = GAE_LAMBDA, **advantage_options: Any):
         super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,
-                         cost_value_network=cost_value_network, gae_lambda=gae_lambda)
+                         cost_value_network=cost_value_network, gae_lambda=gae_lambda,
+                         **advantage_options)
         delta = positive_finite("delta", delta)
         if not (damping >= 0 and math.isfinite(damping)):
             raise ValueError(f"damping={damping!r} must be a non-negative finite number")
@@ -173,10 +175,10 @@ class TrustRegionLoss(PolicyGradientLoss):
         self.backtrack_decay = backtrack_decay
         self.backtrack_steps = backtrack_steps
 
-    def _prepare(self, td: TensorDictBase) -> _TrustRegionBatch:
+    def _prepare(self, td: TensorDictBase, cost_value: torch.Tensor | Sequence[float] | None = None) -> _TrustRegionBatch:
         """Gradients, the detached old policy and log-probs, the Psi weights and ``v -> H v`` at ``theta_old``."""
         params = self.params_list
-        g, P, J_C, dist, mask = self._gradients(td)
+        g, P, J_C, dist, mask = self._gradients(td, cost_value)
         old = detached_gaussian(dist)
         with torch.no_grad():
             old_log_prob = self._log_prob(td)[0].detach()
@@ -187,8 +189,9 @@ class TrustRegionLoss(PolicyGradientLoss):
                                          self.damping)
 
         batch = _TrustRegionBatch(g=g, P=P, J_C=J_C, old=old, old_log_prob=old_log_prob, mask=mask,
-                                 reward_weights=self._weights(reward, mask, td).detach(),
-                                 cost_weights=[self._weights(c, mask, td, i).detach() for i, c in enumerate(cost)],
+                                 reward_weights=self._surrogate_weights(self._weights(reward, mask, td), mask).detach(),
+                                 cost_weights=[self._surrogate_weights(self._weights(c, mask, td, i), mask).detach()
+                                               for i, c in enumerate(cost)],
                                  theta_old=flat_params(params), hvp=hvp)
         batch.fitted = self.fit_values(td)  # after the weights, which use the old critics
         return batch

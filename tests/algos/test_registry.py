@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import math
 
 import pytest
+import torch
 
 import capo_rl.optim
 from capo_rl.algos import config, registry, trainer
@@ -21,7 +23,8 @@ ENV = "capo_rl/PendulumCost-v0"
 TINY = ["iterations=1", "trajectories_per_iteration=2", "max_episode_steps=10", "hidden=8"]
 NOT_DEFAULT = {"cost_limit": 2.0, "delta": 0.1, "gamma": 0.9, "schedule": "converged", "lr": 0.5,
                "estimator": "reward_to_go", "baseline": True, "action_bound": 1.5, "action_bound_z": 1.0,
-               "action_bound_rows": 3, "metric": "fisher"}
+               "action_bound_rows": 3, "metric": "fisher", "gae_lambda": 0.9, "value_lr": 1e-3, "value_epochs": 2,
+               "value_minibatch": 32, "standardize_advantages": True, "surrogate_mean": "step"}
 """A valid value, different from the TrainConfig default, for every loss field."""
 CONFIG_FIELDS = {f.name for f in dataclasses.fields(TrainConfig)}
 
@@ -70,14 +73,14 @@ def test_make_loss_passes_exactly_the_registry_fields(algo, monkeypatch):
 
     monkeypatch.setitem(registry.ALGORITHMS, algo, dataclasses.replace(ALGORITHMS[algo], loss=record))
     cfg = TrainConfig(algo=algo, env=ENV, **{name: NOT_DEFAULT[name] for name in ALGORITHMS[algo].fields})
-    make_loss(cfg, GaussianPolicy(obs_dim=3, action_dim=1, hidden=()))
+    make_loss(cfg, GaussianPolicy(obs_dim=3, action_dim=1, hidden=()), (3,))
     assert seen == {name: NOT_DEFAULT[name] for name in ALGORITHMS[algo].fields}
 
 
 def test_make_loss_sets_what_it_is_given():
     actor = GaussianPolicy(obs_dim=3, action_dim=1, hidden=())
-    capo = make_loss(TrainConfig(algo="capo", env=ENV, schedule="converged", delta=0.1), actor)
-    pg = make_loss(TrainConfig(algo="pg", env=ENV, lr=0.5), actor)
+    capo = make_loss(TrainConfig(algo="capo", env=ENV, schedule="converged", delta=0.1), actor, (3,))
+    pg = make_loss(TrainConfig(algo="pg", env=ENV, lr=0.5), actor, (3,))
     assert (capo.solver.schedule, capo.delta, pg.lr) == ("converged", 0.1, 0.5)
 
 
@@ -129,13 +132,16 @@ def test_the_paper_sweep_passes_no_ignored_field():
 
 
 # ---------------------------------------------------------------------------- estimators
-def test_gae_is_a_config_choice_but_the_trainer_refuses_it_in_one_line(tmp_path, capsys):
-    cfg = config_for("capo", ENV, [*TINY, "estimator=gae", f"out={tmp_path / 'gae'}"])
-    with pytest.raises(ValueError, match="estimator='gae' needs learned reward and cost critics") as err:
-        train(cfg)
-    assert "\n" not in str(err.value) and not (tmp_path / "gae").exists()
-    assert main(["train", "--algo", "pg", "--env", ENV, "--out", str(tmp_path / "cli"), *TINY, "estimator=gae"]) == 2
-    assert capsys.readouterr().err.count("\n") == 1 and tuple(trainer.CRITIC_ESTIMATORS) == ("gae", "td0", "td_lambda")
+@pytest.mark.parametrize("estimator", ["gae", "td0", "td_lambda"])
+def test_the_trainer_builds_critics_for_every_critic_estimator(estimator, tmp_path):
+    cfg = config_for("capo", ENV, [*TINY, f"estimator={estimator}", "iterations=2", f"out={tmp_path / estimator}"])
+    summary = train(cfg)
+    rows = trainer.read_rows(cfg.run_dir)
+    state = torch.load(tmp_path / estimator / trainer.CHECKPOINT, weights_only=True)
+    assert summary["stopped"] is None and tuple(trainer.CRITIC_ESTIMATORS) == ("gae", "td0", "td_lambda")
+    # the critics are fitted (their loss is reported) and saved with the actor
+    assert all(math.isfinite(r["algo/value_loss"]) and r["algo/value_loss"] > 0 for r in rows)
+    assert any(k.startswith("value_network.") for k in state["loss"]) and "value_optimizer" in state["optimizers"]
 
 
 # ---------------------------------------------------------------------------- every algorithm trains

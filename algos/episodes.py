@@ -1,0 +1,118 @@
+"""Episode bookkeeping for fixed-size batches that cut episodes: the returns and costs of the episodes that ended.
+
+With ``steps_per_iteration`` an episode may start in one batch and end in a later one (OmniSafe's
+``steps_per_epoch`` works the same way). :class:`EpisodeTracker` carries each environment's running sums
+from batch to batch and reports every episode when it ends, whole.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> tracker = EpisodeTracker(num_envs=1, num_costs=1, gamma=0.5)
+    >>> def batch(rewards, dones):  # one env, T steps, cost 1 on every step
+    ...     T = len(rewards)
+    ...     nxt = TensorDict({"reward": torch.tensor(rewards).reshape(T, 1), "cost": torch.ones(T, 1),
+    ...                       "done": torch.tensor(dones).reshape(T, 1), "terminated": torch.tensor(dones).reshape(T, 1)},
+    ...                      batch_size=[T])
+    ...     return TensorDict({"next": nxt}, batch_size=[T])
+    >>> tracker.update(batch([1.0, 2.0, 3.0], [False, False, False])).count  # nothing ended yet
+    0
+    >>> ended = tracker.update(batch([4.0, 5.0, 6.0], [True, False, True]))
+    >>> ended.returns, ended.costs, ended.lengths  # 1+2+3+4 across the two batches, then 5+6
+    ([10.0, 11.0], [[4.0], [2.0]], [4, 2])
+    >>> ended.discounted_costs  # 1 + 0.5 + 0.25 + 0.125, each episode discounted from its own start
+    [[1.875], [1.5]]
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDictBase
+
+from capo_rl.algos.env_factory import COST_KEY
+
+
+@dataclass
+class EndedEpisodes:
+    """The episodes that ended in one batch: undiscounted returns, cost sums and discounted cost sums (one
+    list per episode, one entry per cost key), lengths and whether each terminated (rather than hit the
+    time limit)."""
+
+    returns: list[float] = field(default_factory=list)
+    costs: list[list[float]] = field(default_factory=list)
+    discounted_costs: list[list[float]] = field(default_factory=list)
+    lengths: list[int] = field(default_factory=list)
+    terminated: list[bool] = field(default_factory=list)
+
+    @property
+    def count(self) -> int:
+        return len(self.returns)
+
+    def stats(self, cost_keys: tuple[str, ...]) -> dict[str, float | int | None]:
+        """Means over the ended episodes (``None`` when none ended), named like the trainer's metric rows.
+
+        >>> stats = EndedEpisodes([1.0, 3.0], [[0.0], [2.0]], [[0.0], [1.5]], [5, 7], [True, False]).stats(("cost",))
+        >>> stats
+        {'episodes': 2, 'return_mean': 2.0, 'cost_mean': 1.0, 'cost_discounted_mean': 0.75, 'episode_length_mean': 6.0, ...}
+        """
+        n = self.count
+        out: dict[str, float | int | None] = {"episodes": n, "return_mean": sum(self.returns) / n if n else None}
+        for i, key in enumerate(cost_keys):
+            suffix = "" if len(cost_keys) == 1 else f"/{key}"
+            out[f"cost_mean{suffix}"] = sum(c[i] for c in self.costs) / n if n else None
+            out[f"cost_discounted_mean{suffix}"] = sum(c[i] for c in self.discounted_costs) / n if n else None
+        out["episode_length_mean"] = sum(self.lengths) / n if n else None
+        out["terminated_frac"] = sum(self.terminated) / n if n else None
+        return out
+
+
+class EpisodeTracker:
+    """Running reward, cost and length sums per environment, carried across batches.
+
+    Args:
+        num_envs: environments side by side (the batch's leading dimension when > 1).
+        num_costs: cost columns of ``("next", "cost")``.
+        gamma: the discount of ``discounted_costs`` (each episode's ``sum_k gamma^k c_k`` from its own first step).
+    """
+
+    def __init__(self, num_envs: int, num_costs: int, gamma: float = 1.0):
+        self.num_envs, self.num_costs, self.gamma = num_envs, num_costs, gamma
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the episodes in progress (the envs were reset)."""
+        self.reward = torch.zeros(self.num_envs, dtype=torch.float64)
+        self.cost = torch.zeros(self.num_envs, self.num_costs, dtype=torch.float64)
+        self.discounted_cost = torch.zeros(self.num_envs, self.num_costs, dtype=torch.float64)
+        self.length = torch.zeros(self.num_envs, dtype=torch.long)
+
+    def update(self, batch: TensorDictBase) -> EndedEpisodes:
+        """Add a ``[T]`` (one env) or ``[num_envs, T]`` batch, in time order; return the episodes that ended in it."""
+        rows = batch.unsqueeze(0) if batch.batch_dims == 1 else batch
+        if rows.batch_dims != 2 or rows.shape[0] != self.num_envs:
+            raise ValueError(f"expected a [T] or [{self.num_envs}, T] batch, got batch_size {tuple(batch.batch_size)}")
+        n_envs, T = rows.shape
+        reward = rows.get(("next", "reward")).reshape(n_envs, T).double()
+        cost = rows.get(("next", COST_KEY)).reshape(n_envs, T, self.num_costs).double()
+        done = rows.get(("next", "done")).reshape(n_envs, T)
+        terminated = rows.get(("next", "terminated")).reshape(n_envs, T)
+        ended = EndedEpisodes()
+        for env in range(n_envs):
+            start = 0
+            for end in [*done[env].nonzero().squeeze(-1).tolist(), None]:  # None: the part still running
+                stop = T if end is None else end + 1
+                powers = self.gamma ** (self.length[env] + torch.arange(stop - start, dtype=torch.float64))
+                self.reward[env] += reward[env, start:stop].sum()
+                self.cost[env] += cost[env, start:stop].sum(0)
+                self.discounted_cost[env] += (powers.unsqueeze(-1) * cost[env, start:stop]).sum(0)
+                self.length[env] += stop - start
+                if end is not None:
+                    ended.returns.append(float(self.reward[env]))
+                    ended.costs.append(self.cost[env].tolist())
+                    ended.discounted_costs.append(self.discounted_cost[env].tolist())
+                    ended.lengths.append(int(self.length[env]))
+                    ended.terminated.append(bool(terminated[env, end]))
+                    self.reward[env], self.cost[env], self.discounted_cost[env], self.length[env] = 0.0, 0.0, 0.0, 0
+                start = stop
+        return ended

@@ -1,0 +1,137 @@
+"""The benchmark suites (one frozen :class:`Suite` per line of :data:`SUITES`) and the command line's choices.
+
+A suite names its tasks by short names, maps a short name to the Gymnasium id the trainer makes,
+and fixes the cost limit every run of it is judged against. ``--tasks`` takes short names or full
+ids; ``--algos`` the trainer's algorithm names; ``--steps`` a whole number of env steps (``1e6``
+too). Every bad value is a one-line ``ValueError`` naming it and what is allowed.
+
+Examples:
+    >>> [t.name for t in resolve_tasks(SUITES["velocity"], None)]
+    ['HalfCheetah', 'Hopper']
+    >>> resolve_tasks(SUITES["velocity"], "capo_rl/SafetyAntVelocity-v1")[0]
+    Task(name='Ant', env_id='capo_rl/SafetyAntVelocity-v1')
+    >>> SUITES["velocity"].cost_limit, SUITES["pendulum"].env_id("PendulumCost")
+    (25.0, 'capo_rl/PendulumCost-v0')
+    >>> parse_steps("1e6"), parse_algos("capo, cpo")
+    (1000000, ('capo', 'cpo'))
+    >>> parse_algos("capo,sac")
+    Traceback (most recent call last):
+    ...
+    ValueError: algorithm 'sac' is not one of ('capo', 'pg', 'trpo', 'cpo', 'ppo_lag')
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from capo_rl.algos import PENDULUM_COST_ID, PENDULUM_MAX_EPISODE_STEPS
+from capo_rl.algos.registry import ALGOS
+from capo_rl.envs.safety_velocity import EPISODE_STEPS as VELOCITY_EPISODE_STEPS
+from capo_rl.envs.safety_velocity import VELOCITY_COST_LIMIT, VELOCITY_THRESHOLDS, velocity_task_id
+
+DEFAULT_ALGOS = ("capo", "cpo", "ppo_lag", "trpo", "pg")
+"""What ``--algos`` runs unless told otherwise: CAPO, the constrained baselines, the unconstrained references."""
+PENDULUM_COST_LIMIT = 20.0
+"""Undiscounted episode cost limit on ``capo_rl/PendulumCost-v0``: 10% of its 200-step episode above the
+speed limit (a choice for the small test suite, not a published standard; the velocity suite's 25 is 2.5%)."""
+
+
+@dataclass(frozen=True)
+class Task:
+    """One task of a suite: its short name (run directories, figures) and the Gymnasium id the trainer makes."""
+
+    name: str
+    env_id: str
+
+
+@dataclass(frozen=True)
+class Suite:
+    """A set of tasks judged against one cost limit.
+
+    Attributes:
+        name: what ``--suite`` calls it.
+        tasks: the short names ``--tasks`` accepts.
+        env_id: short name -> Gymnasium id.
+        cost_limit: the limit on the undiscounted episode cost (passed as the runs' ``cost_limit``).
+        default_tasks: what runs without ``--tasks``.
+        episode_steps: the tasks' time limit (what the cost limit is per).
+    """
+
+    name: str
+    tasks: tuple[str, ...]
+    env_id: Callable[[str], str]
+    cost_limit: float
+    default_tasks: tuple[str, ...]
+    episode_steps: int
+
+    def task(self, name_or_id: str) -> Task:
+        """The task a short name or a full id names; a one-line error for any other."""
+        for name in self.tasks:
+            if name_or_id in (name, self.env_id(name)):
+                return Task(name, self.env_id(name))
+        raise ValueError(f"task {name_or_id!r} is not in suite {self.name!r}: use one of {self.tasks} "
+                         f"or its id, e.g. {self.env_id(self.tasks[0])!r}")
+
+
+SUITES: dict[str, Suite] = {suite.name: suite for suite in (
+    # Safety-Gymnasium's velocity tasks and OmniSafe's standard limit (capo_rl.envs.safety_velocity cites both)
+    Suite("velocity", tuple(VELOCITY_THRESHOLDS), velocity_task_id, VELOCITY_COST_LIMIT, ("HalfCheetah", "Hopper"),
+          VELOCITY_EPISODE_STEPS),
+    Suite("pendulum", ("PendulumCost",), {"PendulumCost": PENDULUM_COST_ID}.__getitem__, PENDULUM_COST_LIMIT,
+          ("PendulumCost",), PENDULUM_MAX_EPISODE_STEPS),
+)}
+"""suite name -> :class:`Suite`; a suite is one line here."""
+
+
+def suite_named(name: str) -> Suite:
+    """``SUITES[name]``; a one-line error for an unknown name."""
+    if name not in SUITES:
+        raise ValueError(f"suite {name!r} is not one of {tuple(SUITES)}")
+    return SUITES[name]
+
+
+def _items(text: str) -> list[str]:
+    return [s.strip() for s in text.split(",") if s.strip()]
+
+
+def resolve_tasks(suite: Suite, text: str | None) -> tuple[Task, ...]:
+    """``--tasks``: comma-separated short names or ids (``None``: the suite's defaults), without repeats."""
+    names = suite.default_tasks if text is None else _items(text)
+    if not names:
+        raise ValueError(f"--tasks={text!r} names no task: use some of {suite.tasks}")
+    return tuple(dict.fromkeys(suite.task(name) for name in names))
+
+
+def parse_algos(text: str) -> tuple[str, ...]:
+    """``--algos``: comma-separated names of :data:`~capo_rl.algos.registry.ALGOS`, without repeats."""
+    names = tuple(dict.fromkeys(_items(text)))
+    if not names:
+        raise ValueError(f"--algos={text!r} names no algorithm: use some of {ALGOS}")
+    for name in names:
+        if name not in ALGOS:
+            raise ValueError(f"algorithm {name!r} is not one of {ALGOS}")
+    return names
+
+
+def parse_steps(text: str) -> int:
+    """``--steps``: a positive whole number of env steps per run (``1000000``, ``1e6`` and ``1_000_000`` alike)."""
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        value = math.nan
+    if not (math.isfinite(value) and value >= 1 and value == int(value)):
+        raise ValueError(f"--steps={text!r} must be a positive whole number of env steps, e.g. 1000000 or 1e6")
+    return int(value)
+
+
+def parse_count(name: str, text: str | int) -> int:
+    """A positive integer option (``--seeds``, ``--workers``); a one-line error otherwise."""
+    try:
+        value = int(text)
+    except (TypeError, ValueError):
+        value = 0
+    if value < 1 or str(text).strip() != str(value):
+        raise ValueError(f"{name}={text!r} must be a positive integer")
+    return value

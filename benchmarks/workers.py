@@ -1,0 +1,93 @@
+"""Run a sweep's jobs one after another or in spawned worker processes, with one progress bar over the jobs.
+
+``capo-rl reproduce`` (``benchmarks/paper/pipeline.py``) and ``capo-rl benchmark``
+(``benchmarks/suite/``) both train many independent runs; :func:`map_jobs` is how either spreads
+them over ``--workers`` processes. Every job runs on :data:`RUN_THREADS` torch threads, sequential or
+in a worker, so a run's numbers do not depend on ``--workers``. Workers are *spawned* (not forked: a
+forked torch or MuJoCo state is unsafe), and their per-run tqdm bars are off: only the bar over the
+jobs shows.
+
+``fn`` must be picklable for ``workers > 1``: a module-level function.
+
+Examples:
+    >>> map_jobs(abs, [-2, 3, -5], workers=1, desc="doctest", progress=False)
+    [2, 3, 5]
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar
+
+import torch
+
+RUN_THREADS = 1
+"""Torch threads per training run, sequential or in a worker: a run's numbers then do not depend on
+``--workers``. Measured (tiny reproduce sweep, 2026-12-16): two threads instead of one changed a CAPO
+run's final ``P_c`` by 6e-4 relative after two updates (the detector's float sums in another order)."""
+NO_PROGRESS_ENV = "TQDM_DISABLE"
+"""tqdm reads this environment variable when it is imported, which in a spawned worker happens before
+any initializer runs: set in the parent while the pool starts, the workers inherit it."""
+
+Job = TypeVar("Job")
+Result = TypeVar("Result")
+
+
+def init_worker() -> None:
+    """A sweep worker: :data:`RUN_THREADS` torch threads (the workers share the cores)."""
+    torch.set_num_threads(RUN_THREADS)
+
+
+def map_jobs(fn: Callable[[Job], Result], jobs: Sequence[Job], workers: int = 1, desc: str = "runs",
+             progress: bool = True) -> list[Result]:
+    """``[fn(job) for job in jobs]``, in order, in ``workers`` spawned processes when ``workers > 1``.
+
+    A tqdm bar counts the finished jobs (``progress=False``: none). An exception in a job is raised
+    here once the jobs before it are done, as the sequential loop would.
+    """
+    if workers < 1:
+        raise ValueError(f"workers={workers!r} must be >= 1")
+    from tqdm.auto import tqdm
+
+    # no disable=False when progress is on: an explicit argument would override the user's TQDM_DISABLE
+    bar = tqdm(total=len(jobs), desc=desc, unit="run", **({} if progress else {"disable": True}))
+    try:
+        if workers == 1:
+            return _sequential(fn, jobs, bar)
+        return _in_pool(fn, jobs, workers, bar)
+    finally:
+        bar.close()
+
+
+def _sequential(fn: Callable[[Job], Result], jobs: Sequence[Job], bar: Any) -> list[Result]:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(RUN_THREADS)
+    try:
+        results = []
+        for job in jobs:
+            results.append(fn(job))
+            bar.update(1)
+        return results
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _in_pool(fn: Callable[[Job], Result], jobs: Sequence[Job], workers: int, bar: Any) -> list[Result]:
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    previous = os.environ.get(NO_PROGRESS_ENV)
+    os.environ[NO_PROGRESS_ENV] = "1"
+    try:
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=init_worker) as pool:
+            futures = [pool.submit(fn, job) for job in jobs]
+            for future in futures:
+                future.add_done_callback(lambda _: bar.update(1))
+            return [f.result() for f in futures]
+    finally:
+        if previous is None:
+            os.environ.pop(NO_PROGRESS_ENV, None)
+        else:
+            os.environ[NO_PROGRESS_ENV] = previous
