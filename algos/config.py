@@ -100,7 +100,11 @@ class TrainConfig:
             ``("next", key)`` of a TorchRL env (default ``cost``, the Safety-Gymnasium key). With
             several, the metric rows get ``cost_mean/<key>`` and ``cost_discounted_mean/<key>``.
         gamma: discount of returns and costs.
-        delta: KL / imitation bound (CAPO, TRPO, CPO; paper: 0.05).
+        delta: KL / imitation bound (CAPO, TRPO, CPO; paper: 0.05), on the mean KL of the whole action distribution.
+        delta_per_action_dim: read ``delta`` per action dimension: the losses get ``delta * action_dim``. This is
+            how OmniSafe's ``target_kl`` acts: its natural-gradient step measures the KL as the mean over states
+            *and action dimensions* (``kl_divergence(Normal, Normal).mean()`` in ``NaturalPG._fvp``, OmniSafe 0.5.0),
+            so ``target_kl=0.01`` on HalfCheetah (6 actions) allows a total KL of 0.06.
         schedule: CAPO's interior-point schedule, one of :data:`SCHEDULES` (:mod:`capo_rl.optim`).
         lr: learning rate (PG's constant step; PPO-Lag's optimizer).
         action_bound: CAPO's smooth pathwise constraint ``mu(s) + z sigma(s) <= action_bound`` on the
@@ -155,6 +159,7 @@ class TrainConfig:
     cost_keys: tuple[str, ...] = ("cost",)
     gamma: float = 0.99
     delta: float = 0.05
+    delta_per_action_dim: bool = False
     schedule: str = "paper"
     lr: float = 0.01
     action_bound: float | None = None
@@ -211,6 +216,8 @@ class TrainConfig:
             raise ValueError(f"batch_reward={self.batch_reward!r} must be 'module:callable'")
         self._check_costs()
         self._check_fields_used()
+        if self.delta_per_action_dim and "delta" in unused_fields(self.algo):
+            raise ValueError(f"delta_per_action_dim=True is not used by algo {self.algo!r}: it takes no delta")
 
     def _check_batching(self) -> None:
         """``steps_per_iteration`` (one line each): >= 1, split evenly over ``num_envs``, with a critic estimator."""
@@ -289,7 +296,7 @@ PRESETS: Mapping[str, Mapping[str, Any]] = {
     # whole discounted return as Psi, the discounted cost constrained)
     "paper": {},
     # continuous-control safe RL as OmniSafe 0.5 configures its on-policy algorithms (CPO.yaml, PPOLag.yaml):
-    # 64x64 tanh MLPs, std 1 (log_std 0), GAE gamma 0.99 lambda 0.95, target KL 0.01, observation
+    # 64x64 tanh MLPs, std 1 (log_std 0), GAE gamma 0.99 lambda 0.95, target KL 0.01 per action dimension, observation
     # normalization, standardized advantages averaged over steps, critics Adam 1e-3, 10 epochs of 128-step
     # minibatches, cost limit 25 on the undiscounted episode cost; the sampled action reaches the env as it is
     # (OmniSafe's and Safety-Gymnasium's way: MuJoCo clamps the control, Gymnasium's control cost charges the
@@ -300,7 +307,8 @@ PRESETS: Mapping[str, Mapping[str, Any]] = {
     # is OMNISAFE_STEPS_PER_EPOCH; the side-by-side runs give both libraries 10000)
     "standard": {"steps_per_iteration": 10000, "iterations": 100, "hidden": (64, 64), "activation": "tanh",
                  "critic_hidden": (64, 64), "init_std": 1.0, "estimator": "gae", "gamma": 0.99, "gae_lambda": 0.95,
-                 "delta": 0.01, "normalize_observations": True, "clip_actions": False, "standardize_advantages": True,
+                 "delta": 0.01, "delta_per_action_dim": True, "normalize_observations": True, "clip_actions": False,
+                 "standardize_advantages": True,
                  "surrogate_mean": "step", "value_lr": 1e-3, "value_epochs": 10, "value_minibatch": 128,
                  "cost_measure": "episode", "cost_limit": 25.0, "metric": "fisher"},
 }
@@ -392,6 +400,8 @@ def config_for(algo: str, env: str, overrides: Iterable[str] = (), preset: str =
     _check_choice("algo", algo, ALGOS)
     _check_choice("preset", preset, PRESET_NAMES)
     unused = unused_fields(algo)  # a preset sets an algorithm only the fields it uses (pg takes no delta)
+    if "delta" in unused:
+        unused = (*unused, "delta_per_action_dim")
     cfg = TrainConfig(algo=algo, env=env, preset=preset, **{k: v for k, v in PRESETS[preset].items() if k not in unused})
     cfg = dataclasses.replace(cfg, **{**ALGO_OVERRIDES.get(algo, {}), **fields})
     return apply_overrides(cfg, overrides)

@@ -113,10 +113,13 @@ def make_critics(cfg: TrainConfig, obs_shape: tuple[int, ...], normalizer: Runni
 
 
 def make_loss(cfg: TrainConfig, actor: GaussianPolicy, obs_shape: tuple[int, ...],
-              normalizer: RunningNorm | None = None) -> PolicyGradientLoss:
+              normalizer: RunningNorm | None = None, action_dim: int = 1) -> PolicyGradientLoss:
     """``cfg.algo``'s loss class (:data:`~capo_rl.algos.registry.ALGORITHMS`) on ``actor``, given exactly its fields
-    (and the critics of :func:`make_critics`)."""
-    return ALGORITHMS[cfg.algo].loss(actor, **loss_options(cfg.algo, cfg), **make_critics(cfg, obs_shape, normalizer))
+    (and the critics of :func:`make_critics`); ``delta`` times ``action_dim`` with ``cfg.delta_per_action_dim``."""
+    options = loss_options(cfg.algo, cfg)
+    if cfg.delta_per_action_dim:
+        options["delta"] = cfg.delta * action_dim
+    return ALGORITHMS[cfg.algo].loss(actor, **options, **make_critics(cfg, obs_shape, normalizer))
 
 
 def load_batch_reward(spec: str | None):
@@ -478,7 +481,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     actor = GaussianPolicy(obs_dim, action_dim, hidden=cfg.hidden, init_mean=cfg.init_mean, init_std=cfg.init_std,
                            learn_std=cfg.learn_std, obs_key=cfg.observation_key, activation=cfg.activation,
                            normalizer=normalizer)
-    loss = make_loss(cfg, actor, obs_dim, normalizer)
+    loss = make_loss(cfg, actor, obs_dim, normalizer, action_dim)
     if state is None:
         create_run_dir(run_dir, cfg)  # only once the env and the loss exist: a bad config leaves no directory
         rows: list[dict[str, Any]] = []

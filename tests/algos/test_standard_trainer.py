@@ -8,6 +8,7 @@ arithmetic of episode ends, the critics evaluated directly and Gymnasium's own r
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import shutil
@@ -536,3 +537,42 @@ def test_per_step_options_with_the_whole_return_fail_before_any_run_directory(it
     with pytest.raises(ValueError, match=r"need a per-step estimator .*not estimator='return'") as err:
         train(cfg)
     assert "\n" not in str(err.value) and not (tmp_path / "run").exists()
+
+
+# ---------------------------------------------------------------------------- delta per action dimension
+def test_delta_per_action_dim_scales_the_kl_bound_like_omnisafes_per_dimension_mean():
+    cfg = config_for("cpo", "capo_rl/SafetyHalfCheetahVelocity-v1", preset="standard")
+    actor = GaussianPolicy(17, 6, hidden=(8,))
+    loss = trainer.make_loss(cfg, actor, (17,), None, action_dim=6)
+    assert cfg.delta == 0.01 and cfg.delta_per_action_dim and loss.delta == pytest.approx(0.06, rel=1e-12)
+    # OmniSafe's KL, the mean of the per-dimension KL of two diagonal Gaussians, is the total KL / action_dim
+    old = torch.distributions.Normal(torch.zeros(6), torch.ones(6))
+    new = torch.distributions.Normal(torch.full((6,), 0.1), torch.full((6,), 0.9))
+    per_dim_mean = torch.distributions.kl_divergence(old, new).mean()
+    total = torch.distributions.kl_divergence(torch.distributions.Independent(old, 1), torch.distributions.Independent(new, 1))
+    assert float(total) == pytest.approx(6 * float(per_dim_mean), rel=1e-6)
+    assert trainer.make_loss(dataclasses.replace(cfg, delta_per_action_dim=False), actor, (17,), None, 6).delta == 0.01
+    with pytest.raises(ValueError, match=r"delta_per_action_dim=True is not used by algo 'pg'"):
+        config_for("pg", "capo_rl/PendulumCost-v0", ["delta_per_action_dim=true"])
+
+
+# ---------------------------------------------------------------------------- acceptance 1: every algorithm, every task
+TINY_STANDARD = ["steps_per_iteration=1000", "iterations=1", "value_epochs=1", "hidden=16,16", "critic_hidden=16,16"]
+
+
+@pytest.mark.parametrize("algo", ["capo", "cpo", "ppo_lag", "trpo", "pg"])
+def test_every_algorithm_trains_on_the_velocity_suite_with_the_standard_preset(algo, tmp_path):
+    out = tmp_path / algo
+    code = main(["train", "--algo", algo, "--env", "capo_rl/SafetyHalfCheetahVelocity-v1", "--preset", "standard",
+                 "--out", str(out), *TINY_STANDARD])
+    row = read_rows(out)[0]
+    assert code == 0 and row["frames"] == 1000 and row["episodes"] == 1 and math.isfinite(row["return_mean"])
+    assert json.loads((out / "config.json").read_text())["preset"] == "standard"
+
+
+@pytest.mark.parametrize("name", ["Hopper", "Walker2d", "Ant", "Swimmer", "Humanoid"])
+def test_capo_trains_on_every_velocity_task(name, tmp_path):
+    cfg = config_for("capo", f"capo_rl/Safety{name}Velocity-v1", [*TINY_STANDARD, f"out={tmp_path / name}"],
+                     preset="standard")
+    summary = train(cfg)
+    assert summary["stopped"] is None and summary["total_frames"] == 1000
