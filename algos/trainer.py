@@ -1,38 +1,51 @@
-"""The on-policy trainer: ``train(cfg)`` collects ``I`` full episodes, calls ``loss.step`` and logs, ``N`` times.
+"""The on-policy trainer: ``train(cfg)`` collects a batch, calls ``loss.step`` and logs, ``N`` times.
 
 Read :func:`train` top to bottom; everything it calls is defined above it, in the order it is used.
 
+Batches come in two shapes:
+
+* whole episodes (the paper's, ``trajectories_per_iteration = I``): a reset at each batch, the first
+  ``I`` episodes of ``I * T`` frames, each iteration on its own env seed (:func:`iteration_seed`);
+* fixed-size batches (``steps_per_iteration``, OmniSafe's ``steps_per_epoch``): ``num_envs`` envs run on
+  across batches; the batch is split at episode ends, an episode it cuts is bootstrapped by the critics
+  (a critic estimator is required), and the episode statistics are those of the episodes that ended in
+  the batch, whole (:class:`~capo_rl.algos.episodes.EpisodeTracker`).
+
 Run directory ``cfg.run_dir``:
 
-* ``config.json``: the resolved :class:`~capo_rl.algos.config.TrainConfig`;
+* ``config.json``: the resolved :class:`~capo_rl.algos.config.TrainConfig` (``cost_limit_bounds`` says in
+  words what ``cost_limit`` bounds);
 * ``metrics.jsonl`` and ``metrics.csv`` (with the ``csv`` logger): one row per iteration. Row ``n``
   describes the batch collected by ``pi_n`` *before* update ``n``. ``return_mean`` / ``cost_mean``
-  are *undiscounted* per-episode sums averaged over the ``I`` episodes (the numbers to compare
-  across algorithms); ``cost_discounted_mean`` is the discounted ``J_C`` the losses constrain, and
-  ``feasible`` is ``cost_discounted_mean <= cost_limit`` (with several ``cost_keys``: per key,
-  ``cost_mean/<key>`` and ``cost_discounted_mean/<key>``, each under its limit). The loss's diagnostics
-  follow as ``algo/<name>``;
+  are *undiscounted* per-episode sums averaged over the batch's episodes (the numbers to compare
+  across algorithms; ``null`` in a fixed-size batch that ended no episode); ``cost_discounted_mean`` is
+  the discounted ``J_C``; ``feasible`` compares what ``cost_measure`` names with ``cost_limit`` (with
+  several ``cost_keys``: per key, ``cost_mean/<key>`` and ``cost_discounted_mean/<key>``, each under
+  its limit). The loss's diagnostics follow as ``algo/<name>``;
 * ``summary.json``: final return and cost (the last batch), the best feasible return, total
   frames and wall time.
 
 Resuming (``resume=true``): after every iteration the trainer writes ``checkpoint.pt`` (the loss
-module's state, its optimizers' states and the torch / numpy / Python RNG states), atomically,
-after that iteration's metric row. A run interrupted at any point (Ctrl-C, a kill) and started
-again with the same config and ``resume=true`` drops any row newer than the checkpoint, restores
-the state and continues with the next iteration; because every iteration's batch is collected
-with its own env seed (:func:`iteration_seed`), the resumed run's rows equal those of an
-uninterrupted run. A finished run (``summary.json`` covering all iterations) is returned as it is.
-``iterations`` may be raised on resume, to train a finished run further.
+module's state, i.e. the actor, the critics and the observation normalizer, its optimizers' states and
+the torch / numpy / Python RNG states), atomically, after that iteration's metric row. A run
+interrupted at any point (Ctrl-C, a kill) and started again with the same config and ``resume=true``
+drops any row newer than the checkpoint, restores the state and continues with the next iteration.
+With whole-episode batches the resumed run's rows equal those of an uninterrupted run. With fixed-size
+batches the envs restart from a reset on a fresh seed (a simulator's state is not saved), so the
+episodes in progress at the interruption are lost and the rows after it differ. A finished run
+(``summary.json`` covering all iterations) is returned as it is. ``iterations`` may be raised on
+resume, to train a finished run further.
 
 Time-limit truncation is not termination: every episode that ends (by either) counts as complete,
-the ``[I, T]`` mask covers exactly its steps, and ``terminated_frac`` reports how many really
-terminated. The Monte-Carlo losses here never bootstrap, so truncation needs no value correction.
+the mask covers exactly its steps, and ``terminated_frac`` reports how many really terminated; the
+critic estimators bootstrap a truncated end from ``V`` of its next observation.
 """
 
 from __future__ import annotations
 
 import csv
 import importlib.util
+import inspect
 import json
 import math
 import os
@@ -112,13 +125,33 @@ def make_critics(cfg: TrainConfig, obs_shape: tuple[int, ...], normalizer: Runni
             "cost_value_network": ValueNetwork(obs_shape, len(cfg.cost_keys), out_key="state_cost_value", **options)}
 
 
+def default_damping(loss_class: type) -> float:
+    """The default Fisher ``damping`` of a loss class, its own or its base class's (``CPOLoss`` -> ``TrustRegionLoss``).
+
+    >>> from capo_rl.objectives import CAPOLoss, CPOLoss
+    >>> default_damping(CAPOLoss), default_damping(CPOLoss)
+    (0.1, 0.1)
+    """
+    for cls in loss_class.__mro__:
+        parameter = inspect.signature(cls.__init__).parameters.get("damping") if "__init__" in vars(cls) else None
+        if parameter is not None:
+            return float(parameter.default)
+    raise ValueError(f"{loss_class.__name__} has no Fisher damping to scale (delta_per_action_dim)")
+
+
 def make_loss(cfg: TrainConfig, actor: GaussianPolicy, obs_shape: tuple[int, ...],
               normalizer: RunningNorm | None = None, action_dim: int = 1) -> PolicyGradientLoss:
     """``cfg.algo``'s loss class (:data:`~capo_rl.algos.registry.ALGORITHMS`) on ``actor``, given exactly its fields
-    (and the critics of :func:`make_critics`); ``delta`` times ``action_dim`` with ``cfg.delta_per_action_dim``."""
+    (and the critics of :func:`make_critics`).
+
+    ``cfg.delta_per_action_dim``: the trust region of a KL averaged over the ``action_dim`` dimensions too,
+    ``1/2 x^T (F / d + damping I) x <= delta``, is ``1/2 x^T (F + d damping I) x <= d delta`` in the total KL's
+    Fisher matrix ``F``: the loss gets ``delta * d`` and its Fisher damping times ``d``.
+    """
     options = loss_options(cfg.algo, cfg)
     if cfg.delta_per_action_dim:
-        options["delta"] = cfg.delta * action_dim
+        damping = default_damping(ALGORITHMS[cfg.algo].loss)
+        options.update(delta=cfg.delta * action_dim, damping=damping * action_dim)
     return ALGORITHMS[cfg.algo].loss(actor, **options, **make_critics(cfg, obs_shape, normalizer))
 
 

@@ -236,6 +236,7 @@ class CAPOLoss(PolicyGradientLoss):
             ``limit`` as a number, with ``action_bound_z`` and ``action_bound_rows`` (the trainer's fields).
         metric: one of :data:`METRICS`: ``euclidean`` (the paper's eq. 20) or ``fisher`` (eq. 20 with the
             KL's quadratic model; ``m + 1`` conjugate-gradient solves per update).
+        damping: ``F + damping I`` in the Fisher metric (:data:`FISHER_DAMPING`, TRPO's and CPO's default).
     """
 
     def __init__(self, actor_network: TensorDictModule, cost_limit: float | Sequence[float],
@@ -243,7 +244,8 @@ class CAPOLoss(PolicyGradientLoss):
                  estimator: str = "return", baseline: bool = False, solver: InteriorPointSolver | None = None,
                  value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
                  gae_lambda: float = GAE_LAMBDA, action_bound: ActionQuantileBound | float | None = None,
-                 action_bound_z: float = 0.0, action_bound_rows: int = 5, metric: str = "euclidean", **advantage_options: Any):
+                 action_bound_z: float = 0.0, action_bound_rows: int = 5, metric: str = "euclidean",
+                 damping: float = FISHER_DAMPING, **advantage_options: Any):
         super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,
                          cost_value_network=cost_value_network, gae_lambda=gae_lambda,
                          **advantage_options)
@@ -254,6 +256,9 @@ class CAPOLoss(PolicyGradientLoss):
         if metric not in METRICS:
             raise ValueError(f"metric={metric!r} is not one of {METRICS}")
         self.metric = metric
+        if not (math.isfinite(damping) and damping >= 0):
+            raise ValueError(f"damping={damping!r} must be a non-negative finite number")
+        self.damping = damping
         self.register_buffer("cost_limit", cost_limits(cost_limit))
         self.delta = delta
         self.solver = solver or InteriorPointSolver(schedule=schedule)
@@ -297,7 +302,7 @@ class CAPOLoss(PolicyGradientLoss):
                 gFg = math.nan
             else:
                 basis = fisher_basis(torch.cat([g.unsqueeze(0), P]),
-                                     lambda v: fisher_vector_product(kl_fn, params, v, FISHER_DAMPING))
+                                     lambda v: fisher_vector_product(kl_fn, params, v, self.damping))
                 g_reduced = basis.T @ g
                 gFg = float(g_reduced @ g_reduced)  # g^T F^-1 g: the squared natural-gradient norm
         if not math.isfinite(gFg) or not math.isfinite(float(g.norm())):

@@ -545,13 +545,22 @@ def test_delta_per_action_dim_scales_the_kl_bound_like_omnisafes_per_dimension_m
     actor = GaussianPolicy(17, 6, hidden=(8,))
     loss = trainer.make_loss(cfg, actor, (17,), None, action_dim=6)
     assert cfg.delta == 0.01 and cfg.delta_per_action_dim and loss.delta == pytest.approx(0.06, rel=1e-12)
+    assert loss.damping == pytest.approx(0.6, rel=1e-12)  # OmniSafe: F/d + 0.1 I = (F + 0.1 d I) / d
     # OmniSafe's KL, the mean of the per-dimension KL of two diagonal Gaussians, is the total KL / action_dim
     old = torch.distributions.Normal(torch.zeros(6), torch.ones(6))
     new = torch.distributions.Normal(torch.full((6,), 0.1), torch.full((6,), 0.9))
     per_dim_mean = torch.distributions.kl_divergence(old, new).mean()
     total = torch.distributions.kl_divergence(torch.distributions.Independent(old, 1), torch.distributions.Independent(new, 1))
     assert float(total) == pytest.approx(6 * float(per_dim_mean), rel=1e-6)
-    assert trainer.make_loss(dataclasses.replace(cfg, delta_per_action_dim=False), actor, (17,), None, 6).delta == 0.01
+    plain = trainer.make_loss(dataclasses.replace(cfg, delta_per_action_dim=False), actor, (17,), None, 6)
+    assert (plain.delta, plain.damping) == (0.01, 0.1)
+    # the two trust regions agree: x^T (F/d + c I) x <= 2 delta  <=>  x^T (F + d c I) x <= 2 d delta, for any x
+    F = torch.randn(5, 5, dtype=torch.float64)
+    F = F @ F.T
+    x = torch.randn(5, dtype=torch.float64)
+    d, c = 6, 0.1
+    assert float(x @ (F / d + c * torch.eye(5, dtype=torch.float64)) @ x) * d == pytest.approx(
+        float(x @ (F + d * c * torch.eye(5, dtype=torch.float64)) @ x), rel=1e-12)
     with pytest.raises(ValueError, match=r"delta_per_action_dim=True is not used by algo 'pg'"):
         config_for("pg", "capo_rl/PendulumCost-v0", ["delta_per_action_dim=true"])
 
