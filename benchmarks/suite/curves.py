@@ -73,7 +73,8 @@ def curves_figure(runs: Sequence[dict[str, Any]], task: str, limit: float | None
             grid, values = common_grid([(r["curves"]["frames"], r["curves"][name]) for r in group])
             if not len(grid):
                 continue
-            ax.plot(grid, values.mean(0), color=color, label=f"{first['label']} ({len(values)} seeds)", **style)
+            seeds = f"{len(values)} seed{'s' if len(values) != 1 else ''}"
+            ax.plot(grid, values.mean(0), color=color, label=f"{first['label']} ({seeds})", **style)
             if len(values) > 1:
                 ax.fill_between(grid, values.min(0), values.max(0), color=color, alpha=0.15, lw=0)
     if limit is not None:
