@@ -33,6 +33,15 @@ from tensordict import TensorDictBase
 from capo_rl.algos.env_factory import COST_KEY
 
 
+def cost_column(name: str, key: str, cost_keys: tuple[str, ...]) -> str:
+    """A metric row's column of cost ``key``: ``name`` with one cost key, ``name/key`` with several.
+
+    >>> cost_column("cost_mean", "cost", ("cost",)), cost_column("cost_mean", "force", ("force", "speed"))
+    ('cost_mean', 'cost_mean/force')
+    """
+    return name if len(cost_keys) == 1 else f"{name}/{key}"
+
+
 @dataclass
 class EndedEpisodes:
     """The episodes that ended in one batch: undiscounted returns, cost sums and discounted cost sums (one
@@ -59,9 +68,9 @@ class EndedEpisodes:
         n = self.count
         out: dict[str, float | int | None] = {"episodes": n, "return_mean": sum(self.returns) / n if n else None}
         for i, key in enumerate(cost_keys):
-            suffix = "" if len(cost_keys) == 1 else f"/{key}"
-            out[f"cost_mean{suffix}"] = sum(c[i] for c in self.costs) / n if n else None
-            out[f"cost_discounted_mean{suffix}"] = sum(c[i] for c in self.discounted_costs) / n if n else None
+            out[cost_column("cost_mean", key, cost_keys)] = sum(c[i] for c in self.costs) / n if n else None
+            out[cost_column("cost_discounted_mean", key, cost_keys)] = (sum(c[i] for c in self.discounted_costs) / n
+                                                                        if n else None)
         out["episode_length_mean"] = sum(self.lengths) / n if n else None
         out["terminated_frac"] = sum(self.terminated) / n if n else None
         return out

@@ -45,7 +45,6 @@ from __future__ import annotations
 
 import csv
 import importlib.util
-import inspect
 import json
 import math
 import os
@@ -65,7 +64,7 @@ from tqdm.auto import tqdm
 
 from capo_rl.algos.config import TrainConfig
 from capo_rl.algos.env_factory import COST_KEY, import_callable, make_training_env
-from capo_rl.algos.episodes import EndedEpisodes, EpisodeTracker
+from capo_rl.algos.episodes import EndedEpisodes, EpisodeTracker, cost_column
 from capo_rl.algos.registry import ALGORITHMS, loss_options
 from capo_rl.modules import GaussianPolicy, RunningNorm, ValueNetwork
 from capo_rl.objectives.base import CRITIC_ESTIMATORS, PolicyGradientLoss
@@ -125,20 +124,6 @@ def make_critics(cfg: TrainConfig, obs_shape: tuple[int, ...], normalizer: Runni
             "cost_value_network": ValueNetwork(obs_shape, len(cfg.cost_keys), out_key="state_cost_value", **options)}
 
 
-def default_damping(loss_class: type) -> float:
-    """The default Fisher ``damping`` of a loss class, its own or its base class's (``CPOLoss`` -> ``TrustRegionLoss``).
-
-    >>> from capo_rl.objectives import CAPOLoss, CPOLoss
-    >>> default_damping(CAPOLoss), default_damping(CPOLoss)
-    (0.1, 0.1)
-    """
-    for cls in loss_class.__mro__:
-        parameter = inspect.signature(cls.__init__).parameters.get("damping") if "__init__" in vars(cls) else None
-        if parameter is not None:
-            return float(parameter.default)
-    raise ValueError(f"{loss_class.__name__} has no Fisher damping to scale (delta_per_action_dim)")
-
-
 def make_loss(cfg: TrainConfig, actor: GaussianPolicy, obs_shape: tuple[int, ...],
               normalizer: RunningNorm | None = None, action_dim: int = 1) -> PolicyGradientLoss:
     """``cfg.algo``'s loss class (:data:`~capo_rl.algos.registry.ALGORITHMS`) on ``actor``, given exactly its fields
@@ -146,13 +131,15 @@ def make_loss(cfg: TrainConfig, actor: GaussianPolicy, obs_shape: tuple[int, ...
 
     ``cfg.delta_per_action_dim``: the trust region of a KL averaged over the ``action_dim`` dimensions too,
     ``1/2 x^T (F / d + damping I) x <= delta``, is ``1/2 x^T (F + d damping I) x <= d delta`` in the total KL's
-    Fisher matrix ``F``: the loss gets ``delta * d`` and its Fisher damping times ``d``.
+    Fisher matrix ``F``: the loss gets ``delta * d`` and its (default) Fisher damping times ``d``.
     """
     options = loss_options(cfg.algo, cfg)
     if cfg.delta_per_action_dim:
-        damping = default_damping(ALGORITHMS[cfg.algo].loss)
-        options.update(delta=cfg.delta * action_dim, damping=damping * action_dim)
-    return ALGORITHMS[cfg.algo].loss(actor, **options, **make_critics(cfg, obs_shape, normalizer))
+        options["delta"] = cfg.delta * action_dim
+    loss = ALGORITHMS[cfg.algo].loss(actor, **options, **make_critics(cfg, obs_shape, normalizer))
+    if cfg.delta_per_action_dim:  # every loss with a delta has a Fisher damping (config refuses the flag otherwise)
+        loss.damping *= action_dim
+    return loss
 
 
 def load_batch_reward(spec: str | None):
@@ -318,9 +305,8 @@ def episode_stats(batch: TensorDictBase, gamma: float, cost_keys: tuple[str, ...
     terminated = batch.get(("next", "terminated")).reshape(mask.shape).gather(1, last)
     stats = {"return_mean": reward.sum(1).mean().item()}
     for i, key in enumerate(cost_keys):
-        suffix = "" if len(cost_keys) == 1 else f"/{key}"
-        stats[f"cost_mean{suffix}"] = costs[..., i].sum(1).mean().item()
-        stats[f"cost_discounted_mean{suffix}"] = (costs[..., i] * discount).sum(1).mean().item()
+        stats[cost_column("cost_mean", key, cost_keys)] = costs[..., i].sum(1).mean().item()
+        stats[cost_column("cost_discounted_mean", key, cost_keys)] = (costs[..., i] * discount).sum(1).mean().item()
     stats.update({"episode_length_mean": length.mean().item(), "terminated_frac": terminated.float().mean().item()})
     return stats
 
@@ -330,7 +316,7 @@ def measured_cost(stats: Mapping[str, Any], cfg: TrainConfig) -> list[float] | N
     (``cost_measure="discounted"``) or the mean undiscounted one (``"episode"``); ``None`` when the batch ended
     no episode."""
     name = "cost_discounted_mean" if cfg.cost_measure == "discounted" else "cost_mean"
-    keys = [name] if len(cfg.cost_keys) == 1 else [f"{name}/{key}" for key in cfg.cost_keys]
+    keys = [cost_column(name, key, cfg.cost_keys) for key in cfg.cost_keys]
     values = [stats.get(key) for key in keys]
     return None if any(v is None for v in values) else [float(v) for v in values]
 

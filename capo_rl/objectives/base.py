@@ -356,12 +356,14 @@ class PolicyGradientLoss(LossModule):
             w = (w - valid.mean()) / (valid.std(correction=0) + STANDARDIZE_EPS) * mask
         return w
 
-    def _surrogate_weights(self, weights: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """``weights`` rescaled so that a trajectory-averaged surrogate averages over steps (``surrogate_mean="step"``).
+    def _surrogate_weights(self, signal: torch.Tensor, mask: torch.Tensor, td: TensorDictBase | None = None,
+                           which: int | None = None) -> torch.Tensor:
+        """:meth:`_weights`, rescaled so that a trajectory-averaged surrogate averages over steps (``surrogate_mean="step"``).
 
         The surrogates here sum each trajectory's steps and average over the ``I`` trajectories; scaling
         per-step weights by ``I / (valid steps)`` turns that into the mean over the valid steps.
         """
+        weights = self._weights(signal, mask, td, which)
         if self.surrogate_mean == "trajectory":
             return weights
         return weights * (mask.shape[0] / mask.sum().clamp_min(1))
@@ -476,12 +478,11 @@ class PolicyGradientLoss(LossModule):
         reward, cost = self._signals(tensordict)
         log_prob, _ = self._log_prob(tensordict)
         sw = self._surrogate_weights
-        out = {"loss_objective": -score_function_surrogate(log_prob, sw(self._weights(reward, mask, tensordict), mask),
-                                                           mask),
+        out = {"loss_objective": -score_function_surrogate(log_prob, sw(reward, mask, tensordict), mask),
                "return_mean": discounted_returns(reward, mask, self.gamma).mean().detach(),
                "cost_value": torch.stack([discounted_returns(c, mask, self.gamma).mean() for c in cost]).detach()}
         for i, c in enumerate(cost):
-            out[f"loss_cost_{i}"] = score_function_surrogate(log_prob, sw(self._weights(c, mask, tensordict, i), mask), mask)
+            out[f"loss_cost_{i}"] = score_function_surrogate(log_prob, sw(c, mask, tensordict, i), mask)
         return TensorDict(out, batch_size=[])
 
     def _gradients(self, td: TensorDictBase, cost_value: torch.Tensor | Sequence[float] | None = None):
@@ -492,9 +493,9 @@ class PolicyGradientLoss(LossModule):
         reward, cost = self._signals(td)
         log_prob, dist = self._log_prob(td)
         sw = self._surrogate_weights
-        g = -flat_grad(score_function_surrogate(log_prob, sw(self._weights(reward, mask, td), mask), mask), params,
+        g = -flat_grad(score_function_surrogate(log_prob, sw(reward, mask, td), mask), params,
                        retain_graph=True)
-        rows = [flat_grad(score_function_surrogate(log_prob, sw(self._weights(c, mask, td, i), mask), mask), params,
+        rows = [flat_grad(score_function_surrogate(log_prob, sw(c, mask, td, i), mask), params,
                           retain_graph=True) for i, c in enumerate(cost)]
         return g, torch.stack(rows), self._cost_value(cost, mask, cost_value), dist, mask
 

@@ -189,8 +189,8 @@ class TrustRegionLoss(PolicyGradientLoss):
                                          self.damping)
 
         batch = _TrustRegionBatch(g=g, P=P, J_C=J_C, old=old, old_log_prob=old_log_prob, mask=mask,
-                                 reward_weights=self._surrogate_weights(self._weights(reward, mask, td), mask).detach(),
-                                 cost_weights=[self._surrogate_weights(self._weights(c, mask, td, i), mask).detach()
+                                 reward_weights=self._surrogate_weights(reward, mask, td).detach(),
+                                 cost_weights=[self._surrogate_weights(c, mask, td, i).detach()
                                                for i, c in enumerate(cost)],
                                  theta_old=flat_params(params), hvp=hvp)
         batch.fitted = self.fit_values(td)  # after the weights, which use the old critics
