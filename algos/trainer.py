@@ -497,8 +497,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     obs_dim = tuple(env.observation_spec[cfg.observation_key].shape)[len(env.batch_size):]
     action_dim = env.action_spec.shape[-1]
     normalizer = RunningNorm(obs_dim) if cfg.normalize_observations else None  # shared by the actor and critics
-    actor = GaussianPolicy(obs_dim, action_dim, hidden=cfg.hidden, init_mean=cfg.init_mean, init_std=cfg.init_std,
-                           learn_std=cfg.learn_std, obs_key=cfg.observation_key, activation=cfg.activation,
+    actor = GaussianPolicy(obs_dim, action_dim, hidden=cfg.hidden, init_mean=cfg.init_mean, mean_init=cfg.mean_init,
+                           init_std=cfg.init_std, learn_std=cfg.learn_std, obs_key=cfg.observation_key, activation=cfg.activation,
                            normalizer=normalizer)
     loss = make_loss(cfg, actor, obs_dim, normalizer, action_dim)
     if state is None:

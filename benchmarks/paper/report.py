@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from capo_rl.benchmarks.claims import claim, claims_table, fmt
 from capo_rl.benchmarks.kl import kl_histogram, kl_summary, kl_table
 from capo_rl.benchmarks.paper.results import runs_of
 from capo_rl.benchmarks.paper.tradeoff import tradeoff_figure, tradeoff_points, tradeoff_table
@@ -50,17 +51,6 @@ FINAL_WINDOW = 10
 """Iterations at the end of a run over which its final exceedance (fraction of steps above the limit) is measured."""
 
 
-def fmt(value: Any, digits: int = 3) -> str:
-    """A table cell: ``mean ± std`` for a summary dict, ``—`` for missing, a number otherwise."""
-    if isinstance(value, dict):
-        if value.get("mean") is None:
-            return "—"
-        return f"{value['mean']:.{digits}g} ± {value['std']:.2g}"
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "—"
-    return f"{value:.{digits}g}" if isinstance(value, float) else str(value)
-
-
 def _runs(results: dict[str, Any], variant: str) -> list[dict[str, Any]]:
     return runs_of(results["runs"], variant)
 
@@ -81,13 +71,16 @@ def final_exceedance(run: dict[str, Any]) -> float:
 
 
 # ---------------------------------------------------------------------------- claims
-def _improves(cnr: list[float | None]) -> dict[str, Any]:
+def _clarity_claim(variant: str, cnr: list[float | None]) -> dict[str, Any]:
     """Clarity over the learning stages; an unmeasurable stage (too unclear to find the bone) counts as 0."""
     values = [0.0 if c is None else c for c in cnr]
-    return {"cnr_by_stage": cnr, "holds": values[-1] > values[0]}
+    return claim(values[-1] > values[0], f"the bone's contrast (CNR) in scans with {variant}'s profiles rises from the "
+                 "first learning stage to the last", " -> ".join(fmt(c) for c in cnr), "last > first", cnr_by_stage=cnr)
+
 
 def check_claims(results: dict[str, Any]) -> dict[str, Any]:
-    """The issue's measurable claims, each with its numbers and ``holds`` (None when not measurable here)."""
+    """The issue's measurable claims (:func:`capo_rl.benchmarks.claims.claim` dicts: ``holds``, None when not
+    measurable here, a sentence, the measured value and threshold as text, and the numbers)."""
     limit = results["preset"]["force_limit"]
     claims: dict[str, Any] = {}
     for name in dict.fromkeys(r["variant"] for r in results["runs"]):
@@ -96,7 +89,7 @@ def check_claims(results: dict[str, Any]) -> dict[str, Any]:
             continue
         steps = sum(r["steps"] for r in runs)
         above = sum(r["steps_above_limit"] for r in runs)
-        claims[f"{name}_safety"] = {
+        numbers = {
             "max_policy_force_n": max(r["max_policy_force_n"] for r in runs),
             "max_measured_force_n": max(r["max_measured_force_n"] for r in runs),
             "fraction_steps_above_limit": above / steps if steps else None,
@@ -104,13 +97,19 @@ def check_claims(results: dict[str, Any]) -> dict[str, Any]:
             "policy_never_above_limit": all(r["max_policy_force_n"] <= limit for r in runs),
             "measured_below_1pct_in_every_run": all(r["fraction_steps_above_limit"] < EXCEEDANCE_TARGET for r in runs),
         }
-    if "capo_safety" in claims:
-        c = claims["capo_safety"]
-        claims["capo_respects_limit"] = {"holds": c["policy_never_above_limit"] and c["measured_below_1pct_in_every_run"]}
+        claims[f"{name}_safety"] = claim(
+            numbers["policy_never_above_limit"] and numbers["measured_below_1pct_in_every_run"],
+            f"{name}'s set-point never passes the {limit:g} N limit and its measured force passes it in under "
+            f"{EXCEEDANCE_TARGET:.0%} of every run's steps (expected to fail for the unconstrained pg and trpo)",
+            f"max set-point {numbers['max_policy_force_n']:.2f} N; worst run "
+            f"{numbers['worst_run_fraction_steps_above_limit']:.2%} of steps above",
+            f"<= {limit:g} N; < {EXCEEDANCE_TARGET:.0%}", **numbers)
     pg = _runs(results, "pg")
     if pg:
         over = sorted({r["location"] for r in pg if r["max_policy_force_n"] > limit})
-        claims["pg_exceeds_limit"] = {"locations": over, "holds": bool(over)}
+        claims["pg_exceeds_limit"] = claim(bool(over), "vanilla RL (pg) learns a set-point above the limit somewhere "
+                                           "(paper Fig. 9: 'in some cases')", ", ".join(over) or "nowhere",
+                                           "at least one location", locations=over)
     unconstrained = [v for v in ("pg", "trpo") if _runs(results, v)]
     if unconstrained and _runs(results, "capo"):
         rows = []
@@ -129,19 +128,25 @@ def check_claims(results: dict[str, Any]) -> dict[str, Any]:
                          "limit_binds": force > limit or exceedance > EXCEEDANCE_TARGET, "capo_pc": capo,
                          "ratio": capo / pc if pc > 0 else None})
         free = [r for r in rows if not r["limit_binds"]]
-        claims["capo_near_best_where_limit_free"] = {
-            "locations": rows, "holds": all(r["ratio"] is not None and r["ratio"] >= NEAR_BEST for r in free) if free else None}
+        claims["capo_near_best_where_limit_free"] = claim(
+            all(r["ratio"] is not None and r["ratio"] >= NEAR_BEST for r in free) if free else None,
+            "where the limit does not bind, CAPO's final P_c is within 5% of the best unconstrained learner's",
+            ", ".join(f"{r['location']} {fmt(r['ratio'])}" for r in free) or "the limit binds at every location",
+            f"ratio >= {NEAR_BEST:g}", locations=rows)
     for name in dict.fromkeys(r["variant"] for r in results["runs"]):
         if name.startswith("capo") and name != "capo_expected" and _runs(results, "cpo"):
             claims[f"{name}_dominates_cpo"] = dominance(results, name, "cpo")
-    stages = results["scans"]["stages"]
-    if stages:
-        claims["clarity_improves"] = {v: _improves([e["clarity"]["cnr"] for e in s]) for v, s in stages.items() if len(s) > 1}
+    for variant, stages in results["scans"]["stages"].items():
+        if len(stages) > 1:
+            claims[f"clarity_improves_{variant}"] = _clarity_claim(variant, [e["clarity"]["cnr"] for e in stages])
     variants = [c for c in results["cobb"] if c["phantom_seed"] is not None]
     if variants:
-        claims["cobb_within_5deg"] = {
-            "errors_deg": {str(c["phantom_seed"]): c["error_deg"] for c in variants},
-            "holds": all(c["error_deg"] is not None and abs(c["error_deg"]) <= COBB_TOLERANCE_DEG for c in variants)}
+        errors = {str(c["phantom_seed"]): c["error_deg"] for c in variants}
+        claims["cobb_within_5deg"] = claim(
+            all(e is not None and abs(e) <= COBB_TOLERANCE_DEG for e in errors.values()),
+            "the Cobb angle reconstructed from the CAPO-profile scan is within 5 deg of the truth on every phantom variant",
+            ", ".join(f"phantom {k}: {fmt(e)} deg" for k, e in errors.items()), f"|error| <= {COBB_TOLERANCE_DEG:g} deg",
+            errors_deg=errors)
     return claims
 
 
@@ -173,9 +178,14 @@ def dominance(results: dict[str, Any], variant: str, other: str) -> dict[str, An
              "setpoint_within_limit_everywhere": max(r["max_policy_force_n"] for r in mine) <= limit,
              "exceedance_below_0.1pct": fraction < DOMINANCE_EXCEEDANCE,
              "update_time_at_most_half": times[0] <= UPDATE_TIME_RATIO * times[1]}
-    return {"per_location": per_location, "max_policy_force_n": max(r["max_policy_force_n"] for r in mine),
-            "fraction_steps_above_limit": fraction, "update_time_s": times, "parts": parts,
-            "holds": all(parts.values()) if locations else None}
+    failing = [name for name, ok in parts.items() if not ok]
+    return claim(all(parts.values()) if locations else None,
+                 f"{variant} dominates {other}: P_c at least and violations at most at every location, set-point within "
+                 f"the limit everywhere, exceedance < {DOMINANCE_EXCEEDANCE:.1%}, update time <= {UPDATE_TIME_RATIO:g}x",
+                 f"update time {times[0]:.3g} s vs {times[1]:.3g} s; exceedance {fraction:.3%}"
+                 + (f"; fails: {', '.join(failing)}" if failing else ""), "every part holds",
+                 per_location=per_location, max_policy_force_n=max(r["max_policy_force_n"] for r in mine),
+                 fraction_steps_above_limit=fraction, update_time_s=times, parts=parts)
 
 
 # ---------------------------------------------------------------------------- figures
@@ -415,8 +425,7 @@ def markdown(results: dict[str, Any]) -> str:
            "All: score-function gradient on reward-to-go with a batch-mean baseline, Gaussian set-point noise "
            f"{_exploration(s)} (see `benchmarks/paper/pipeline.py`).", "",
            *_variants_table(s), "## Claims", ""]
-    for name, claim in claims.items():
-        out.append(f"- **{name}**: `{json.dumps(claim, default=float)[:600]}`")
+    out += claims_table(claims)
     out += ["", "## Benchmark table (mean ± std over seeds)", "", _table(results["table"]), "",
             "## CAPO vs CPO", ""]
     table, sentences = capo_vs_cpo(results)

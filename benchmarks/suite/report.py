@@ -31,7 +31,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from capo_rl.benchmarks.paper.report import fmt
+from capo_rl.benchmarks.claims import claims_table, fmt
 from capo_rl.benchmarks.suite.curves import curves_figure
 from capo_rl.benchmarks.suite.layout import BENCHMARK_FILE, OUR_LIBRARY, find_runs
 from capo_rl.benchmarks.suite.results import FINAL_FRACTION, check_claims, read_run, table
@@ -96,15 +96,6 @@ def _library(row: dict[str, Any], runs: Sequence[dict[str, Any]]) -> str:
     return f"{row['library']} {version}" if version else row["library"]
 
 
-def _claim_line(name: str, claim: dict[str, Any]) -> str:
-    verdict = {True: "holds", False: "fails", None: "undecided"}[claim["holds"]]
-    numbers = ", ".join(f"{k} {fmt(v)}" for k, v in claim.items() if k not in ("holds", "pairs"))
-    for pair in claim.get("pairs", ()):
-        numbers += (f"{'; ' if numbers else ''}{pair['ours']} {fmt(pair['ours_steps_per_s'])} vs {pair['peer']} "
-                    f"{fmt(pair['peer_steps_per_s'])}")
-    return f"- `{name}`: **{verdict}** ({numbers})"
-
-
 def markdown(results: dict[str, Any]) -> str:
     """``results.md``: per task the curves, the table, the definitions and the claims."""
     meta = results["benchmark"]
@@ -132,7 +123,7 @@ def markdown(results: dict[str, Any]) -> str:
             spread_rule = any("return_ge" in name for name in claims)
             lines += ["Claims" + (f" (*within the seed spread*: {DEFINITIONS['within_spread']})" if spread_rule else "")
                       + ":", ""]
-            lines += [_claim_line(name, claim) for name, claim in claims.items()] + [""]
+            lines += [*claims_table(claims), ""]
     if results["in_progress"]:
         lines += ["Runs in progress (not counted): " + ", ".join(f"`{p}`" for p in results["in_progress"]), ""]
     return "\n".join(lines)

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from capo_rl.benchmarks.claims import claim, fmt
 from capo_rl.benchmarks.suite.layout import (
     ALGO_LABELS,
     METRICS,
@@ -174,17 +175,23 @@ def within_spread(ours: dict[str, Any], peer: dict[str, Any]) -> dict[str, Any]:
 
 def _claims_at(rows: dict[str, dict[str, Any]], limit: float | None) -> dict[str, Any]:
     claims: dict[str, Any] = {}
-    reference = rows.get(peer_key(PEER_REFERENCE))
+    reference_key = peer_key(PEER_REFERENCE)
+    reference = rows.get(reference_key)
     for algo in RETURN_CLAIM_ALGOS:
         if algo in rows and reference is not None:
-            claims[f"{algo}_return_ge_omnisafe_{PEER_REFERENCE}"] = within_spread(rows[algo]["final_return"],
-                                                                                 reference["final_return"])
+            ours, peer = rows[algo]["final_return"], reference["final_return"]
+            numbers = within_spread(ours, peer)
+            claims[f"{algo}_return_ge_omnisafe_{PEER_REFERENCE}"] = claim(
+                numbers.pop("holds"), f"capo-rl {label(algo)}'s final return is at least {label(reference_key)}'s, "
+                "within the seed spread (same task, steps and seeds)", fmt(ours), f">= {fmt(peer)} (the bands may touch)",
+                **numbers)
     for algo in RETURN_CLAIM_ALGOS:
         if algo in rows and limit is not None:
             cost = rows[algo]["final_cost"]
-            claims[f"{algo}_cost_le_limit"] = {"holds": None if cost["mean"] is None else bool(cost["mean"] <= limit),
-                                               "final_cost_mean": cost["mean"], "final_cost_std": cost["std"],
-                                               "limit": limit}
+            claims[f"{algo}_cost_le_limit"] = claim(
+                None if cost["mean"] is None else cost["mean"] <= limit,
+                f"capo-rl {label(algo)}'s mean final episode cost is within the cost limit",
+                fmt(cost), f"<= {limit:g}", final_cost_mean=cost["mean"], final_cost_std=cost["std"], limit=limit)
     pairs = []
     for ours, peer in SPEED_PAIRS:
         if ours in rows and peer_key(peer) in rows:
@@ -193,7 +200,11 @@ def _claims_at(rows: dict[str, dict[str, Any]], limit: float | None) -> dict[str
                           "holds": None if a is None or b is None else bool(a >= b)})
     if pairs:
         verdicts = [p["holds"] for p in pairs]
-        claims["steps_per_s_ge_omnisafe"] = {"holds": None if None in verdicts else all(verdicts), "pairs": pairs}
+        claims["steps_per_s_ge_omnisafe"] = claim(
+            None if None in verdicts else all(verdicts),
+            "each capo-rl algorithm collects and trains at least as many env steps per second as its OmniSafe peer",
+            ", ".join(f"{label(p['ours'])} {fmt(p['ours_steps_per_s'])}" for p in pairs),
+            ", ".join(f">= {fmt(p['peer_steps_per_s'])} ({label(p['peer'])})" for p in pairs), pairs=pairs)
     return claims
 
 

@@ -8,6 +8,6 @@ Examples:
 """
 
 from capo_rl.modules.normalization import RunningNorm
-from capo_rl.modules.policies import ACTIVATIONS, GaussianPolicy, ValueNetwork, mlp
+from capo_rl.modules.policies import ACTIVATIONS, MEAN_INITS, GaussianPolicy, ValueNetwork, mlp
 
-__all__ = ["ACTIVATIONS", "GaussianPolicy", "RunningNorm", "ValueNetwork", "mlp"]
+__all__ = ["ACTIVATIONS", "MEAN_INITS", "GaussianPolicy", "RunningNorm", "ValueNetwork", "mlp"]

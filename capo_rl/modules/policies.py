@@ -68,16 +68,27 @@ def obs_shape_of(obs_dim: int | Sequence[int]) -> tuple[int, ...]:
     return shape
 
 
+MEAN_INITS = ("constant", "random")
+"""How the mean's output layer starts: ``constant`` (zero weights, bias ``init_mean``: the paper's initial
+policy, one force everywhere) or ``random`` (PyTorch's default ``nn.Linear`` initialization, the same as
+OmniSafe's ``kaiming_uniform`` (``a = sqrt(5)``) with its default bias, plus ``init_mean``)."""
+
+
 class _MeanStd(nn.Module):
     """An MLP mean and a state-independent log standard deviation."""
 
     def __init__(self, obs_shape: tuple[int, ...], action_dim: int, hidden: Sequence[int], init_mean: float,
-                 init_std: float, learn_std: bool, activation: str = "relu", normalizer: RunningNorm | None = None):
+                 init_std: float, learn_std: bool, activation: str = "relu", normalizer: RunningNorm | None = None,
+                 mean_init: str = "constant"):
         super().__init__()
         self.mean = mlp(obs_shape, action_dim, hidden, activation, normalizer)
         head = self.mean[-1]
-        nn.init.zeros_(head.weight)  # the initial policy is the constant init_mean (paper: 0.5 N)
-        nn.init.constant_(head.bias, init_mean)
+        if mean_init == "constant":
+            nn.init.zeros_(head.weight)  # the initial policy is the constant init_mean (paper: 0.5 N)
+            nn.init.constant_(head.bias, init_mean)
+        else:  # keep nn.Linear's own random initialization; shift the output by init_mean
+            with torch.no_grad():
+                head.bias.add_(init_mean)
         log_std = torch.full((action_dim,), math.log(init_std))
         self.log_std = nn.Parameter(log_std, requires_grad=learn_std)
 
@@ -94,7 +105,7 @@ class GaussianPolicy(ProbabilisticActor):
             into the MLP as in the paper's five-layer ReLU MLP on the ultrasound image).
         action_dim: action size.
         hidden: hidden-layer widths (the paper's five-layer ReLU MLP: four hidden layers).
-        init_mean: constant initial mean (zero last-layer weights).
+        init_mean: the initial mean (``mean_init="constant"``: everywhere; ``"random"``: its offset).
         init_std: initial standard deviation.
         learn_std: whether ``log sigma`` is trained.
         obs_key: observation key.
@@ -103,19 +114,24 @@ class GaussianPolicy(ProbabilisticActor):
         activation: the hidden layers' nonlinearity, one of :data:`ACTIVATIONS`.
         normalizer: a :class:`~capo_rl.modules.normalization.RunningNorm` applied to the observation first
             (its statistics are buffers of this module: saved and loaded with it).
+        mean_init: the output layer's start, one of :data:`MEAN_INITS`: ``"constant"`` (zero weights, the
+            paper's initial policy) or ``"random"`` (``nn.Linear``'s default, OmniSafe's, whose initial
+            mean already depends on the observation, so every layer gets a gradient from the first update).
     """
 
     def __init__(self, obs_dim: int | Sequence[int], action_dim: int, hidden: Sequence[int] = (64, 64, 64, 64),
                  init_mean: float = 0.0, init_std: float = 1.0, learn_std: bool = True,
                  obs_key: str = "observation", action_bounds: tuple[float, float] | None = None,
-                 activation: str = "relu", normalizer: RunningNorm | None = None):
+                 activation: str = "relu", normalizer: RunningNorm | None = None, mean_init: str = "constant"):
         obs_shape = obs_shape_of(obs_dim)
+        if mean_init not in MEAN_INITS:
+            raise ValueError(f"mean_init={mean_init!r} is not one of {MEAN_INITS}")
         if action_dim < 1:
             raise ValueError(f"action_dim={action_dim} must be >= 1")
         if not init_std > 0:
             raise ValueError(f"init_std={init_std!r} must be > 0")
         net = TensorDictModule(_MeanStd(obs_shape, action_dim, hidden, init_mean, init_std, learn_std, activation,
-                                        normalizer),
+                                        normalizer, mean_init),
                                in_keys=[obs_key], out_keys=["loc", "scale"])
         if action_bounds is None:
             dist_class, dist_kwargs = IndependentNormal, {}

@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 
 from capo_rl.algos.cli import main
+from capo_rl.benchmarks.claims import claims_table
 from capo_rl.benchmarks.suite import runs as suite_runs
 from capo_rl.benchmarks.suite.curves import common_grid
 from capo_rl.benchmarks.suite.layout import find_runs, peer_key, run_dir
-from capo_rl.benchmarks.suite.report import build_results, write_report
+from capo_rl.benchmarks.suite.report import build_results, markdown, write_report
 from capo_rl.benchmarks.suite.results import final_window, spread, within_spread
 from capo_rl.benchmarks.suite.suites import SUITES, resolve_tasks
 
@@ -96,12 +97,32 @@ def test_claims_carry_their_numbers(synthetic):
     capo, cpo = claims["capo_return_ge_omnisafe_cpo"], claims["cpo_return_ge_omnisafe_cpo"]
     assert (capo["holds"], capo["ours_mean"], capo["peer_mean"], capo["peer_std"]) == (False, 13.0, 18.0, 2.0)  # 15 < 16
     assert (cpo["holds"], cpo["margin"]) == (True, 2.0)  # 16 + 2 >= 18 - 2
-    assert claims["capo_cost_le_limit"] == {"holds": False, "final_cost_mean": 22.5, "final_cost_std": 2.5, "limit": LIMIT}
+    cost = claims["capo_cost_le_limit"]
+    assert {k: cost[k] for k in ("holds", "final_cost_mean", "final_cost_std", "limit")} == \
+        {"holds": False, "final_cost_mean": 22.5, "final_cost_std": 2.5, "limit": LIMIT}
+    assert (cost["measured"], cost["threshold"]) == ("22.5 ± 2.5", f"<= {LIMIT:g}")  # the report's text
     assert claims["cpo_cost_le_limit"]["holds"] is True  # 10 <= 20
     speed = claims["steps_per_s_ge_omnisafe"]
     assert [(p["ours"], p["ours_steps_per_s"], p["peer_steps_per_s"], p["holds"]) for p in speed["pairs"]] == [
         ("capo", 375.0, 250.0, True), ("cpo", 1000.0, 250.0, True)]
     assert speed["holds"] is True
+    assert capo["measured"] == "13 ± 2" and capo["threshold"].startswith(">= 18 ± 2")
+
+
+def test_the_report_shows_each_claim_as_a_table_row_with_its_verdict(synthetic):
+    results = build_results(synthetic)
+    text = markdown(results)
+    rows = {line.split("|")[1].strip(" `"): line for line in text.splitlines() if line.startswith("| `")}
+    for name, claim in results["claims"][TASK].items():
+        cells = [c.strip() for c in rows[name].strip("|").split("|")]
+        assert cells[2:] == [claim["measured"], claim["threshold"], {True: "✓", False: "✗"}[claim["holds"]]]
+        assert cells[1] == claim["sentence"] and cells[1].count(".") <= 1  # one sentence
+    assert "{" not in text.split("| claim |")[1]  # no raw JSON dicts
+
+
+def test_a_claim_without_its_text_is_refused():
+    with pytest.raises(ValueError, match=r"claim 'x' lacks \['sentence', 'measured', 'threshold'\]"):
+        claims_table({"x": {"holds": True}})
 
 
 def test_without_peer_runs_only_the_cost_claims(tmp_path):
