@@ -44,10 +44,18 @@ def plugin_commands() -> list:
     return [entry.load() for entry in entries]
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with a one-line usage error (``capo-rl train: error: ...``, exit :data:`EXIT_USAGE`), without the usage
+    block argparse prints first; ``--help`` still shows it. Sub-commands inherit the class."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``capo-rl`` argument parser (``train`` sub-command)."""
 
-    parser = argparse.ArgumentParser(prog="capo-rl", description="Constraint-aware policy optimization on TorchRL.")
+    parser = OneLineParser(prog="capo-rl", description="Constraint-aware policy optimization on TorchRL.")
     commands = parser.add_subparsers(dest="command", required=True)
     train = commands.add_parser(
         "train", help="train one algorithm on one environment",
@@ -123,7 +131,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     A configuration error (bad key or value, a field the algorithm does not use, an existing run
     directory) prints one line to stderr and returns :data:`EXIT_USAGE`.
     """
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as done:  # --help (0) or a one-line usage error (EXIT_USAGE), already printed
+        return int(done.code or 0)
     if hasattr(args, "run_command"):  # a plugin command (see plugin_commands)
         return args.run_command(args)
     return _train_detector(args) if args.command == "train-detector" else _train(args)

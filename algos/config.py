@@ -260,6 +260,9 @@ class TrainConfig:
                              f"{len(self.cost_keys)} cost key(s) {list(self.cost_keys)}: give one per key")
         if not all(isinstance(d, (int, float)) and not isinstance(d, bool) and math.isfinite(d) for d in limits):
             raise ValueError(f"cost_limit={self.cost_limit!r} must be finite number(s)")
+        if min(limits) <= 0:  # costs are >= 0: J_C < d needs d > 0 (CAPO's barrier needs a strictly feasible point)
+            raise ValueError(f"cost_limit={self.cost_limit!r} must be > 0: costs are non-negative, so a limit <= 0 "
+                             "leaves no strictly feasible policy")
 
     def _check_fields_used(self) -> None:
         """Refuse (one line) a loss field that ``algo`` does not use but that differs from its default."""

@@ -94,7 +94,10 @@ def import_callable(env_id: str):
     module_name, sep, attr = env_id.partition(":")
     if not sep:
         return None
-    module = importlib.import_module(module_name)  # also registers a module:Env-v0 Gymnasium id
+    try:
+        module = importlib.import_module(module_name)  # also registers a module:Env-v0 Gymnasium id
+    except ImportError as err:
+        raise ValueError(f"env {env_id!r}: module {module_name!r} cannot be imported ({err})") from None
     fn = getattr(module, attr, None)
     return fn if callable(fn) else None
 
@@ -117,6 +120,11 @@ def make_gym_env(env_id: str, max_episode_steps: int | None = None, env_kwargs: 
         genv = gym.make(env_id, **kwargs)
     except TypeError as err:
         raise ValueError(f"env_kwargs={dict(env_kwargs or {})!r} not accepted by {env_id!r}: {err}") from None
+    except gym.error.Error as err:  # NameNotFound, VersionNotFound, ...: the id is not registered
+        raise ValueError(f"env {env_id!r} is not a registered Gymnasium id ({err}); give an id such as "
+                         "'capo_rl/SafetyHopperVelocity-v1', 'module:Env-v0' or a TorchRL factory 'module:function'") from None
+    if not env_id.startswith(CAPO_RL_NAMESPACE):  # ours report their costs; another env is checked before any run
+        check_reports_costs(env_id, kwargs, cost_keys)
     horizon = genv.spec.max_episode_steps if genv.spec is not None else None
     if horizon is None:
         genv.close()
@@ -129,6 +137,25 @@ def make_gym_env(env_id: str, max_episode_steps: int | None = None, env_kwargs: 
     env.set_info_dict_reader(default_info_dict_reader(list(cost_keys),
                                                       spec=[Unbounded(shape=(1,), dtype=torch.float32)] * len(cost_keys)))
     return env, horizon
+
+
+def check_reports_costs(env_id: str, kwargs: Mapping[str, Any], cost_keys: tuple[str, ...]) -> None:
+    """One step of a separate instance of ``env_id`` (reset, then the middle of a ``Box`` action space): a one-line
+    ``ValueError`` when its ``info`` lacks a cost key, so that a run fails before its directory exists."""
+    probe = gym.make(env_id, **kwargs)
+    try:
+        space = probe.action_space
+        if not isinstance(space, gym.spaces.Box):
+            return  # make_env refuses a discrete action space with its own message
+        probe.reset(seed=0)
+        middle = np.clip(np.zeros(space.shape), space.low, space.high).astype(space.dtype)
+        info = probe.step(middle)[4]
+    finally:
+        probe.close()
+    missing = [key for key in cost_keys if key not in info]
+    if missing:
+        raise ValueError(f"env {env_id!r} returned no info[{missing[0]!r}]: a constrained env must report each "
+                         f"per-step cost there (Safety-Gymnasium convention); cost_keys={list(cost_keys)}")
 
 
 def float32_observations(env: gym.Env) -> gym.Env:

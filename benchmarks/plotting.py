@@ -29,6 +29,17 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 """The first eight bytes of every PNG file (PNG specification, section 5.2)."""
 
 
+def require_pyplot() -> None:
+    """Fail now, before any work, where a later figure would: an ``ImportError`` naming the bench extra.
+
+    Only looks the package up (no import): cheap enough for the first line of a command.
+    """
+    import importlib.util
+
+    if importlib.util.find_spec("matplotlib") is None:
+        raise ImportError(MISSING_MATPLOTLIB)
+
+
 def pyplot() -> Any:
     """``matplotlib.pyplot`` on the ``BACKEND`` (Agg); an ``ImportError`` naming the bench extra without matplotlib."""
     try:

@@ -48,6 +48,7 @@ import argparse
 import dataclasses
 import json
 import math
+import shlex
 import sys
 import time
 from collections.abc import Sequence
@@ -60,9 +61,11 @@ import numpy as np
 from capo_rl.algos.config import TrainConfig, config_for
 from capo_rl.algos.registry import unused_fields
 from capo_rl.algos.trainer import read_rows, train
+from capo_rl.benchmarks import provenance
 from capo_rl.benchmarks.kl import KL_KEY
 from capo_rl.benchmarks.paper import report
 from capo_rl.benchmarks.paper.results import runs_of
+from capo_rl.benchmarks.plotting import require_pyplot
 from capo_rl.benchmarks.workers import map_jobs
 from capo_rl.envs.analysis.force_profile import ForceProfile, ScanResult, fit_profile, scan_with_profile
 from capo_rl.envs.physics.control import DEFAULT_MAX_SETPOINT_N
@@ -213,8 +216,10 @@ class Preset:
                 raise ValueError(f"variant {name!r} is not one of {VARIANT_NAMES}")
         if not self.seeds or not self.locations or not self.variants:
             raise ValueError("a preset needs at least one seed, location and variant")
-        if min(self.iterations, self.trajectories, self.episode_frames, self.stages) < 1:
-            raise ValueError("iterations, trajectories, episode_frames and stages must be >= 1")
+        for name in ("iterations", "trajectories", "episode_frames", "stages"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}={value!r} must be a whole number >= 1")
 
     @property
     def stage_iterations(self) -> tuple[int, ...]:
@@ -450,12 +455,23 @@ def scan_all(preset: Preset, runs: list[dict[str, Any]], out: Path) -> dict[str,
             estimate = entry["cobb_estimated_deg"]
             cobb.append({"phantom_seed": seed, "estimated_deg": estimate, "true_deg": entry["cobb_true_deg"],
                          "error_deg": None if estimate is None else estimate - entry["cobb_true_deg"],
-                         "failure": entry.get("cobb_failure"), "scan": entry["name"]})
+                         "failure": entry.get("cobb_failure"), "scan": entry["name"],
+                         "scan_time_s": entry.get("scan_time_s")})
     return {"final": final, "stages": stages, "cobb": cobb}
 
 
-def reproduce(preset: Preset, out: str | Path, workers: int = 1) -> dict[str, Any]:
-    """Run (or resume) the whole pipeline into ``out``; returns what ``results.json`` holds."""
+def scan_times(scans: dict[str, Any]) -> list[float | None]:
+    """Each distinct scan's own wall time (the final scans, the stage scans, the Cobb scans; by scan name)."""
+    entries = [*scans["final"].values(), *(e for stage in scans["stages"].values() for e in stage)]
+    times = {e["name"]: e.get("scan_time_s") for e in entries}
+    times.update({c["scan"]: c.get("scan_time_s") for c in scans["cobb"] if c["scan"] not in times})
+    return list(times.values())
+
+
+def reproduce(preset: Preset, out: str | Path, workers: int = 1, command: str = "capo-rl reproduce") -> dict[str, Any]:
+    """Run (or resume) the whole pipeline into ``out``; returns what ``results.json`` holds.
+
+    ``command`` is recorded in ``out``'s invocation ledger (:mod:`capo_rl.benchmarks.provenance`)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "preset.json").write_text(json.dumps(dataclasses.asdict(preset), indent=2) + "\n")
@@ -472,7 +488,10 @@ def reproduce(preset: Preset, out: str | Path, workers: int = 1) -> dict[str, An
                                                                       if v.name in preset.variants]},
                "runs": runs, "table": table_rows(runs), "scans": scans, "cobb": scans["cobb"]}
     results["claims"] = report.check_claims(results)
-    results["total_time_s"] = time.perf_counter() - start
+    results["total_time_s"] = time.perf_counter() - start  # this invocation
+    ledger = provenance.record_invocation(out, command, results["total_time_s"])
+    results["time"] = provenance.time_summary(ledger, [r["wall_time_s"] for r in runs] + scan_times(scans))
+    results["versions"] = provenance.versions()
     report.write_figures(results, out)
     (out / "results.json").write_text(json.dumps(results, indent=1, default=float) + "\n")
     (out / "report.md").write_text(report.markdown(results))
@@ -529,6 +548,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     return run_from_args(args)
 
 
+def _command(args: argparse.Namespace) -> str:
+    """The command line that reproduces ``args`` (written into the invocation ledger)."""
+    parts = ["capo-rl", "reproduce", "--preset", args.preset, "--out", str(args.out), "--workers", str(args.workers)]
+    for name in ("seeds", "locations", "variants", "iterations"):
+        if getattr(args, name) is not None:
+            parts += [f"--{name}", str(getattr(args, name))]
+    return shlex.join(parts)
+
+
 def run_from_args(args: argparse.Namespace) -> int:
     """Run the parsed command; a configuration error prints one line and returns 2."""
     try:
@@ -539,7 +567,12 @@ def run_from_args(args: argparse.Namespace) -> int:
     if args.workers < 1:
         print(f"capo-rl: error: --workers={args.workers} must be >= 1", file=sys.stderr)
         return 2
-    results = reproduce(preset, args.out, args.workers)
+    try:
+        require_pyplot()  # the figures come last: a missing extra fails now, not after the training
+    except ImportError as err:
+        print(f"capo-rl: error: {err}", file=sys.stderr)
+        return 2
+    results = reproduce(preset, args.out, args.workers, command=_command(args))
     print(json.dumps({"out": str(args.out), "claims": results["claims"], "total_time_s": results["total_time_s"]}))
     return 0
 

@@ -24,6 +24,7 @@ from capo_rl.benchmarks.kl import kl_histogram, kl_summary, kl_table
 from capo_rl.benchmarks.paper.results import runs_of
 from capo_rl.benchmarks.paper.tradeoff import tradeoff_figure, tradeoff_points, tradeoff_table
 from capo_rl.benchmarks.plotting import pyplot, save_png
+from capo_rl.benchmarks.provenance import versions_text
 from capo_rl.envs.physics.control import DEFAULT_MAX_SETPOINT_N
 from capo_rl.envs.physics.phantom import KEY_LOCATIONS, Phantom
 
@@ -407,6 +408,28 @@ def _variants_table(settings: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
+def time_sentence(results: dict[str, Any]) -> str:
+    """How long the results took: the compute time of the runs and scans, over every invocation that resumed them.
+
+    >>> time_sentence({"time": {"invocations": 2, "wall_time_s": 798.0, "compute_time_s": 750.0}, "total_time_s": 18.0})
+    'Compute time 750 s (runs and scans) over 2 invocations, 798 s of wall time in all (this one 18 s).'
+    """
+    t = results.get("time")
+    if t is None:  # a results.json from before the ledger
+        return f"Total time {results.get('total_time_s', float('nan')):.0f} s (this invocation)."
+    plural = "s" if t["invocations"] != 1 else ""
+    return (f"Compute time {t['compute_time_s']:.0f} s (runs and scans) over {t['invocations']} invocation{plural}, "
+            f"{t['wall_time_s']:.0f} s of wall time in all (this one {results.get('total_time_s', float('nan')):.0f} s).")
+
+
+def versions_line(results: dict[str, Any]) -> list[str]:
+    """The versions line of a report (none for a ``results.json`` without ``versions``)."""
+    v = results.get("versions")
+    if not v:
+        return []
+    return [versions_text(v), ""]
+
+
 def markdown(results: dict[str, Any]) -> str:
     """The report: settings, the cost choice, claims, the benchmark table, CAPO vs CPO, Cobb, figures."""
     p, s, claims = results["preset"], results["settings"], results["claims"]
@@ -416,7 +439,7 @@ def markdown(results: dict[str, Any]) -> str:
            f"I = {p['trajectories']} episodes of T = {p['episode_frames']} frames (25 Hz), delta = {p['delta']}, "
            f"force limit {p['force_limit']} N, initial policy {s['initial_force_n']} N, policy MLP {s['policy_hidden']} "
            f"(ReLU) on the {s['state']}, reward = {s['reward']}; scans at {p['scan_speed']} m/s. "
-           f"Total time {results.get('total_time_s', float('nan')):.0f} s.", "",
+           + time_sentence(results), "", *versions_line(results),
            "## The cost", "",
            f"`capo`, `cpo`, `ppo_lag`: chance constraint, at most {s['chance_level']:.1%} of the (discounted) frames with "
            f"the measured force above the limit minus a {s.get('guard_n', 0.0):g} N guard (per-frame cost = that "

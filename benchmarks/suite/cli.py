@@ -21,8 +21,11 @@ import argparse
 import json
 import shlex
 import sys
+import time
 from pathlib import Path
 
+from capo_rl.benchmarks.plotting import require_pyplot
+from capo_rl.benchmarks.provenance import record_invocation
 from capo_rl.benchmarks.suite.report import write_report
 from capo_rl.benchmarks.suite.runs import PEERS, find_peer_python, peer_plan, plan, run_all, write_benchmark
 from capo_rl.benchmarks.suite.suites import (
@@ -105,12 +108,14 @@ def _plan(args: argparse.Namespace) -> tuple[list, int]:
 
 def run_from_args(args: argparse.Namespace) -> int:
     """Run the parsed command; a configuration error prints one line and returns :data:`EXIT_USAGE`."""
+    start = time.perf_counter()
     try:
+        require_pyplot()  # the curves come last: a missing extra fails now, before any run
         if not args.report_only:
             jobs, workers = _plan(args)
         elif not Path(args.out).is_dir():
             raise ValueError(f"--out={args.out!r} is not a directory of benchmark runs")
-    except ValueError as err:
+    except (ValueError, ImportError) as err:
         print(f"capo-rl: error: {err}", file=sys.stderr)
         return EXIT_USAGE
     if not args.report_only:
@@ -119,6 +124,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         except ValueError as err:  # a run the trainer refuses, e.g. resuming a folder trained with other settings
             print(f"capo-rl: error: {err}", file=sys.stderr)
             return EXIT_USAGE
+        record_invocation(args.out, _command(args), time.perf_counter() - start)
     results = write_report(args.out, args.peer_from)
     print(json.dumps({"out": str(args.out), "claims": results["claims"], "in_progress": len(results["in_progress"])}))
     return 0

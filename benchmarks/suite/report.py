@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from capo_rl.benchmarks.claims import claims_table, fmt
+from capo_rl.benchmarks.provenance import read_invocations, time_summary, versions, versions_text
 from capo_rl.benchmarks.suite.curves import curves_figure
 from capo_rl.benchmarks.suite.layout import BENCHMARK_FILE, OUR_LIBRARY, find_runs
 from capo_rl.benchmarks.suite.results import FINAL_FRACTION, check_claims, read_run, table
@@ -84,8 +85,11 @@ def build_results(out: str | Path, peer_from: Sequence[str | Path] = ()) -> dict
               for task in tables}
     tasks = {task: {"env_id": meta.get("tasks", {}).get(task), "cost_limit": limits[task], "table": rows}
              for task, rows in tables.items()}
+    ours = [r for r in runs if r["library"] == OUR_LIBRARY]  # the peer's runs are not this sweep's invocations
     return {"benchmark": meta, "definitions": DEFINITIONS, "tasks": tasks, "claims": check_claims(tables, limits),
-            "runs": runs, "in_progress": [r["run_dir"] for r in runs if not r["complete"]]}
+            "runs": runs, "in_progress": [r["run_dir"] for r in runs if not r["complete"]],
+            "time": time_summary(read_invocations(out), [r.get("wall_time_s") for r in ours]),
+            "versions": versions()}
 
 
 def _library(row: dict[str, Any], runs: Sequence[dict[str, Any]]) -> str:
@@ -104,6 +108,10 @@ def markdown(results: dict[str, Any]) -> str:
         lines += [f"{meta.get('steps')} env steps per run, {meta.get('seeds')} seed(s), preset `standard`, "
                   f"cost limit {meta.get('cost_limit')} on the undiscounted episode cost. Command: "
                   f"`{meta.get('command', '')}`", ""]
+    t = results.get("time")
+    if t:
+        lines += [f"Compute time {t['compute_time_s']:.0f} s (capo-rl's runs) over {t['invocations']} invocation(s) of "
+                  f"this benchmark, {t['wall_time_s']:.0f} s of wall time in all. " + versions_text(results["versions"]), ""]
     for task, info in results["tasks"].items():
         title = f"## {task}" + (f" (`{info['env_id']}`)" if info["env_id"] else "")
         lines += [title + f", cost limit {fmt(info['cost_limit'])}", "",

@@ -76,7 +76,6 @@ def test_bad_cost_settings_are_one_line_errors(items, match):
     assert "\n" not in str(err.value)
 
 
-def test_a_missing_cost_key_names_it():
-    env, _ = make_env(ENV, max_episode_steps=3, cost_keys=("cost_speed", "cost_heat"))
-    with pytest.raises(KeyError, match="returned no info\\['cost_heat'\\]"):
-        env.rollout(3)
+def test_a_missing_cost_key_names_it_before_any_run():
+    with pytest.raises(ValueError, match="returned no info\\['cost_heat'\\]"):
+        make_env(ENV, max_episode_steps=3, cost_keys=("cost_speed", "cost_heat"))

@@ -19,7 +19,7 @@ from torchrl.envs import EnvBase
 from capo_rl.algos import trainer
 from capo_rl.algos.cli import main
 from capo_rl.algos.config import TrainConfig, apply_overrides, config_for
-from capo_rl.algos.env_factory import make_env
+from capo_rl.algos.env_factory import CostInfoWrapper, make_env
 from capo_rl.algos.trainer import take_episodes, train
 
 TINY_ID = "TinyCost-v0"
@@ -125,9 +125,17 @@ def test_torchrl_factory_env_needs_a_horizon():
     assert ends and lengths.max() <= 3 and 10 - 1 - ends[-1] < 3
 
 
-def test_missing_cost_in_info_is_a_clear_error():
-    with pytest.raises(KeyError, match="returned no info"):
-        make_env("Pendulum-v1", max_episode_steps=3)[0].rollout(3)
+def test_missing_cost_in_info_is_a_clear_error_before_any_step():
+    with pytest.raises(ValueError, match=r"env 'Pendulum-v1' returned no info\['cost'\]") as err:
+        make_env("Pendulum-v1", max_episode_steps=3)
+    assert "\n" not in str(err.value)
+
+
+def test_an_env_that_stops_reporting_its_cost_fails_naming_the_key():
+    env = CostInfoWrapper(gym.make("Pendulum-v1"))  # the per-step check behind make_env's first-step probe
+    env.reset(seed=0)
+    with pytest.raises(KeyError, match=r"returned no info\['cost'\]"):
+        env.step(np.zeros(1, dtype=np.float32))
 
 
 # ---------------------------------------------------------------------------- runs

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from capo_rl.algos.cli import main
 from capo_rl.benchmarks.claims import claims_table
@@ -206,6 +207,14 @@ def test_finished_runs_are_skipped_and_interrupted_ones_resume(tmp_path, monkeyp
     meta = json.loads((tmp_path / "benchmark.json").read_text())
     assert (meta["suite"], meta["steps"], meta["tasks"], meta["cost_limit"]) == ("pendulum", 5000,
                                                                                  {TASK: "capo_rl/PendulumCost-v0"}, LIMIT)
+    # three invocations, each in the ledger; the compute time is the runs' own (the fake runs' last wall_time_s)
+    results = json.loads((tmp_path / "results.json").read_text())
+    ledger = [json.loads(line) for line in (tmp_path / "invocations.jsonl").read_text().splitlines()]
+    assert results["time"]["invocations"] == len(ledger) == 3 and ledger[-1]["command"].endswith(" ".join(TINY))
+    assert results["time"]["compute_time_s"] == 5.0 + 5.0  # capo and pg: 5 fake iterations of 1 s each
+    assert results["time"]["wall_time_s"] == pytest.approx(sum(e["wall_time_s"] for e in ledger))
+    assert torch.__version__.startswith(results["versions"]["torch"])
+    assert "over 3 invocation(s)" in (tmp_path / "results.md").read_text()
 
 
 def test_iterations_cover_the_steps():

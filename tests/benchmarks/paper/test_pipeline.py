@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -125,10 +126,36 @@ def test_tiny_sweep_writes_everything(tiny_sweep):
 
 def test_rerunning_a_finished_sweep_redoes_nothing(tiny_sweep):
     out, results = tiny_sweep
-    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.suffix in (".jsonl", ".npz", ".pt")}
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*")
+              if p.suffix in (".jsonl", ".npz", ".pt") and p.name != "invocations.jsonl"}  # the ledger grows
     again = rp.reproduce(TINY, out)
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     assert [r["final_pc"] for r in again["runs"]] == [r["final_pc"] for r in results["runs"]]
+    # the time is summed over both invocations; the compute time is the runs' and scans' own, so a resume that
+    # redoes nothing adds wall time but no compute time
+    ledger = [json.loads(line) for line in (out / "invocations.jsonl").read_text().splitlines()]
+    assert len(ledger) == 2 and again["time"]["invocations"] == 2
+    assert again["time"]["wall_time_s"] == pytest.approx(results["total_time_s"] + again["total_time_s"])
+    work = sum(r["wall_time_s"] for r in results["runs"]) + sum(rp.scan_times(results["scans"]))
+    assert again["time"]["compute_time_s"] == pytest.approx(work) == pytest.approx(results["time"]["compute_time_s"])
+    assert 0 < work < again["time"]["wall_time_s"]
+    report = (out / "report.md").read_text()
+    assert "over 2 invocations" in report and f"torch {again['versions']['torch']}" in report
+    assert set(again["versions"]) >= {"capo-rl", "torch", "torchrl", "mujoco", "capo_rl_commit"}
+    claims_section = report.split("## Claims")[1].split("##")[0]
+    assert "| claim | what it checks | measured | threshold | holds |" in claims_section and "{" not in claims_section
+
+
+@pytest.mark.parametrize("command", [["reproduce", "--preset", "quick"],
+                                     ["benchmark", "--suite", "pendulum", "--algos", "capo", "--steps", "400",
+                                      "--seeds", "1"]])
+def test_a_missing_bench_extra_fails_before_any_work(command, tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # find_spec then reports matplotlib as not installed
+    out = tmp_path / "sweep"
+    assert main([*command, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == 'capo-rl: error: the figures need matplotlib, the bench extra: pip install "capo-rl[bench]"'
+    assert not out.exists()
 
 
 def test_capo_vs_cpo_names_winners():
