@@ -20,7 +20,7 @@ from collections.abc import Sequence
 
 from capo_rl.algos.config import ALGOS, PRESET_NAMES, TrainConfig, config_for
 from capo_rl.algos.detector_training import DetectorTrainConfig, train_detector
-from capo_rl.algos.trainer import train
+from capo_rl.algos.trainer import check_writable, train
 from capo_rl.envs.imaging.dataset import parse_seeds
 
 EXIT_USAGE = 2
@@ -101,6 +101,7 @@ def _train_detector(args: argparse.Namespace) -> int:
         for name in ("train_phantoms", "val_phantoms"):
             if getattr(args, name) is not None:
                 fields[name] = tuple(parse_seeds(getattr(args, name)))
+        check_writable(args.out)
         summary = train_detector(DetectorTrainConfig(**fields), args.out)
     except (ValueError, FileExistsError) as err:
         print(f"capo-rl: error: {err}", file=sys.stderr)

@@ -49,6 +49,7 @@ import json
 import math
 import os
 import random
+import shutil
 import sys
 import time
 from collections.abc import Mapping
@@ -82,6 +83,36 @@ RESUMABLE_CHANGES = ("resume", "overwrite", "iterations")
 
 
 # ---------------------------------------------------------------------------- setup
+MIN_FREE_BYTES = 64 * 2**20
+"""Free disk space an output folder needs before any work: a standard-preset run writes ~1 MB of rows and
+checkpoints (measured, HalfCheetah 300k steps: checkpoint.pt 0.2 MB, metrics 0.1 MB), a reproduce sweep ~50 MB
+of scans; 64 MiB leaves room for both and catches a full disk before the first run, not at its first save."""
+
+
+def check_writable(out: str | Path) -> None:
+    """Refuse (one line, creating nothing) an output folder that cannot be written: under a file, on a read-only
+    or unwritable folder, or on a disk with less than :data:`MIN_FREE_BYTES` free.
+
+    >>> check_writable("/proc/capo_rl_run")  # doctest: +IGNORE_EXCEPTION_DETAIL
+    Traceback (most recent call last):
+    ValueError: out='/proc/capo_rl_run': cannot write into '/proc' (read-only or not permitted)
+    """
+    path = Path(out).absolute()
+    existing = next(p for p in (path, *path.parents) if p.exists())
+    if not existing.is_dir():
+        raise ValueError(f"out={str(out)!r}: {str(existing)!r} is a file, not a folder")
+    probe = existing / f".capo_rl_write_probe_{os.getpid()}"
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError:
+        raise ValueError(f"out={str(out)!r}: cannot write into {str(existing)!r} (read-only or not permitted)") from None
+    free = shutil.disk_usage(existing).free
+    if free < MIN_FREE_BYTES:
+        raise ValueError(f"out={str(out)!r}: its disk has {free / 2**20:.1f} MiB free; at least "
+                         f"{MIN_FREE_BYTES / 2**20:.0f} MiB are needed before any run starts")
+
+
 def check_run_dir(cfg: TrainConfig) -> Path:
     """``cfg.run_dir``; refuse (one line) an existing non-empty one unless ``cfg.overwrite``. Creates nothing."""
     run_dir = Path(cfg.run_dir)
@@ -196,9 +227,14 @@ def load_checkpoint(run_dir: Path, cfg: TrainConfig) -> dict[str, Any] | None:
         return None
     # tensors, numbers and lists only (no code runs on load); LEGACY_NUMPY_GLOBALS admits the numpy RNG
     # arrays that checkpoints written before 2026-12-16 hold
-    with torch.serialization.safe_globals(LEGACY_NUMPY_GLOBALS):
-        state = torch.load(path, weights_only=True)
-    saved, current = state["config"], _resumable_config(cfg)
+    try:
+        with torch.serialization.safe_globals(LEGACY_NUMPY_GLOBALS):
+            state = torch.load(path, weights_only=True)
+        saved = state["config"]
+    except Exception as err:  # a truncated zip, a bad pickle stream, a foreign file: unreadable either way
+        first_line = str(err).splitlines()[0] if str(err) else "unreadable"
+        raise CorruptRunError(path, f"{type(err).__name__}: {first_line}") from None
+    current = _resumable_config(cfg)
     # a field the saved config lacks (a run from before the field existed) holds its default
     defaults = _resumable_config(TrainConfig(algo=cfg.algo, env=cfg.env))
     differ = sorted(k for k in set(saved) | set(current) if saved.get(k, defaults.get(k)) != current.get(k))
@@ -249,10 +285,42 @@ def set_rng_states(states: dict[str, Any]) -> None:
     random.setstate((version, tuple(internal), gauss_next))
 
 
+class CorruptRunError(ValueError):
+    """A run file that cannot be read back (a truncated or corrupted ``checkpoint.pt`` or ``metrics.jsonl``).
+
+    One line naming the file; a sweep moves that run aside and trains it again (:func:`train_recovering`)."""
+
+    def __init__(self, path: Path, reason: str):
+        self.path = Path(path)
+        super().__init__(f"{path}: the file is truncated or corrupt ({reason[:200]}); move it away or pass "
+                         "overwrite=true to train that run again")
+
+
 def read_rows(run_dir: str | Path) -> list[dict[str, Any]]:
-    """A run directory's ``metrics.jsonl`` rows ([] when it has none yet)."""
+    """A run directory's ``metrics.jsonl`` rows ([] when it has none yet).
+
+    A last line without its newline is a write that a kill cut short: it is dropped (the checkpoint, saved
+    after each row, never covers it). Any other line that is not a JSON object raises :class:`CorruptRunError`.
+    """
     path = Path(run_dir) / "metrics.jsonl"
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+    if not path.exists():
+        return []
+    text = path.read_text(errors="replace")
+    lines = text.split("\n")
+    if lines and lines[-1]:  # a torn last write
+        lines = lines[:-1]
+    rows = []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as err:
+            raise CorruptRunError(path, f"line {number} is not JSON: {err.msg}") from None
+        if not isinstance(row, dict) or "iteration" not in row:
+            raise CorruptRunError(path, f"line {number} is not a metrics row")
+        rows.append(row)
+    return rows
 
 
 def completed_rows(run_dir: Path, done: int) -> list[dict[str, Any]]:
@@ -382,9 +450,11 @@ class MetricWriter:
         """``rows``: the rows of a resumed run, kept (``metrics.jsonl`` is rewritten with exactly them)."""
         self.run_dir = run_dir
         self.rows: list[dict[str, Any]] = list(rows or [])
-        self._jsonl = (run_dir / "metrics.jsonl").open("w")
-        for row in self.rows:
-            self._jsonl.write(json.dumps(row) + "\n")
+        path = run_dir / "metrics.jsonl"
+        tmp = path.with_name(path.name + ".tmp")  # the kept rows replace the file at once: a kill loses none
+        tmp.write_text("".join(json.dumps(row) + "\n" for row in self.rows))
+        os.replace(tmp, path)
+        self._jsonl = path.open("a")
         self._csv = "csv" in cfg.loggers
         self._wandb = self._tb = None
         if "wandb" in cfg.loggers:
@@ -470,11 +540,27 @@ def collect(cfg: TrainConfig, env, batches, iteration: int, tracker: EpisodeTrac
     return split_trajectories(raw), ended.stats(cfg.cost_keys)
 
 
+def train_recovering(cfg: TrainConfig) -> dict[str, Any]:
+    """:func:`train` for a sweep: a run whose files cannot be read back (:class:`CorruptRunError`) is moved aside to
+    ``<run_dir>.corrupt-<k>`` (nothing is deleted), a one-line warning names the file, and the run trains again
+    from its start, so the rest of the sweep goes on."""
+    try:
+        return train(cfg)
+    except CorruptRunError as err:
+        run_dir = Path(cfg.run_dir)
+        aside = next(p for k in range(1, 10_000) if not (p := run_dir.with_name(f"{run_dir.name}.corrupt-{k}")).exists())
+        run_dir.rename(aside)
+        print(f"capo-rl: warning: {err}; moved the run to {aside} and training it again from the start", file=sys.stderr)
+        return train(cfg)
+
+
 def train(cfg: TrainConfig) -> dict[str, Any]:
     """Train ``cfg.algo`` on ``cfg.env`` for ``cfg.iterations`` updates; returns ``summary.json``'s content."""
     run_dir = Path(cfg.run_dir)
+    check_writable(run_dir)
     state = load_checkpoint(run_dir, cfg) if cfg.resume else None  # fail fast, before any work
     done = 0 if state is None else state["iteration"] + 1
+    kept_rows = [] if state is None else completed_rows(run_dir, done)  # a corrupt metrics.jsonl fails here too
     if state is None and not cfg.resume:
         check_run_dir(cfg)
     if done >= cfg.iterations and (run_dir / "summary.json").exists():
@@ -506,7 +592,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         rows: list[dict[str, Any]] = []
     else:
         (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
-        rows = completed_rows(run_dir, done)
+        rows = kept_rows
 
     # whole episodes: a reset at each batch, I*T frames, episodes capped at T steps; fixed-size batches run on
     frames_per_batch = cfg.steps_per_iteration if steps_mode else cfg.trajectories_per_iteration * horizon

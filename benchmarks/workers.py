@@ -17,6 +17,7 @@ Examples:
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
@@ -26,6 +27,9 @@ RUN_THREADS = 1
 """Torch threads per training run, sequential or in a worker: a run's numbers then do not depend on
 ``--workers``. Measured (tiny reproduce sweep, 2026-12-16): two threads instead of one changed a CAPO
 run's final ``P_c`` by 6e-4 relative after two updates (the detector's float sums in another order)."""
+MAX_POOL_RESTARTS = 3
+"""How often :func:`map_jobs` restarts its workers after one died (``kill -9``, the out-of-memory killer) before it
+gives up; each restart reruns only the unfinished jobs, and a training run resumes from its last checkpoint."""
 NO_PROGRESS_ENV = "TQDM_DISABLE"
 """tqdm reads this environment variable when it is imported, which in a spawned worker happens before
 any initializer runs: set in the parent while the pool starts, the workers inherit it."""
@@ -44,7 +48,9 @@ def map_jobs(fn: Callable[[Job], Result], jobs: Sequence[Job], workers: int = 1,
     """``[fn(job) for job in jobs]``, in order, in ``workers`` spawned processes when ``workers > 1``.
 
     A tqdm bar counts the finished jobs (``progress=False``: none). An exception in a job is raised
-    here once the jobs before it are done, as the sequential loop would.
+    here once the jobs before it are done, as the sequential loop would. A worker that dies (killed, out of
+    memory) takes the pool down: the unfinished jobs run again in fresh workers, up to :data:`MAX_POOL_RESTARTS`
+    times (a one-line warning each time), so ``fn`` must be safe to rerun (a training run resumes).
     """
     if workers < 1:
         raise ValueError(f"workers={workers!r} must be >= 1")
@@ -76,18 +82,46 @@ def _sequential(fn: Callable[[Job], Result], jobs: Sequence[Job], bar: Any) -> l
 def _in_pool(fn: Callable[[Job], Result], jobs: Sequence[Job], workers: int, bar: Any) -> list[Result]:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
 
     previous = os.environ.get(NO_PROGRESS_ENV)
     os.environ[NO_PROGRESS_ENV] = "1"
+    results: dict[int, Result] = {}
+    pending = list(range(len(jobs)))
     try:
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                 initializer=init_worker) as pool:
-            futures = [pool.submit(fn, job) for job in jobs]
-            for future in futures:
-                future.add_done_callback(lambda _: bar.update(1))
-            return [f.result() for f in futures]
+        for attempt in range(MAX_POOL_RESTARTS + 1):
+            futures = {}
+            try:
+                with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                         initializer=init_worker) as pool:
+                    futures = {i: pool.submit(fn, jobs[i]) for i in pending}
+                    for future in futures.values():
+                        future.add_done_callback(_count_success(bar))
+                    for i in pending:  # in order: a job's own exception is raised as the sequential loop would
+                        results[i] = futures[i].result()
+                return [results[i] for i in range(len(jobs))]
+            except BrokenProcessPool as err:
+                finished = [i for i, f in futures.items() if f.done() and not f.cancelled() and f.exception() is None]
+                results.update({i: futures[i].result() for i in finished})
+                pending = [i for i in pending if i not in results]
+                if attempt == MAX_POOL_RESTARTS:
+                    raise RuntimeError(f"worker processes died {attempt + 1} times ({err}); {len(pending)} job(s) "
+                                       "unfinished: rerun the same command to resume them") from None
+                print(f"capo-rl: warning: a worker process died ({err}); restarting the workers for the "
+                      f"{len(pending)} unfinished job(s), which resume from their last checkpoints", file=sys.stderr)
+        raise AssertionError("unreachable")
     finally:
         if previous is None:
             os.environ.pop(NO_PROGRESS_ENV, None)
         else:
             os.environ[NO_PROGRESS_ENV] = previous
+
+
+def _count_success(bar: Any) -> Callable[[Any], None]:
+    """A done-callback that advances ``bar`` for a job that finished (not one a dead worker took down)."""
+
+    def update(future: Any) -> None:
+        if not future.cancelled() and future.exception() is None:
+            bar.update(1)
+
+    return update

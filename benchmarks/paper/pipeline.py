@@ -60,7 +60,7 @@ import numpy as np
 
 from capo_rl.algos.config import TrainConfig, config_for
 from capo_rl.algos.registry import unused_fields
-from capo_rl.algos.trainer import read_rows, train
+from capo_rl.algos.trainer import check_writable, read_rows, train_recovering
 from capo_rl.benchmarks import provenance
 from capo_rl.benchmarks.kl import KL_KEY
 from capo_rl.benchmarks.paper import report
@@ -409,7 +409,7 @@ def scan_cached(out: Path, name: str, profile: ForceProfile, preset: Preset, pha
 
 # ---------------------------------------------------------------------------- the sweep
 def _train_job(cfg: TrainConfig) -> str | None:
-    return train(cfg).get("stopped")
+    return train_recovering(cfg).get("stopped")
 
 
 def train_all(preset: Preset, out: Path, workers: int = 1) -> list[dict[str, Any]]:
@@ -569,7 +569,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         return 2
     try:
         require_pyplot()  # the figures come last: a missing extra fails now, not after the training
-    except ImportError as err:
+        check_writable(args.out)
+    except (ImportError, ValueError) as err:
         print(f"capo-rl: error: {err}", file=sys.stderr)
         return 2
     results = reproduce(preset, args.out, args.workers, command=_command(args))

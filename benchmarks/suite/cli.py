@@ -24,6 +24,7 @@ import sys
 import time
 from pathlib import Path
 
+from capo_rl.algos.trainer import check_writable
 from capo_rl.benchmarks.plotting import require_pyplot
 from capo_rl.benchmarks.provenance import record_invocation
 from capo_rl.benchmarks.suite.report import write_report
@@ -102,6 +103,7 @@ def _plan(args: argparse.Namespace) -> tuple[list, int]:
             raise ValueError(f"--peer={args.peer!r} is not one of {PEERS}")
         python = find_peer_python(args.peer_python)
         jobs += peer_plan(suite, tasks, steps, seeds, args.out, args.overrides, python)
+    check_writable(args.out)
     write_benchmark(Path(args.out), suite, algos, tasks, steps, seeds, args.overrides, args.peer, _command(args))
     return jobs, workers
 

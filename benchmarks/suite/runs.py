@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from capo_rl.algos.config import TrainConfig, config_for
-from capo_rl.algos.trainer import train
+from capo_rl.algos.trainer import train_recovering
 from capo_rl.benchmarks.suite.layout import BENCHMARK_FILE, SUMMARY, peer_key, run_dir
 from capo_rl.benchmarks.suite.suites import Suite, Task
 from capo_rl.benchmarks.workers import map_jobs
@@ -77,7 +77,7 @@ class TrainJob:
         """Train (or resume) unless finished; returns why it stopped early, if it did."""
         if finished(self.run_dir, self.cfg.iterations):
             return None
-        return train(self.cfg).get("stopped")
+        return train_recovering(self.cfg).get("stopped")
 
 
 @dataclass(frozen=True)

@@ -189,7 +189,7 @@ def fake_train(calls: list):
 
 def test_finished_runs_are_skipped_and_interrupted_ones_resume(tmp_path, monkeypatch):
     calls: list = []
-    monkeypatch.setattr(suite_runs, "train", fake_train(calls))
+    monkeypatch.setattr(suite_runs, "train_recovering", fake_train(calls))
     args = [*BASE, "--steps", "2500", "--out", str(tmp_path), *TINY]
     capo = run_dir(tmp_path, "capo", TASK, 0)
     capo.mkdir(parents=True)
@@ -258,7 +258,7 @@ def test_a_missing_omnisafe_is_one_line(tmp_path, capsys, monkeypatch, python):
 
     monkeypatch.delenv(OMNISAFE_PYTHON_ENV, raising=False)
     calls: list = []
-    monkeypatch.setattr(suite_runs, "train", fake_train(calls))
+    monkeypatch.setattr(suite_runs, "train_recovering", fake_train(calls))
     extra = ["--peer-python", python] if python else []
     assert main([*BASE, "--steps", "10", "--out", str(tmp_path / "b"), "--peer", "omnisafe", *extra]) == 2
     err = capsys.readouterr().err
@@ -283,7 +283,7 @@ def test_peer_runs_beside_ours(tmp_path, monkeypatch):
                                  find_omnisafe_python=lambda python=None: "/opt/omnisafe/bin/python")
     monkeypatch.setitem(sys.modules, "capo_rl.benchmarks.peer.omnisafe", fake)
     calls: list = []
-    monkeypatch.setattr(suite_runs, "train", fake_train(calls))
+    monkeypatch.setattr(suite_runs, "train_recovering", fake_train(calls))
     args = [*BASE, "--algos", "capo", "--steps", "2500", "--out", str(tmp_path), "--peer", "omnisafe", *TINY]
     assert main(args) == 0  # 3 iterations of 1000 steps for us: 3 whole epochs of 1000 for OmniSafe
     assert peer_calls == [("cpo", "capo_rl/PendulumCost-v0", 0, 3000, 1000, LIMIT,
@@ -317,7 +317,7 @@ def test_a_tiny_real_benchmark_on_the_pendulum_suite(tmp_path, monkeypatch):
     def no_training(cfg):
         raise AssertionError(f"{cfg.run_dir} trained again")
 
-    monkeypatch.setattr(suite_runs, "train", no_training)
+    monkeypatch.setattr(suite_runs, "train_recovering", no_training)
     assert main([*BASE, "--steps", "2000", "--out", str(out), *TINY]) == 0
 
 
@@ -340,7 +340,7 @@ def test_an_unfinished_peer_folder_is_left_alone(tmp_path, monkeypatch, capsys):
                                  find_omnisafe_python=lambda python=None: "/opt/omnisafe/bin/python")
     monkeypatch.setitem(sys.modules, "capo_rl.benchmarks.peer.omnisafe", fake)
     calls: list = []
-    monkeypatch.setattr(suite_runs, "train", fake_train(calls))
+    monkeypatch.setattr(suite_runs, "train_recovering", fake_train(calls))
     assert main([*BASE, "--algos", "cpo", "--steps", "1000", "--out", str(tmp_path), "--peer", "omnisafe", *TINY]) == 0
     assert len(calls) == 1 and "OmniSafe run not made: out=" in capsys.readouterr().err
 
@@ -349,7 +349,7 @@ def test_a_run_the_trainer_refuses_is_one_line(tmp_path, monkeypatch, capsys):
     def refuse(cfg):
         raise ValueError(f"cannot resume {cfg.run_dir!r}: its config differs in ['hidden']")
 
-    monkeypatch.setattr(suite_runs, "train", refuse)
+    monkeypatch.setattr(suite_runs, "train_recovering", refuse)
     assert main([*BASE, "--algos", "pg", "--steps", "1000", "--out", str(tmp_path), *TINY]) == 2
     lines = capsys.readouterr().err.splitlines()  # the bar over the runs, then the one line
     assert lines[-1].startswith("capo-rl: error: cannot resume") and "Traceback" not in "".join(lines)
