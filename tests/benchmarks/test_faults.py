@@ -66,7 +66,8 @@ KILL_PRESET = rp.Preset("kill", locations=("lumbar_2",), variants=("capo", "pg")
                         trajectories=1, episode_frames=4, scan_speed=0.05, scan_range=(0.10, 0.16), stages=2,
                         cobb_phantoms=())
 DRIVER = ("import sys; from capo_rl.benchmarks.paper import pipeline as rp; "
-          "from tests.benchmarks.test_faults import KILL_PRESET; rp.train_all(KILL_PRESET, sys.argv[1], workers=int(sys.argv[2]))")
+          "from tests.benchmarks.test_faults import KILL_PRESET; "
+          "rp.train_all(KILL_PRESET, sys.argv[1], workers=int(sys.argv[2]))")
 
 
 def _children(pid: int) -> list[int]:
