@@ -44,13 +44,17 @@ def init_worker() -> None:
 
 
 def map_jobs(fn: Callable[[Job], Result], jobs: Sequence[Job], workers: int = 1, desc: str = "runs",
-             progress: bool = True) -> list[Result]:
+             progress: bool = True, ray_address: str | None = None) -> list[Result]:
     """``[fn(job) for job in jobs]``, in order, in ``workers`` spawned processes when ``workers > 1``.
 
     A tqdm bar counts the finished jobs (``progress=False``: none). An exception in a job is raised
     here once the jobs before it are done, as the sequential loop would. A worker that dies (killed, out of
     memory) takes the pool down: the unfinished jobs run again in fresh workers, up to :data:`MAX_POOL_RESTARTS`
     times (a one-line warning each time), so ``fn`` must be safe to rerun (a training run resumes).
+
+    ``ray_address``: run each job as a Ray task instead (:func:`_on_ray`; ``workers`` is then ignored, Ray's
+    CPUs decide): ``"local"`` starts a Ray instance on this machine, ``"auto"`` joins the running cluster
+    (``ray start``, ``RAY_ADDRESS``) or starts a local one when there is none, anything else is a cluster address.
     """
     if workers < 1:
         raise ValueError(f"workers={workers!r} must be >= 1")
@@ -59,6 +63,8 @@ def map_jobs(fn: Callable[[Job], Result], jobs: Sequence[Job], workers: int = 1,
     # no disable=False when progress is on: an explicit argument would override the user's TQDM_DISABLE
     bar = tqdm(total=len(jobs), desc=desc, unit="run", **({} if progress else {"disable": True}))
     try:
+        if ray_address is not None:
+            return _on_ray(fn, jobs, ray_address, bar)
         if workers == 1:
             return _sequential(fn, jobs, bar)
         return _in_pool(fn, jobs, workers, bar)
@@ -115,6 +121,65 @@ def _in_pool(fn: Callable[[Job], Result], jobs: Sequence[Job], workers: int, bar
             os.environ.pop(NO_PROGRESS_ENV, None)
         else:
             os.environ[NO_PROGRESS_ENV] = previous
+
+
+RAY_TASK_CPUS = RUN_THREADS
+"""CPUs each Ray task declares: a run trains on :data:`RUN_THREADS` torch threads, so Ray packs one per CPU."""
+RAY_TASK_RETRIES = MAX_POOL_RESTARTS
+"""Ray reruns a task whose worker died this many times (each rerun resumes the run from its last checkpoint)."""
+MISSING_RAY = 'the --ray option needs Ray, the ray extra: pip install "capo-rl[ray]"'
+"""The one line :func:`require_ray` raises without the ``ray`` package."""
+
+
+def require_ray() -> None:
+    """Fail before any work when Ray is not installed (an ``ImportError`` naming the extra)."""
+    import importlib.util
+
+    if importlib.util.find_spec("ray") is None:
+        raise ImportError(MISSING_RAY)
+
+
+def connect_ray(address: str) -> str:
+    """Start or join Ray (see :func:`map_jobs`); returns how (``started a local Ray instance`` / ``joined ...``)."""
+    import ray
+
+    if ray.is_initialized():
+        return "reusing this process's Ray connection"
+    options = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
+    if address == "local":
+        ray.init(**options)
+        return "started a local Ray instance"
+    if address == "auto":
+        try:
+            ray.init(address="auto", **options)
+            return "joined the running Ray cluster"
+        except ConnectionError:
+            ray.init(**options)
+            return "no running Ray cluster: started a local Ray instance"
+    ray.init(address=address, **options)
+    return f"joined the Ray cluster at {address}"
+
+
+def _on_ray(fn: Callable[[Job], Result], jobs: Sequence[Job], address: str, bar: Any) -> list[Result]:
+    """Each job a Ray task declaring :data:`RAY_TASK_CPUS` CPU(s), retried :data:`RAY_TASK_RETRIES` times on worker
+    loss; results in job order (a job's own exception is raised, as the sequential loop would)."""
+    import ray
+
+    how = connect_ray(address)
+    print(f"capo-rl: {how} ({ray.cluster_resources().get('CPU', 0):g} CPUs)", file=sys.stderr)
+    task = ray.remote(num_cpus=RAY_TASK_CPUS, max_retries=RAY_TASK_RETRIES, retry_exceptions=False)(_ray_job)
+    refs = [task.remote(fn, job) for job in jobs]
+    waiting = list(refs)
+    while waiting:
+        done, waiting = ray.wait(waiting, num_returns=1)
+        bar.update(len(done))
+    return ray.get(refs)
+
+
+def _ray_job(fn: Callable[[Job], Result], job: Job) -> Result:
+    """One job inside a Ray worker, on :data:`RUN_THREADS` torch threads like a pool worker."""
+    init_worker()
+    return fn(job)
 
 
 def _count_success(bar: Any) -> Callable[[Any], None]:

@@ -66,7 +66,7 @@ from capo_rl.benchmarks.kl import KL_KEY
 from capo_rl.benchmarks.paper import report
 from capo_rl.benchmarks.paper.results import runs_of
 from capo_rl.benchmarks.plotting import require_pyplot
-from capo_rl.benchmarks.workers import map_jobs
+from capo_rl.benchmarks.workers import map_jobs, require_ray
 from capo_rl.envs.analysis.force_profile import ForceProfile, ScanResult, fit_profile, scan_with_profile
 from capo_rl.envs.physics.control import DEFAULT_MAX_SETPOINT_N
 from capo_rl.envs.physics.phantom import KEY_LOCATIONS, Phantom
@@ -412,7 +412,7 @@ def _train_job(cfg: TrainConfig) -> str | None:
     return train_recovering(cfg).get("stopped")
 
 
-def train_all(preset: Preset, out: Path, workers: int = 1) -> list[dict[str, Any]]:
+def train_all(preset: Preset, out: Path, workers: int = 1, ray_address: str | None = None) -> list[dict[str, Any]]:
     """Every (seed, variant, location) run, seed-major so that a cut-short sweep has whole seeds.
 
     ``workers > 1`` trains that many runs at once in spawned processes (the env steps in
@@ -423,7 +423,7 @@ def train_all(preset: Preset, out: Path, workers: int = 1) -> list[dict[str, Any
     variants = [v for v in VARIANTS if v.name in preset.variants]
     jobs = [(seed, v, loc) for seed in preset.seeds for v in variants for loc in preset.locations]
     configs = [run_config(preset, v, loc, seed, out) for seed, v, loc in jobs]
-    stopped = map_jobs(_train_job, configs, workers, desc=f"reproduce {preset.name}: runs")
+    stopped = map_jobs(_train_job, configs, workers, desc=f"reproduce {preset.name}: runs", ray_address=ray_address)
     runs = []
     for (seed, variant, location), cfg, why in zip(jobs, configs, stopped, strict=True):
         if why:
@@ -433,30 +433,43 @@ def train_all(preset: Preset, out: Path, workers: int = 1) -> list[dict[str, Any
     return runs
 
 
-def scan_all(preset: Preset, runs: list[dict[str, Any]], out: Path) -> dict[str, Any]:
-    """Fig. 10 scans (each variant's final profile), Fig. 11-12 stage scans (PG, CAPO), Cobb scans (CAPO)."""
+def _scan_job(job: tuple[Path, str, ForceProfile, Preset, int | None]) -> dict[str, Any]:
+    out, name, profile, preset, phantom_seed = job
+    return scan_cached(out, name, profile, preset, phantom_seed)
+
+
+def scan_all(preset: Preset, runs: list[dict[str, Any]], out: Path, workers: int = 1,
+             ray_address: str | None = None) -> dict[str, Any]:
+    """Fig. 10 scans (each variant's final profile), Fig. 11-12 stage scans (PG, CAPO), Cobb scans (CAPO).
+
+    The scans are independent once the runs are done: they run as jobs of
+    :func:`capo_rl.benchmarks.workers.map_jobs` (``workers`` processes, or Ray tasks with ``ray_address``)."""
     phantom = Phantom()
     profiles = {v: fit_profile(learned_forces(runs, v), phantom) for v in preset.variants}
-    final = {v: scan_cached(out, f"final_{v}", profiles[v], preset, None) for v in preset.variants}
-    stages: dict[str, list[dict[str, Any]]] = {}
+    jobs = {f"final_{v}": (profiles[v], None) for v in preset.variants}
+    stage_names: dict[str, list[tuple[int, str]]] = {}
     for v in ("pg", "capo"):
-        if v not in preset.variants:
-            continue
-        stages[v] = []
-        for n in preset.stage_iterations:
-            entry = (final[v] if n == preset.iterations - 1 else
-                     scan_cached(out, f"stage_{v}_it{n}", fit_profile(learned_forces(runs, v, n), phantom), preset, None))
-            stages[v].append({"iteration": n, **entry})
+        if v in preset.variants:
+            stage_names[v] = [(n, f"final_{v}" if n == preset.iterations - 1 else f"stage_{v}_it{n}")
+                              for n in preset.stage_iterations]
+            jobs.update({name: (fit_profile(learned_forces(runs, v, n), phantom), None)
+                         for n, name in stage_names[v] if name not in jobs})
+    cobb_names = [(None, "final_capo")] if "capo" in preset.variants else []
+    cobb_names += [(seed, f"cobb_capo_phantom{seed}") for seed in preset.cobb_phantoms if "capo" in preset.variants]
+    jobs.update({name: (profiles["capo"], seed) for seed, name in cobb_names if name not in jobs})
+    entries = dict(zip(jobs, map_jobs(_scan_job, [(out, name, profile, preset, seed) for name, (profile, seed)
+                                                  in jobs.items()], workers, desc=f"reproduce {preset.name}: scans",
+                                      ray_address=ray_address), strict=True))
+    final = {v: entries[f"final_{v}"] for v in preset.variants}
+    stages = {v: [{"iteration": n, **entries[name]} for n, name in names] for v, names in stage_names.items()}
     cobb = []
-    if "capo" in preset.variants:
-        for seed in (None, *preset.cobb_phantoms):
-            entry = (final["capo"] if seed is None else
-                     scan_cached(out, f"cobb_capo_phantom{seed}", profiles["capo"], preset, seed))
-            estimate = entry["cobb_estimated_deg"]
-            cobb.append({"phantom_seed": seed, "estimated_deg": estimate, "true_deg": entry["cobb_true_deg"],
-                         "error_deg": None if estimate is None else estimate - entry["cobb_true_deg"],
-                         "failure": entry.get("cobb_failure"), "scan": entry["name"],
-                         "scan_time_s": entry.get("scan_time_s")})
+    for seed, name in cobb_names:
+        entry = entries[name]
+        estimate = entry["cobb_estimated_deg"]
+        cobb.append({"phantom_seed": seed, "estimated_deg": estimate, "true_deg": entry["cobb_true_deg"],
+                     "error_deg": None if estimate is None else estimate - entry["cobb_true_deg"],
+                     "failure": entry.get("cobb_failure"), "scan": entry["name"],
+                     "scan_time_s": entry.get("scan_time_s")})
     return {"final": final, "stages": stages, "cobb": cobb}
 
 
@@ -468,16 +481,18 @@ def scan_times(scans: dict[str, Any]) -> list[float | None]:
     return list(times.values())
 
 
-def reproduce(preset: Preset, out: str | Path, workers: int = 1, command: str = "capo-rl reproduce") -> dict[str, Any]:
+def reproduce(preset: Preset, out: str | Path, workers: int = 1, command: str = "capo-rl reproduce",
+              ray_address: str | None = None) -> dict[str, Any]:
     """Run (or resume) the whole pipeline into ``out``; returns what ``results.json`` holds.
 
-    ``command`` is recorded in ``out``'s invocation ledger (:mod:`capo_rl.benchmarks.provenance`)."""
+    ``command`` is recorded in ``out``'s invocation ledger (:mod:`capo_rl.benchmarks.provenance`);
+    ``ray_address``: every run and scan a Ray task (:func:`capo_rl.benchmarks.workers.map_jobs`)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "preset.json").write_text(json.dumps(dataclasses.asdict(preset), indent=2) + "\n")
     start = time.perf_counter()
-    runs = train_all(preset, out, workers)
-    scans = scan_all(preset, runs, out)
+    runs = train_all(preset, out, workers, ray_address)
+    scans = scan_all(preset, runs, out, workers, ray_address)
     results = {"preset": dataclasses.asdict(preset),
                "settings": {"chance_level": CHANCE_LEVEL, "guard_n": GUARD_N, "exploration_std_n": EXPLORATION_STD_N,
                             "learn_std": LEARN_STD, "gamma": GAMMA, "policy_hidden": list(POLICY_HIDDEN),
@@ -527,7 +542,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--locations", default=None, help=f"comma-separated subset of {','.join(KEY_LOCATIONS)}")
     parser.add_argument("--variants", default=None, help=f"comma-separated subset of {','.join(VARIANT_NAMES)}")
     parser.add_argument("--iterations", type=int, default=None, help="override N")
-    parser.add_argument("--workers", type=int, default=1, help="runs trained at once (processes)")
+    parser.add_argument("--workers", type=int, default=1, help="runs trained (and scans made) at once (processes)")
+    parser.add_argument("--ray", nargs="?", const="auto", default=None, metavar="ADDRESS",
+                        help="every run and scan a Ray task: 'auto' (the default with a bare --ray) joins the "
+                             "running cluster (ray start / RAY_ADDRESS) or starts a local one, 'local' starts one, "
+                             "else a cluster address; the output folder must be shared by the cluster's machines")
 
 
 def register_command(commands: argparse._SubParsersAction) -> None:
@@ -551,7 +570,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _command(args: argparse.Namespace) -> str:
     """The command line that reproduces ``args`` (written into the invocation ledger)."""
     parts = ["capo-rl", "reproduce", "--preset", args.preset, "--out", str(args.out), "--workers", str(args.workers)]
-    for name in ("seeds", "locations", "variants", "iterations"):
+    for name in ("seeds", "locations", "variants", "iterations", "ray"):
         if getattr(args, name) is not None:
             parts += [f"--{name}", str(getattr(args, name))]
     return shlex.join(parts)
@@ -569,11 +588,13 @@ def run_from_args(args: argparse.Namespace) -> int:
         return 2
     try:
         require_pyplot()  # the figures come last: a missing extra fails now, not after the training
+        if args.ray is not None:
+            require_ray()
         check_writable(args.out)
     except (ImportError, ValueError) as err:
         print(f"capo-rl: error: {err}", file=sys.stderr)
         return 2
-    results = reproduce(preset, args.out, args.workers, command=_command(args))
+    results = reproduce(preset, args.out, args.workers, command=_command(args), ray_address=args.ray)
     print(json.dumps({"out": str(args.out), "claims": results["claims"], "total_time_s": results["total_time_s"]}))
     return 0
 

@@ -38,6 +38,7 @@ from capo_rl.benchmarks.suite.suites import (
     resolve_tasks,
     suite_named,
 )
+from capo_rl.benchmarks.workers import require_ray
 
 EXIT_USAGE = 2
 """Exit status of a configuration error (argparse's, and ``capo-rl train``'s)."""
@@ -55,6 +56,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", default=DEFAULT_SEEDS, help="seeds per algorithm and task (0..K-1)")
     parser.add_argument("--out", required=True, help="output directory; rerun the same command to resume")
     parser.add_argument("--workers", default="1", help="runs trained at once (processes)")
+    parser.add_argument("--ray", nargs="?", const="auto", default=None, metavar="ADDRESS",
+                        help="every run a Ray task: 'auto' (the default with a bare --ray) joins the running cluster "
+                             "or starts a local one, 'local' starts one, else a cluster address; --out must be a "
+                             "folder every machine of the cluster sees")
     parser.add_argument("--peer", default=None, help=f"also run a peer library's algorithms: {', '.join(PEERS)}")
     parser.add_argument("--peer-python", default=None, help="the peer library's Python interpreter")
     parser.add_argument("--peer-from", action="append", default=[], metavar="DIR",
@@ -84,6 +89,8 @@ def _command(args: argparse.Namespace) -> str:
         parts += ["--tasks", args.tasks]
     if args.peer is not None:
         parts += ["--peer", args.peer] + (["--peer-python", args.peer_python] if args.peer_python else [])
+    if args.ray is not None:
+        parts += ["--ray", args.ray]
     return shlex.join(parts + list(args.overrides))
 
 
@@ -113,6 +120,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     try:
         require_pyplot()  # the curves come last: a missing extra fails now, before any run
+        if args.ray is not None:
+            require_ray()
         if not args.report_only:
             jobs, workers = _plan(args)
         elif not Path(args.out).is_dir():
@@ -122,7 +131,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     if not args.report_only:
         try:
-            run_all(jobs, workers)
+            run_all(jobs, workers, args.ray)
         except ValueError as err:  # a run the trainer refuses, e.g. resuming a folder trained with other settings
             print(f"capo-rl: error: {err}", file=sys.stderr)
             return EXIT_USAGE

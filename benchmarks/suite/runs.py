@@ -191,10 +191,10 @@ def write_benchmark(out: Path, suite: Suite, algos: Sequence[str], tasks: Sequen
     path.write_text(json.dumps(meta, indent=2) + "\n")
 
 
-def run_all(jobs: Sequence[TrainJob | PeerJob], workers: int = 1) -> list[str | None]:
-    """Every job (:func:`~capo_rl.benchmarks.workers.map_jobs`: one bar over the runs, none per run in workers);
-    a run that stopped early says why on stderr."""
-    stopped = map_jobs(run_job, list(jobs), workers, desc="benchmark: runs")
+def run_all(jobs: Sequence[TrainJob | PeerJob], workers: int = 1, ray_address: str | None = None) -> list[str | None]:
+    """Every job (:func:`~capo_rl.benchmarks.workers.map_jobs`: one bar over the runs, none per run in workers;
+    each a Ray task with ``ray_address``); a run that stopped early says why on stderr."""
+    stopped = map_jobs(run_job, list(jobs), workers, desc="benchmark: runs", ray_address=ray_address)
     for job, why in zip(jobs, stopped, strict=True):
         if why:
             print(f"capo-rl benchmark: {job.run_dir}: {why}", file=sys.stderr)
