@@ -121,10 +121,10 @@ class TrainConfig:
         value_lr, value_epochs, value_minibatch: the critics' Adam rate, epochs and minibatch size per update.
         standardize_advantages: per-batch standardized reward and cost advantages (OmniSafe's default).
         surrogate_mean: one of :data:`capo_rl.objectives.base.SURROGATE_MEANS` (``step``: the mean over steps).
-        init_mean: initial policy mean (with ``mean_init="random"``: the offset of a random start).
+        init_mean: initial policy mean (with ``mean_init="random"`` or ``"small"``: the output's offset).
         mean_init: the policy mean's output layer at the start, one of :data:`capo_rl.modules.MEAN_INITS`
             (``constant``: zero weights, one action everywhere, the paper's; ``random``: ``nn.Linear``'s
-            default, OmniSafe's).
+            default, OmniSafe's; ``small``: those weights / 100, the standard preset's).
         init_std: initial policy standard deviation.
         learn_std: train ``log sigma`` with the mean (``False``: the exploration noise stays ``init_std``).
         baseline: subtract the batch-mean return (off in the paper).
@@ -311,12 +311,12 @@ PRESETS: Mapping[str, Mapping[str, Any]] = {
     # sampled action, which drives the policy's std down; measured on HalfCheetah, 28 updates of 10000 steps:
     # clipped, std 0.75-0.94 and return -69; OmniSafe unclipped, std 0.36 and return 795); CAPO's eq. 20 in the Fisher metric (the
     # natural-gradient direction TRPO and CPO take; the Euclidean one learned far slower on HalfCheetah, see
-    # docs/velocity_results.md); the policy mean's output layer randomly initialized like nn.Linear (OmniSafe's
-    # kaiming_uniform, a = sqrt(5)), not the paper's constant start: measured on HalfCheetah, CPO, 300k steps, seed 0,
-    # final return 649 (constant) vs 835 (random), see docs/velocity_results.md. Batches of 10000 steps (OmniSafe's default
-    # is OMNISAFE_STEPS_PER_EPOCH; the side-by-side runs give both libraries 10000)
+    # docs/velocity_results.md); the policy mean's output layer random and 100x smaller (mean_init="small",
+    # Andrychowicz et al. 2021; capo_rl.modules.policies.SMALL_HEAD_SCALE has the measurements), not the paper's
+    # constant start (HalfCheetah learned slower) nor OmniSafe's full-size random one (Hopper stalled). Batches of
+    # 10000 steps (OmniSafe's default is OMNISAFE_STEPS_PER_EPOCH; the side-by-side runs give both libraries 10000)
     "standard": {"steps_per_iteration": 10000, "iterations": 100, "hidden": (64, 64), "activation": "tanh",
-                 "critic_hidden": (64, 64), "init_std": 1.0, "mean_init": "random", "estimator": "gae",
+                 "critic_hidden": (64, 64), "init_std": 1.0, "mean_init": "small", "estimator": "gae",
                  "gamma": 0.99, "gae_lambda": 0.95, "delta": 0.01, "delta_per_action_dim": True,
                  "normalize_observations": True, "clip_actions": False, "standardize_advantages": True,
                  "surrogate_mean": "step", "value_lr": 1e-3, "value_epochs": 10, "value_minibatch": 128,

@@ -68,10 +68,17 @@ def obs_shape_of(obs_dim: int | Sequence[int]) -> tuple[int, ...]:
     return shape
 
 
-MEAN_INITS = ("constant", "random")
+MEAN_INITS = ("constant", "random", "small")
 """How the mean's output layer starts: ``constant`` (zero weights, bias ``init_mean``: the paper's initial
-policy, one force everywhere) or ``random`` (PyTorch's default ``nn.Linear`` initialization, the same as
-OmniSafe's ``kaiming_uniform`` (``a = sqrt(5)``) with its default bias, plus ``init_mean``)."""
+policy, one force everywhere), ``random`` (PyTorch's default ``nn.Linear`` initialization, the same as
+OmniSafe's ``kaiming_uniform`` (``a = sqrt(5)``) with its default bias, plus ``init_mean``) or ``small``
+(those random weights times :data:`SMALL_HEAD_SCALE`, bias ``init_mean``)."""
+SMALL_HEAD_SCALE = 0.01
+"""``mean_init="small"``: the output layer's random weights scaled by 1/100, Andrychowicz et al. 2021 ("What
+matters in on-policy RL?", ICLR, Sec. 3.2: "initialize the last policy layer with 100x smaller weights"). The
+initial mean is then nearly constant, yet every layer gets a gradient from the first update. Measured on the
+velocity tasks, CPO, standard preset, 300k steps, seed 0 (final return): HalfCheetah 649 (constant), 835
+(random), 1107 (small); Hopper 869 / 101 / 963 (docs/velocity_results.md)."""
 
 
 class _MeanStd(nn.Module):
@@ -85,6 +92,10 @@ class _MeanStd(nn.Module):
         head = self.mean[-1]
         if mean_init == "constant":
             nn.init.zeros_(head.weight)  # the initial policy is the constant init_mean (paper: 0.5 N)
+            nn.init.constant_(head.bias, init_mean)
+        elif mean_init == "small":
+            with torch.no_grad():
+                head.weight.mul_(SMALL_HEAD_SCALE)
             nn.init.constant_(head.bias, init_mean)
         else:  # keep nn.Linear's own random initialization; shift the output by init_mean
             with torch.no_grad():
@@ -115,8 +126,8 @@ class GaussianPolicy(ProbabilisticActor):
         normalizer: a :class:`~capo_rl.modules.normalization.RunningNorm` applied to the observation first
             (its statistics are buffers of this module: saved and loaded with it).
         mean_init: the output layer's start, one of :data:`MEAN_INITS`: ``"constant"`` (zero weights, the
-            paper's initial policy) or ``"random"`` (``nn.Linear``'s default, OmniSafe's, whose initial
-            mean already depends on the observation, so every layer gets a gradient from the first update).
+            paper's initial policy), ``"random"`` (``nn.Linear``'s default, OmniSafe's, whose initial
+            mean already depends on the observation) or ``"small"`` (those weights / 100, the standard preset's).
     """
 
     def __init__(self, obs_dim: int | Sequence[int], action_dim: int, hidden: Sequence[int] = (64, 64, 64, 64),

@@ -476,7 +476,7 @@ def test_velocity_cost_on_crafted_velocities(planar, vx, vy, cost):
 
 # ---------------------------------------------------------------------------- 9. presets and errors
 OMNISAFE_STANDARD = {"steps_per_iteration": 10000, "iterations": 100, "hidden": (64, 64), "activation": "tanh",
-                     "critic_hidden": (64, 64), "init_std": 1.0, "mean_init": "random", "estimator": "gae", "gamma": 0.99,
+                     "critic_hidden": (64, 64), "init_std": 1.0, "mean_init": "small", "estimator": "gae", "gamma": 0.99,
                      "gae_lambda": 0.95, "normalize_observations": True, "clip_actions": False, "standardize_advantages": True,
                      "surrogate_mean": "step", "value_lr": 1e-3, "value_epochs": 10, "value_minibatch": 128,
                      "cost_measure": "episode", "cost_limit": 25.0, "preset": "standard"}
@@ -541,10 +541,11 @@ def test_per_step_options_with_the_whole_return_fail_before_any_run_directory(it
 
 # ---------------------------------------------------------------------------- the policy's initial mean
 def test_a_random_mean_init_depends_on_the_observation_and_trains_every_layer_from_the_first_gradient():
-    torch.manual_seed(0)
-    obs = torch.randn(64, 5)
-    policies = {init: GaussianPolicy(5, 2, hidden=(16, 16), init_mean=0.3, mean_init=init, activation="tanh")
-                for init in ("constant", "random")}
+    obs = torch.randn(64, 5, generator=torch.Generator().manual_seed(1))
+    policies = {}
+    for init in ("constant", "random", "small"):
+        torch.manual_seed(0)  # the same hidden layers and the same random head draw for each
+        policies[init] = GaussianPolicy(5, 2, hidden=(16, 16), init_mean=0.3, mean_init=init, activation="tanh")
     constant, random = (policies[k].mean_of(obs) for k in ("constant", "random"))
     assert torch.equal(constant, torch.full((64, 2), 0.3))  # the paper's start: one mean everywhere
     assert float(random.std(0).min()) > 1e-2  # a random head: the mean varies with the observation
@@ -553,6 +554,11 @@ def test_a_random_mean_init_depends_on_the_observation_and_trains_every_layer_fr
     bound = 1.0 / math.sqrt(16)  # nn.Linear's default: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weight and bias
     assert float(weight.abs().max()) <= bound and float(weight.abs().min()) > 0
     assert float((bias - 0.3).abs().max()) <= bound
+    small = policies["small"].module[0].module.mean[-1]
+    torch.testing.assert_close(small.weight.detach(), weight / 100)  # the same draw, 100x smaller
+    assert torch.equal(small.bias.detach(), torch.full((2,), 0.3))
+    # nearly constant: the random head's variation over observations, divided by 100
+    torch.testing.assert_close(policies["small"].mean_of(obs) - 0.3, (random - bias) / 100)
     first_layer_grad = {}
     for init, policy in policies.items():
         net = policy.module[0].module.mean
@@ -561,10 +567,11 @@ def test_a_random_mean_init_depends_on_the_observation_and_trains_every_layer_fr
         first_layer_grad[init] = float(net[0].weight.grad.abs().max())
     # with zero head weights no gradient reaches the hidden layers until the head has moved
     assert first_layer_grad["constant"] == 0.0 and first_layer_grad["random"] > 1e-3
+    assert first_layer_grad["small"] > 0.0
 
 
 def test_an_unknown_mean_init_is_a_one_line_error():
-    with pytest.raises(ValueError, match=r"mean_init='zeros' is not one of \('constant', 'random'\)"):
+    with pytest.raises(ValueError, match=r"mean_init='zeros' is not one of \('constant', 'random', 'small'\)"):
         GaussianPolicy(3, 1, mean_init="zeros")
     with pytest.raises(ValueError, match=r"mean_init='zeros' is not one of"):
         config_for("cpo", PENDULUM, ["mean_init=zeros"])
