@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -42,6 +43,21 @@ def test_a_two_run_sweep_on_a_local_ray_instance_equals_the_sequential_one(tmp_p
     a, b = (json.loads((d / "results.json").read_text()) for d in (sequential, on_ray))
     assert a["claims"] == b["claims"]
     assert "--ray local" in json.loads((on_ray / "benchmark.json").read_text())["command"]
+
+
+def test_a_ray_task_whose_worker_is_killed_is_retried(tmp_path):
+    pytest.importorskip("ray")
+    import ray
+
+    from tests.benchmarks.test_faults import _die_once
+
+    marker = str(tmp_path / "killed")
+    try:
+        assert workers.map_jobs(_die_once, [(marker, n) for n in range(3)], ray_address="local",
+                                progress=False) == [0, 1, 4]
+    finally:
+        ray.shutdown()
+    assert Path(marker).exists()  # job 1's worker did die (SIGKILL) once, and Ray ran it again
 
 
 def test_without_ray_the_option_fails_before_any_work(tmp_path, capsys, monkeypatch):
