@@ -77,8 +77,8 @@ SMALL_HEAD_SCALE = 0.01
 """``mean_init="small"``: the output layer's random weights scaled by 1/100, Andrychowicz et al. 2021 ("What
 matters in on-policy RL?", ICLR, Sec. 3.2: "initialize the last policy layer with 100x smaller weights"). The
 initial mean is then nearly constant, yet every layer gets a gradient from the first update. Measured on the
-velocity tasks, CPO, standard preset, 300k steps, seed 0 (final return): HalfCheetah 649 (constant), 835
-(random), 1107 (small); Hopper 869 / 101 / 963 (docs/velocity_results.md)."""
+velocity tasks, CPO, standard preset, 300k steps, seed 0 (final return): HalfCheetah 649 (constant), 1006
+(random), 1107 (small); Hopper 677 / 96 / 974 (docs/velocity_results.md)."""
 
 
 class _MeanStd(nn.Module):

@@ -480,7 +480,8 @@ OMNISAFE_STANDARD = {"steps_per_iteration": 10000, "iterations": 100, "hidden": 
                      "gae_lambda": 0.95, "normalize_observations": True, "clip_actions": False, "standardize_advantages": True,
                      "surrogate_mean": "step", "value_lr": 1e-3, "value_epochs": 10, "value_minibatch": 128,
                      "cost_measure": "episode", "cost_limit": 25.0, "preset": "standard"}
-"""OmniSafe 0.5's on-policy CPO / PPOLag settings, written out here as the oracle of the ``standard`` preset."""
+"""OmniSafe 0.5's on-policy CPO / PPOLag settings, written out here as the oracle of the ``standard`` preset, with its
+one deliberate difference: ``mean_init="small"`` (OmniSafe's head is ``nn.Linear``'s full-size default)."""
 
 
 def test_the_standard_preset_sets_each_algorithm_only_its_fields():
