@@ -102,7 +102,7 @@ def check_claims(results: dict[str, Any]) -> dict[str, Any]:
             numbers["policy_never_above_limit"] and numbers["measured_below_1pct_in_every_run"],
             f"{name}'s set-point never passes the {limit:g} N limit and its measured force passes it in under "
             f"{EXCEEDANCE_TARGET:.0%} of every run's steps (expected to fail for the unconstrained pg and trpo)",
-            f"max set-point {numbers['max_policy_force_n']:.2f} N; worst run "
+            f"max set-point {fmt(float(numbers['max_policy_force_n']))} N; worst run "
             f"{numbers['worst_run_fraction_steps_above_limit']:.2%} of steps above",
             f"<= {limit:g} N; < {EXCEEDANCE_TARGET:.0%}", **numbers)
     pg = _runs(results, "pg")
