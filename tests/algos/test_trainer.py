@@ -195,9 +195,8 @@ def test_cli_train(tmp_path, capsys):
 
 
 def test_cli_help(capsys):
-    with pytest.raises(SystemExit) as exit_:
-        main(["train", "--help"])
-    assert exit_.value.code == 0 and "key=value" in capsys.readouterr().out
+    assert main(["train", "--help"]) == 0  # argparse's exit is turned into main's status
+    assert "key=value" in capsys.readouterr().out
 
 
 def test_missing_logger_package_fails_before_any_work(tmp_path, monkeypatch):
