@@ -94,8 +94,9 @@ def _in_pool(fn: Callable[[Job], Result], jobs: Sequence[Job], workers: int, bar
     os.environ[NO_PROGRESS_ENV] = "1"
     results: dict[int, Result] = {}
     pending = list(range(len(jobs)))
+    restarts = 0
     try:
-        for attempt in range(MAX_POOL_RESTARTS + 1):
+        while True:
             futures = {}
             try:
                 with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
@@ -110,12 +111,12 @@ def _in_pool(fn: Callable[[Job], Result], jobs: Sequence[Job], workers: int, bar
                 finished = [i for i, f in futures.items() if f.done() and not f.cancelled() and f.exception() is None]
                 results.update({i: futures[i].result() for i in finished})
                 pending = [i for i in pending if i not in results]
-                if attempt == MAX_POOL_RESTARTS:
-                    raise RuntimeError(f"worker processes died {attempt + 1} times ({err}); {len(pending)} job(s) "
+                if restarts == MAX_POOL_RESTARTS:
+                    raise RuntimeError(f"worker processes died {restarts + 1} times ({err}); {len(pending)} job(s) "
                                        "unfinished: rerun the same command to resume them") from None
+                restarts += 1
                 print(f"capo-rl: warning: a worker process died ({err}); restarting the workers for the "
                       f"{len(pending)} unfinished job(s), which resume from their last checkpoints", file=sys.stderr)
-        raise AssertionError("unreachable")
     finally:
         if previous is None:
             os.environ.pop(NO_PROGRESS_ENV, None)

@@ -13,17 +13,17 @@ from pathlib import Path
 import pytest
 
 from capo_rl.algos.cli import main
+from capo_rl.algos.trainer import read_rows
 from capo_rl.benchmarks import workers
+from tests.benchmarks.test_faults import _die_once, _numbers
 
 TINY = ["steps_per_iteration=400", "hidden=8,8", "critic_hidden=8", "value_epochs=1"]
 BENCH = ["benchmark", "--suite", "pendulum", "--algos", "capo,pg", "--seeds", "1", "--steps", "800"]
-TIMING = ("wall_time_s", "collect_time_s", "update_time_s")
 
 
 def _rows(folder) -> dict[str, list[dict]]:
-    return {str(p.parent.relative_to(folder)): [{k: v for k, v in json.loads(line).items() if k not in TIMING}
-                                                for line in p.read_text().splitlines()]
-            for p in sorted(folder.glob("*/*/s*/metrics.jsonl"))}
+    """Each run's rows under ``folder``, timings aside."""
+    return {str(p.relative_to(folder)): _numbers(read_rows(p)) for p in sorted(folder.glob("*/*/s*"))}
 
 
 def test_a_two_run_sweep_on_a_local_ray_instance_equals_the_sequential_one(tmp_path, capsys):
@@ -48,8 +48,6 @@ def test_a_two_run_sweep_on_a_local_ray_instance_equals_the_sequential_one(tmp_p
 def test_a_ray_task_whose_worker_is_killed_is_retried(tmp_path):
     pytest.importorskip("ray")
     import ray
-
-    from tests.benchmarks.test_faults import _die_once
 
     marker = str(tmp_path / "killed")
     try:
