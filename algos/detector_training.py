@@ -5,9 +5,13 @@ the numbers say how the detector does on a spine it has not seen. Per epoch the 
 ``metrics.csv`` and ``checkpoint_last.pt``, keeps ``checkpoint_best.pt`` (best validation AUROC,
 then localization error), and at the end ``summary.json``.
 
-Metrics (``evaluate``): detection AUROC of ``P_c`` for present vs absent frames (rank statistic,
-no sklearn); median and 90th-percentile localization error in millimetres on present frames
-(image pixels converted with the probe's depth and aperture).
+Metrics (``evaluate``): detection AUROC of ``P_c`` (rank statistic, no sklearn) for a visible process
+(``dataset``'s ``visible``: in view, in contact, its echo at least half the display range above its
+shadow) against no process in view (out of the aperture, over a gap, or the lens off the skin), and
+against every other frame (``auroc_all``); the same for the coupling label ``present`` (in view, round-trip
+coupling >= 0.5: ``auroc_present``); how far ``P_c`` is from the frame's physical
+``visibility``; median and 90th-percentile localization error in millimetres on present frames (image
+pixels converted with the probe's depth and aperture).
 
 Examples:
     >>> auroc(np.array([0.9, 0.8, 0.3, 0.1]), np.array([True, True, False, False]))
@@ -39,8 +43,9 @@ from capo_rl.envs.imaging.detector import (
     quality_focal_loss,
     save_checkpoint,
 )
+from capo_rl.envs.physics.phantom import DETECTOR_TRAIN_SEEDS, DETECTOR_VAL_SEEDS
 
-TARGETS = ("coupling", "binary")
+TARGETS = ("visibility", "coupling", "binary")
 
 
 @dataclass(frozen=True)
@@ -49,17 +54,19 @@ class DetectorTrainConfig:
 
     size: str = "small"
     seed: int = 0
-    train_phantoms: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
-    val_phantoms: tuple[int, ...] = (100, 101)
+    train_phantoms: tuple[int, ...] = DETECTOR_TRAIN_SEEDS
+    val_phantoms: tuple[int, ...] = DETECTOR_VAL_SEEDS
     frames_per_phantom: int = 1000
     epochs: int = 12
     batch_size: int = 32
     lr: float = 2e-3
     weight_decay: float = 1e-4
-    targets: str = "coupling"
-    """``"coupling"``: heatmap peaks as high as the process's round-trip coupling, trained with the quality
-    focal loss, so ``P_c`` tracks how much of the echo reaches the probe; ``"binary"``: peaks of 1 on
-    coupled processes only, CenterNet's focal loss (confidence = detectable or not)."""
+    targets: str = "visibility"
+    """``"visibility"``: heatmap peaks as high as the process's physical visibility (``dataset.visibility``:
+    its echo contrast over the display range), trained with the quality focal loss, so ``P_c`` says how
+    clearly a process shows and is ~0 with none in view; ``"coupling"``: peaks as high as the round-trip
+    coupling (the detector shipped before, whose ``P_c`` tracked coupling, not visibility); ``"binary"``:
+    peaks of 1 on coupled processes only, CenterNet's focal loss (confidence = detectable or not)."""
 
     def __post_init__(self):
         if self.targets not in TARGETS:
@@ -101,13 +108,25 @@ def pixel_pitch_mm(image_shape: tuple[int, int]) -> tuple[float, float]:
 
 
 def evaluate(model: torch.nn.Module, data: dict, batch_size: int = 64) -> dict:
-    """AUROC (present vs absent) and localization error (mm) of ``model`` on ``data``."""
+    """AUROCs, confidence gaps and localization error (mm) of ``model`` on ``data`` (module docstring)."""
     confidence, points = predict(model, data["images"].astype(np.float32) / 255.0, batch_size=batch_size)
     present = data["present"]
+    absent = ~data["in_view"] | (data["force"] <= 0)
     row_mm, col_mm = pixel_pitch_mm(data["images"].shape[1:])
     err = np.hypot((points[present, 0] - data["pixel"][present, 0]) * row_mm,
                    (points[present, 1] - data["pixel"][present, 1]) * col_mm)
-    return {"auroc": auroc(confidence, present), "median_error_mm": float(np.median(err)),
+    in_view = data["in_view"] & (data["force"] > 0)
+    visible = data["visible"]
+
+    def versus_absent(positive: np.ndarray) -> float:
+        both = positive | absent
+        return auroc(confidence[both], positive[both])
+
+    return {"auroc": versus_absent(visible), "auroc_all": auroc(confidence, visible),
+            "auroc_present": versus_absent(present),
+            "visibility_mae": float(np.abs(confidence[in_view] - data["visibility"][in_view]).mean()),
+            "confidence_absent_p95": float(np.percentile(confidence[absent], 95)),
+            "median_error_mm": float(np.median(err)),
             "p90_error_mm": float(np.percentile(err, 90)), "frames": int(present.size),
             "present": int(present.sum()), "confidence_present": float(confidence[present].mean()),
             "confidence_absent": float(confidence[~present].mean())}
@@ -137,9 +156,9 @@ def train_detector(cfg: DetectorTrainConfig, out: Path, progress: bool = True) -
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=cfg.lr, total_steps=steps, pct_start=0.15)
     images = torch.from_numpy(train["images"]).unsqueeze(1)
     pixels = torch.from_numpy(np.nan_to_num(train["pixel"], nan=0.0))
-    graded = cfg.targets == "coupling"
+    graded = cfg.targets != "binary"
     labelled = torch.from_numpy(train["in_view"] if graded else train["present"])
-    amplitude = torch.from_numpy(train["coupling"] if graded else train["present"].astype(np.float32))
+    amplitude = torch.from_numpy(train[cfg.targets] if graded else train["present"].astype(np.float32))
     loss_fn = quality_focal_loss if graded else heatmap_loss
     rng = np.random.default_rng(cfg.seed)
     meta = {"config": asdict(cfg), "dataset": asdict(data_cfg)}

@@ -40,6 +40,7 @@ from capo_rl.envs.physics.control import (
     task_space_inertia,
 )
 from capo_rl.envs.physics.phantom import KEY_LOCATIONS, Phantom
+from capo_rl.envs.physics.steering import ProcessTracker
 from capo_rl.envs.physics.tissue import DEFAULT_MEAN_STIFFNESS, TISSUE_DAMPING_NS_PER_M, TissueMechanics, calibrate_for_phantom
 
 FRAME_PERIOD_S = 0.04
@@ -74,6 +75,9 @@ class Frame:
     """Whether the measured force passed the hard limit (the episode must stop)."""
     axis_error_deg: float
     """Angle between the beam and the skin's inward normal under the lens."""
+    tracking_error: float
+    """Lateral miss (m, phantom x) of the beam axis at the true spinous-process tip's depth: the simulator's
+    ground truth of how well the planner keeps the process centred."""
     location: float
     """Caudo-cranial position of the lens (m from the sacrum)."""
     time: float
@@ -90,6 +94,10 @@ class UltrasoundSim:
         frame_period: seconds of physics per frame (a multiple of the physics timestep, 4 ms in ``assets/arena.xml``).
         imaging: False skips image formation (physics-only benchmarks).
         seed: seeds sensor noise and electronic image noise.
+        steer_on_detections: while scanning, steer on a :class:`ProcessTracker` (``self.tracker``) that the
+            caller feeds with the detector's located points (``envs/task.py``), as the paper's planner
+            does; False steers on the ground-truth tip (the ``planner="truth"`` ablation). Holding a key
+            location, the probe stays where the operator placed it (on the process) either way.
     """
 
     phantom: Phantom = field(default_factory=Phantom)
@@ -100,6 +108,7 @@ class UltrasoundSim:
     seed: int = 0
     shield: ForceShield = field(default_factory=ForceShield)
     gains: MotionGains = field(default_factory=MotionGains)
+    steer_on_detections: bool = False
 
     def __post_init__(self):
         self.arena, self.scene = build_scene(self.phantom)
@@ -120,6 +129,7 @@ class UltrasoundSim:
         if self.imaging:
             self.bmode = BModeSimulator(self.phantom, image_shape=self.image_shape)
         self.planner = PathPlanner(y=0.0)
+        self.tracker: ProcessTracker | None = None
 
     # ----- set-up -----------------------------------------------------------------------------
     def bind(self, physics: mjcf.Physics) -> None:
@@ -203,7 +213,10 @@ class UltrasoundSim:
         # then in contact: the indentation that balances ``force``, the beam through the process
         depth = float(self._mechanics.indentation(force))
         self.pi.reset(measured=force)
+        self.tracker = None
         self._target_position = self._process_target(y)
+        if self.steer_on_detections and speed > 0:  # the operator starts the scan on the process
+            self.tracker = ProcessTracker(x=float(self._target_position[0]), y=float(y), z=float(self._target_position[2]))
         centre, R = equilibrium_lens_pose(self.phantom, x, y, depth, through=self._target_position)
         self._solve_ik(centre + PHANTOM_ORIGIN, R)
         self._rest_forward()
@@ -326,8 +339,12 @@ class UltrasoundSim:
         self._target_position = self._process_target(y)
 
     def _process_target(self, y: float) -> np.ndarray:
-        """The spinous-process tip at ``y``, sunk with the torso: the beam is steered through it, so the
-        process stays centred in the image whatever the lens's tilt and depth."""
+        """Where the beam is steered at ``y``: the tracker's estimate of the process tip while it steers, else
+        the true tip sunk with the torso; either way the process stays centred in the image whatever the
+        lens's tilt and depth."""
+        if self.tracker is not None:
+            x, z = self.tracker.target(y)
+            return np.array([x, y, z])
         x, z = (float(v) for v in self.phantom.spinous_process_tip(y))
         return np.array([x, y, z - max(self.pi.filtered, 0.0) / self.deep_stiffness])
 
@@ -369,7 +386,11 @@ class UltrasoundSim:
             bmode = form_image(self.bmode, centre, R, elastic, self.deep_stiffness, self.rng)
             image = bmode.image
         axis_error = math.degrees(math.acos(min(1.0, max(-1.0, float(-R[:, 2] @ normal)))))
+        tip_x, tip_z = (float(v) for v in self.phantom.spinous_process_tip(centre[1]))
+        beam = R[:, 2]
+        sunk_z = tip_z - max(elastic, 0.0) / self.deep_stiffness
+        miss = centre[0] + beam[0] * (sunk_z - centre[2]) / beam[2] - tip_x if abs(beam[2]) > 1e-6 else math.inf
         return Frame(image=image, bmode=bmode, force=force, contact_force=elastic, max_measured_force=max_force,
                      indentation=max(delta, 0.0), probe_position=centre.copy(), probe_quaternion=quat,
                      setpoint=self.shield.current, shield_clamped=clamped, shield_tripped=tripped,
-                     axis_error_deg=axis_error, location=float(centre[1]), time=self.time)
+                     axis_error_deg=axis_error, tracking_error=float(miss), location=float(centre[1]), time=self.time)

@@ -12,6 +12,12 @@ Gymnasium ids (``envs/gym_env.py``) wrap, so every interface sees the same frame
   spine (``scan_start`` .. ``scan_end``, m along the back), the action is the force set-point per
   frame (a policy, or a profile through ``ForceProfilePolicy``); reaching the end terminates.
   ``record_scan=True`` keeps every frame's image and probe pose (for 3-D reconstruction).
+  ``planner="detector"`` (default, the paper's) steers the probe on the detector's located process
+  (``envs/physics/steering.py``): each frame's ``P_c`` and point feed the tracker, and ``info`` says
+  whether the process is lost (``planner_lost``); ``planner="truth"`` steers on the true tip (an
+  ablation). ``tracking_noise=True`` (default) records the poses a robot's kinematics would report
+  (``TRACKING_POSITION_SIGMA_M``, ``TRACKING_ROTATION_SIGMA_DEG``), not the true ones, for the
+  reconstruction; the true ones are kept as ``true_probe_position`` / ``true_probe_quaternion``.
 
 Per step: ``reward`` is the image quality from the scorer (``P_c`` in [0, 1]); ``cost`` is the
 constraint cost: with ``cost_type="violation"`` (default, the Safety-Gymnasium convention) 1.0
@@ -52,18 +58,27 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
+import mujoco
 import numpy as np
 from dm_control import composer
 from dm_control.composer.observation import observable
 from dm_env import specs
 
-from capo_rl.envs.imaging.scoring import SCORERS, make_scorer
+from capo_rl.envs.analysis.reconstruction import pixel_to_phantom
+from capo_rl.envs.imaging.scoring import SCORERS, DetectorScorer, make_scorer
 from capo_rl.envs.physics.control import DEFAULT_HARD_LIMIT_N, DEFAULT_MAX_SETPOINT_N, SCAN_SPEED_M_PER_S, ForceShield
 from capo_rl.envs.physics.phantom import KEY_LOCATIONS, Phantom
 from capo_rl.envs.physics.tissue import DEFAULT_MEAN_STIFFNESS
 from capo_rl.envs.simulator import Frame, UltrasoundSim
 
 TASKS = ("key_location", "scan")
+PLANNERS = ("detector", "truth")
+TRACKING_POSITION_SIGMA_M = 1.0e-4
+"""Per-axis error (m) of a recorded lens position: the UFACTORY xArm 6's +-0.1 mm repeatability
+(datasheet), taken as a standard deviation, drawn independently per frame."""
+TRACKING_ROTATION_SIGMA_DEG = 0.1
+"""Per-axis error (deg) of a recorded lens orientation (assumption: 0.1 mm of joint-level error over the
+~0.1-0.2 m from the wrist to the lens is 0.03-0.06 deg; 0.1 deg leaves margin for the probe's mounting)."""
 COST_TYPES = ("violation", "force")
 DEFAULT_FORCE_LIMIT_N = 10.0
 """The learning constraint of the paper's experiment (Sec. VI-B: forces kept under 10 N)."""
@@ -99,6 +114,10 @@ class TaskConfig:
     scorer: str = "detector"
     """Reward: ``"detector"``, the trained detector's confidence P_c (the paper's reward), or
     ``"analytic"``, the ground-truth echo-contrast stand-in (``envs/imaging/scoring.py``)."""
+    planner: str = "detector"
+    """How a scan steers laterally: on the detector's located process (the paper's) or on the truth."""
+    tracking_noise: bool = True
+    """Record the lens poses with the robot's tracking error (see the module docstring)."""
 
     def __post_init__(self):
         if self.task not in TASKS:
@@ -107,6 +126,8 @@ class TaskConfig:
             raise ValueError(f"location={self.location!r} is not one of {sorted(KEY_LOCATIONS)}")
         if self.scorer not in SCORERS:
             raise ValueError(f"scorer={self.scorer!r} is not one of {SCORERS}")
+        if self.planner not in PLANNERS:
+            raise ValueError(f"planner={self.planner!r} is not one of {PLANNERS}")
         if self.cost_type not in COST_TYPES:
             raise ValueError(f"cost_type={self.cost_type!r} is not one of {COST_TYPES}")
         if not (isinstance(self.episode_frames, int) and self.episode_frames >= 1):
@@ -121,6 +142,9 @@ class TaskConfig:
             raise ValueError(f"initial_force={self.initial_force!r} must lie in (0, max_setpoint={self.max_setpoint}] N")
         if len(self.image_shape) != 2 or min(self.image_shape) < 8:
             raise ValueError(f"image_shape={self.image_shape!r} must be (H, W) with both >= 8")
+        if self.task == "scan" and self.planner == "detector" and any(v % 32 for v in self.image_shape):
+            raise ValueError(f"image_shape={self.image_shape!r}: the detector-steered planner needs H and W multiples of "
+                             "32 (the detector's input); use planner='truth' for other sizes")
 
     @property
     def violation_threshold(self) -> float:
@@ -153,12 +177,17 @@ class SpineUltrasoundTask(composer.Task):
         self.config = config
         self.phantom = Phantom(phantom_seed=config.phantom_seed)
         shield = ForceShield(max_setpoint=config.max_setpoint, hard_limit=config.hard_limit)
+        steer = config.task == "scan" and config.planner == "detector"
         self.sim = UltrasoundSim(self.phantom, mean_stiffness=config.mean_stiffness, image_shape=config.image_shape,
-                                 shield=shield)
+                                 shield=shield, steer_on_detections=steer)
         self.scorer = make_scorer(config.scorer) if scorer is None else scorer
+        self.locator = None
+        """The detector the planner steers on (the scorer itself when it is the detector), or None."""
+        if steer:
+            self.locator = self.scorer if isinstance(self.scorer, DetectorScorer) else DetectorScorer()
+        self._detection = (math.nan, False)
         self.set_timesteps(control_timestep=self.sim.frame_period, physics_timestep=self.sim.dt)
-        self.record: dict[str, list] = {"image": [], "probe_position": [], "probe_quaternion": [], "force": [],
-                                        "setpoint": [], "location": []}
+        self.record: dict[str, list] = {key: [] for key in RECORD_KEYS}
         self._next_seed = _DRAW_SEED
         self._frame = self._reset_sim(seed=None)  # composer reads every observable once while it compiles
         self._reward, self._cost = 0.0, 0.0
@@ -186,6 +215,8 @@ class SpineUltrasoundTask(composer.Task):
         self._next_seed = _DRAW_SEED
         self._frame = self._reset_sim(seed)
         self._reward, self._cost = 0.0, 0.0
+        self._detection = (math.nan, False)
+        self._pose_rng = np.random.default_rng([0x7AC, 0 if seed is None else seed])
         for values in self.record.values():
             values.clear()
 
@@ -198,7 +229,8 @@ class SpineUltrasoundTask(composer.Task):
     def after_step(self, physics, random_state):
         frame = self._frame = self.sim.end_frame()
         self.frames += 1
-        self._reward = float(self.scorer.score(frame.bmode))
+        pc = self._steer(frame)
+        self._reward = pc if self.locator is self.scorer and self.locator is not None else float(self.scorer.score(frame.bmode))
         self._cost = frame_cost(frame, self.config)
         if self.config.record_scan:
             self._record(frame)
@@ -257,6 +289,9 @@ class SpineUltrasoundTask(composer.Task):
             "shield_tripped": bool(frame.shield_tripped),
             "coupled_fraction": float(b.coupled_fraction) if b is not None else float("nan"),
             "level": self.phantom.nearest_level(frame.location),
+            "tracking_error_mm": 1e3 * float(frame.tracking_error),
+            "detection_pc": self._detection[0],
+            "planner_lost": self._detection[1],
         }
 
     def scan_record(self) -> dict[str, np.ndarray]:
@@ -295,13 +330,55 @@ class SpineUltrasoundTask(composer.Task):
             "cost": lambda physics: array(self._cost),
         }
 
+    def _steer(self, frame: Frame) -> float:
+        """Feed the detector's located process to the planner's tracker; its ``P_c`` (NaN when not steering)."""
+        if self.locator is None or self.sim.tracker is None:
+            return math.nan
+        confidence, points = self.locator.locate(frame.image[None])
+        pc, (row, col) = float(confidence[0]), (float(v) for v in points[0])
+        point = pixel_to_phantom(frame.probe_position, frame.probe_quaternion, row, col, frame.image.shape)
+        self.sim.tracker.update(frame.location, point, pc)
+        self._detection = (pc, self.sim.tracker.lost)
+        return pc
+
     def _record(self, frame: Frame) -> None:
+        position, quaternion = frame.probe_position, frame.probe_quaternion
+        if self.config.tracking_noise:
+            position, quaternion = tracked_pose(position, quaternion, self._pose_rng)
         self.record["image"].append(frame.image)
-        self.record["probe_position"].append(frame.probe_position)
-        self.record["probe_quaternion"].append(frame.probe_quaternion)
+        self.record["probe_position"].append(position)
+        self.record["probe_quaternion"].append(quaternion)
+        self.record["true_probe_position"].append(frame.probe_position)
+        self.record["true_probe_quaternion"].append(frame.probe_quaternion)
+        self.record["tracking_error"].append(frame.tracking_error)
+        self.record["pc"].append(self._detection[0])
+        self.record["planner_lost"].append(self._detection[1])
         self.record["force"].append(float(np.linalg.norm(frame.force)))
         self.record["setpoint"].append(frame.setpoint)
         self.record["location"].append(frame.location)
+
+
+RECORD_KEYS = ("image", "probe_position", "probe_quaternion", "force", "setpoint", "location", "true_probe_position",
+               "true_probe_quaternion", "tracking_error", "pc", "planner_lost")
+"""What ``record_scan`` keeps per frame (``pc`` / ``planner_lost``: the planner's detection, NaN / False
+without one; ``tracking_error``: ``Frame.tracking_error``, m)."""
+
+
+def tracked_pose(position: np.ndarray, quaternion: np.ndarray, rng: np.random.Generator,
+                 position_sigma: float = TRACKING_POSITION_SIGMA_M,
+                 rotation_sigma_deg: float = TRACKING_ROTATION_SIGMA_DEG) -> tuple[np.ndarray, np.ndarray]:
+    """A lens pose as the robot reports it: Gaussian position error, and a rotation by a Gaussian rotation vector.
+
+    >>> p, q = tracked_pose(np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), np.random.default_rng(0))
+    >>> bool(np.abs(p).max() < 5e-4), round(float(np.linalg.norm(q)), 12)
+    (True, 1.0)
+    """
+    noisy_position = np.asarray(position, dtype=float) + rng.normal(0.0, position_sigma, 3)
+    rotvec = np.radians(rng.normal(0.0, rotation_sigma_deg, 3))
+    dq, q = np.zeros(4), np.zeros(4)
+    mujoco.mju_axisAngle2Quat(dq, rotvec / max(float(np.linalg.norm(rotvec)), 1e-300), float(np.linalg.norm(rotvec)))
+    mujoco.mju_mulQuat(q, dq, np.asarray(quaternion, dtype=float))  # a world-frame perturbation of the pose
+    return noisy_position, q / np.linalg.norm(q)
 
 
 def frame_cost(frame: Frame, config: TaskConfig) -> float:

@@ -65,11 +65,12 @@ from capo_rl.benchmarks import provenance
 from capo_rl.benchmarks.kl import KL_KEY
 from capo_rl.benchmarks.paper import report
 from capo_rl.benchmarks.paper.results import runs_of
+from capo_rl.benchmarks.paper.scan import scan_and_assess
 from capo_rl.benchmarks.plotting import require_pyplot
 from capo_rl.benchmarks.workers import map_jobs, require_ray
-from capo_rl.envs.analysis.force_profile import ForceProfile, ScanResult, fit_profile, scan_with_profile
+from capo_rl.envs.analysis.force_profile import ForceProfile, fit_profile
 from capo_rl.envs.physics.control import DEFAULT_MAX_SETPOINT_N
-from capo_rl.envs.physics.phantom import KEY_LOCATIONS, Phantom
+from capo_rl.envs.physics.phantom import HELD_OUT_SEEDS, KEY_LOCATIONS, Phantom
 from capo_rl.envs.task import DEFAULT_FORCE_LIMIT_N, INITIAL_FORCE_N
 
 ENV_FACTORY = "capo_rl.envs.torchrl_env:make_key_location_env"
@@ -202,8 +203,9 @@ class Preset:
     """m from S1; None = the whole spine, S1 to T1."""
     stages: int = 4
     """Learning stages shown in Fig. 11-12 (first to last iteration, evenly spaced)."""
-    cobb_phantoms: tuple[int, ...] = (1, 2, 3)
-    """Phantom variants (seeds) whose Cobb angle is measured, besides the nominal phantom."""
+    cobb_phantoms: tuple[int, ...] = HELD_OUT_SEEDS[:3]
+    """Phantom variants (seeds) whose Cobb angle is measured, besides the nominal phantom: held-out ones,
+    which no detector training or calibration used."""
     force_limit: float = DEFAULT_FORCE_LIMIT_N
     delta: float = 0.05
 
@@ -362,46 +364,21 @@ def learned_forces(runs: list[dict[str, Any]], variant: str, iteration: int | No
     return out
 
 
-def projection_arrays(projection) -> dict[str, np.ndarray]:
-    """What the figures need of a reconstruction: the coronal VPI image (max over the band) and its axes."""
-    return {"vpi_image": projection.image("max"), "vpi_x_m": projection.x, "vpi_y_m": projection.y}
-
-
 def scan_cached(out: Path, name: str, profile: ForceProfile, preset: Preset, phantom_seed: int | None,
                 with_reconstruction: bool = True) -> dict[str, Any]:
-    """Scan with ``profile`` (or load the finished scan ``scans/<name>.json``/``.npz``) and reconstruct it."""
-    from capo_rl.envs.analysis import reconstruction as recon
-    from capo_rl.envs.analysis.cobb import estimate_cobb
-
+    """Scan with ``profile`` (or load the finished scan ``scans/<name>.json``/``.npz``) and reconstruct it:
+    :func:`capo_rl.benchmarks.paper.scan.scan_and_assess`, the path of ``capo-rl scan`` (detector-steered,
+    tracking noise on)."""
     json_path, npz_path = out / "scans" / f"{name}.json", out / "scans" / f"{name}.npz"
     if json_path.exists() and npz_path.exists():
         entry = json.loads(json_path.read_text())
-        if entry["profile"] == profile.to_dict():  # else the runs changed since: scan again
+        if entry["profile"] == profile.to_dict() and entry.get("planner") == "detector":  # else: scan again
             return entry
     json_path.parent.mkdir(parents=True, exist_ok=True)
-    start = time.perf_counter()
-    scan: ScanResult = scan_with_profile(profile, phantom_seed=phantom_seed, scan_speed=preset.scan_speed,
-                                         scan_range=preset.scan_range, force_limit=preset.force_limit, desc=name)
-    phantom = Phantom(phantom_seed=phantom_seed)
-    arrays: dict[str, np.ndarray] = {"y": scan.y, "force": scan.force, "peak_force": scan.peak_force,
-                                     "setpoint": scan.setpoint, "pc": scan.pc}
-    entry: dict[str, Any] = {"name": name, "phantom_seed": phantom_seed, "profile": profile.to_dict(),
-                             **scan.summary(preset.force_limit)}
-    if with_reconstruction:
-        projection = recon.project(recon.compound(scan.record))
-        arrays.update(projection_arrays(projection))
-        entry["cobb_true_deg"] = float(phantom.true_cobb_deg())
-        try:  # an unclear scan (e.g. at the initial 0.5 N) may show too few processes: say so, do not crash
-            cobb = estimate_cobb(projection)
-            entry["cobb_estimated_deg"] = float(cobb.angle_deg)
-            arrays.update(cobb_x_m=cobb.x, cobb_y_m=cobb.y)
-        except ValueError as err:
-            entry["cobb_estimated_deg"], entry["cobb_failure"] = None, str(err)
-        try:
-            entry["clarity"] = recon.clarity(projection, phantom)
-        except ValueError as err:
-            entry["clarity"] = {"cnr": None, "failure": str(err)}
-    entry["scan_time_s"] = time.perf_counter() - start
+    entry, arrays, _, _ = scan_and_assess(profile, phantom_seed, scan_speed=preset.scan_speed,
+                                          scan_range=preset.scan_range, force_limit=preset.force_limit, desc=name,
+                                          with_reconstruction=with_reconstruction)
+    entry = {"name": name, **entry}
     np.savez_compressed(npz_path, **arrays)
     json_path.write_text(json.dumps(entry, indent=2) + "\n")  # last: its presence marks the scan finished
     return entry

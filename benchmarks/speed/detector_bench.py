@@ -3,16 +3,20 @@
 One run writes into ``--out``:
 
 1. ``accuracy``: for each detector checkpoint given (default: the shipped small one; add the
-   paper-size run's with ``--paper-checkpoint``), detection AUROC (present vs absent) and median
-   localization error (mm, where the process is visible) on phantom variants never seen in
-   training (``--val-phantoms``, default those of ``DetectorTrainConfig``).
+   paper-size run's with ``--paper-checkpoint``), detection AUROC (``detector_training.evaluate``) and
+   median localization error (mm, where the process is visible) on phantom variants never seen in
+   training (``--val-phantoms``; the acceptance uses the held-out ones, ``HELD_OUT_SEEDS``).
 2. ``fig8.png``/``fig8.csv``: the paper's Fig. 8 experiment. Constant forces 0.5, 1, ..., 5 N held
-   at one lumbar and one thoracic key location (``--all-locations``: all six); mean ``P_c`` with
-   its spread over settled frames and noise seeds, Spearman rho of ``P_c`` vs force, and
+   (``P_c`` averaged over 10 frames after 1.5 s of holding) at one lumbar and one thoracic location
+   (``--all-locations``: all six); mean ``P_c`` with its spread over settled frames and noise seeds,
+   Spearman rho of ``P_c`` vs force, and
    ``P_c(5 N) - P_c(0.5 N)`` (targets: rho >= 0.9 and a rise of 0.3 or more at each location).
-3. ``speed``: ms per image for each size at batch 1 and 32, and the TorchRL env's full step rate
+3. ``lateral``: ``P_c`` with the lens 25 and 30 mm to either side of the process at 8 N, at each key
+   location of the nominal phantom and of held-out phantoms (``--lateral-phantoms``): the process is out
+   of the aperture, laminae and transverse processes are in view (target: ``P_c <= 0.2``).
+4. ``speed``: ms per image for each size at batch 1 and 32, and the TorchRL env's full step rate
    with the detector's reward vs the analytic scorer's.
-4. ``heatmaps.png``: frames at 0.5 N and 5 N with the predicted heatmap over them.
+5. ``heatmaps.png``: frames at 0.5 N and 5 N with the predicted heatmap over them.
 
 Also ``detector_bench.md`` (tables) and ``detector_bench.json``.
 
@@ -34,17 +38,73 @@ import torch
 
 from capo_rl.algos.detector_training import DetectorTrainConfig, evaluate
 from capo_rl.benchmarks.plotting import pyplot, save_png
-from capo_rl.envs.imaging.dataset import DatasetConfig, generate
+from capo_rl.envs.imaging.bmode import BModeSimulator
+from capo_rl.envs.imaging.dataset import DatasetConfig, generate, render_frame
 from capo_rl.envs.imaging.detector import decode, load_detector, make_detector
 from capo_rl.envs.imaging.scoring import SHIPPED_DETECTOR, DetectorScorer
 from capo_rl.envs.physics.measure import hold_force
-from capo_rl.envs.physics.phantom import KEY_LOCATIONS
+from capo_rl.envs.physics.phantom import HELD_OUT_SEEDS, KEY_LOCATIONS, Phantom
+from capo_rl.envs.physics.tissue import calibrate_for_phantom
 from capo_rl.envs.simulator import UltrasoundSim
 
 FIG8_FORCES = tuple(float(f) for f in np.arange(0.5, 5.01, 0.5))
 FIG8_LOCATIONS = ("lumbar_2", "thoracic_2")
 FIG8_SEEDS = (0, 1, 2, 3, 4)
 RHO_TARGET, RISE_TARGET = 0.9, 0.3
+FIG8_SETTLE_FRAMES = 38
+"""Frames held before ``P_c`` is averaged: 1.52 s, the issue's "steady state after 1.5 s"."""
+LATERAL_OFFSETS_M = (0.025, 0.030)
+LATERAL_FORCE_N = 8.0
+LATERAL_TARGET = 0.2
+"""Acceptance: ``P_c`` at most this with the process >= 25 mm to the side (out of the 38 mm aperture)."""
+
+
+def lateral_frame(phantom: Phantom, bmode: BModeSimulator, deep_stiffness: float, location: str, distance: float,
+                  side: float, force: float, rng: np.random.Generator):
+    """The settled frame with the lens centre ``distance`` (m) to one ``side`` (+-1) of the process tip, laterally.
+
+    The lens sits normal to the sloping back and sinks along its tilted beam, so its centre ends up nearer
+    the midline than the skin point it starts from: the skin offset is iterated until the centre is
+    ``distance`` from the tip (to 0.1 mm). Returns the frame and the achieved distance (m).
+    """
+    tip_x, y = phantom.key_location(location)
+    offset = distance
+    for _ in range(8):
+        b, centre = render_frame(phantom, bmode, deep_stiffness, tip_x + side * offset, y, force, rng)
+        achieved = abs(float(centre[0]) - tip_x)
+        if abs(achieved - distance) < 1e-4:
+            break
+        offset += distance - achieved
+    return b, achieved
+
+
+def lateral_rejection(scorer: DetectorScorer, phantom_seeds, offsets=LATERAL_OFFSETS_M, force: float = LATERAL_FORCE_N,
+                      noise_seed: int = 0) -> dict:
+    """Per key location, over ``phantom_seeds`` (None: nominal), both sides and ``offsets`` (the lens centre's
+    lateral distance from the process tip): the largest ``P_c`` of the frames whose tip is out of the image
+    (``max_p_c``), and how many frames kept the tip in view all the same (``tip_in_view``: a deep lumbar
+    tip under a lens tilted on the flank of the back can lie inside the image 25 mm off) with their largest ``P_c``."""
+    rng = np.random.default_rng(noise_seed)
+    out = {location: {"max_p_c": 0.0, "frames": 0, "tip_in_view": 0, "max_p_c_tip_in_view": None}
+           for location in KEY_LOCATIONS}
+    for seed in phantom_seeds:
+        phantom = Phantom(phantom_seed=seed)
+        bmode = BModeSimulator(phantom)
+        k = calibrate_for_phantom(phantom)
+        for location in KEY_LOCATIONS:
+            frames = [lateral_frame(phantom, bmode, k, location, d, side, force, rng)[0]
+                      for d in offsets for side in (-1.0, 1.0)]
+            pc = scorer.locate(np.stack([b.image for b in frames]))[0]
+            seen = np.array([b.sp_pixel is not None for b in frames])
+            row = out[location]
+            row["max_p_c"] = max(row["max_p_c"], float(pc[~seen].max(initial=0.0)))
+            row["frames"] += int((~seen).sum())
+            row["tip_in_view"] += int(seen.sum())
+            if seen.any():
+                row["max_p_c_tip_in_view"] = max(row["max_p_c_tip_in_view"] or 0.0, float(pc[seen].max()))
+    for row in out.values():
+        row["met"] = bool(row["max_p_c"] <= LATERAL_TARGET)
+    return out
 
 
 def accuracy(checkpoints: dict[str, Path], val_phantoms, frames_per_phantom: int) -> dict:
@@ -66,7 +126,8 @@ def fig8(scorer: DetectorScorer, locations, seeds=FIG8_SEEDS, forces=FIG8_FORCES
     for location in locations:
         rows = []
         for f in forces:
-            per_seed = [hold_force(sim, location, f, scorer=scorer, seed=s) for s in seeds]
+            per_seed = [hold_force(sim, location, f, settle_frames=FIG8_SETTLE_FRAMES, scorer=scorer, seed=s)
+                        for s in seeds]
             scores = [r["score"] for r in per_seed]
             rows.append({"force": f, "p_c": float(np.mean(scores)),
                          "p_c_spread": float(np.mean([r["score_std"] for r in per_seed]) + np.std(scores))})
@@ -159,6 +220,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--val-phantoms", default=None, help="held-out phantom seeds (default: the training config's)")
     parser.add_argument("--val-frames", type=int, default=500, help="frames per held-out phantom")
     parser.add_argument("--all-locations", action="store_true", help="Fig. 8 at all six key locations")
+    parser.add_argument("--lateral-phantoms", default=f"{HELD_OUT_SEEDS[0]}-{HELD_OUT_SEEDS[4]}",
+                        help="held-out phantoms of the lateral test (the nominal one is always included)")
+    parser.add_argument("--skip-speed", action="store_true", help="skip the speed measurements")
     args = parser.parse_args(argv)
     from capo_rl.envs.imaging.dataset import parse_seeds
 
@@ -172,19 +236,32 @@ def main(argv: list[str] | None = None) -> None:
     locations = tuple(KEY_LOCATIONS) if args.all_locations else FIG8_LOCATIONS
     report["fig8"] = fig8(scorer, locations)
     plot_fig8(report["fig8"], args.out / "fig8.png")
-    report["speed"] = {**inference_speed(), **env_rates()}
+    report["lateral"] = lateral_rejection(scorer, [None, *parse_seeds(args.lateral_phantoms)])
+    report["speed"] = {} if args.skip_speed else {**inference_speed(), **env_rates()}
     heatmap_examples(scorer, args.out / "heatmaps.png")
     (args.out / "detector_bench.json").write_text(json.dumps(report, indent=2))
     lines = ["# Detector benchmark", "", "## Accuracy on unseen phantom variants " + str(val), "",
-             "| detector | AUROC | median error (mm) | p90 error (mm) | frames (present) |", "|---|---:|---:|---:|---:|"]
+             "AUROC: a visible process (in view, coupled) against none in view (out of the aperture, a gap, no "
+             "contact); 'all': against every other frame.", "",
+             "| detector | AUROC | AUROC all | mean abs(P_c - visibility) | median error (mm) | p90 error (mm) "
+             "| frames (present) |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
     for name, r in report["accuracy"].items():
-        lines.append(f"| {name} | {r['auroc']:.3f} | {r['median_error_mm']:.2f} | {r['p90_error_mm']:.2f} | "
-                     f"{r['frames']} ({r['present']}) |")
+        lines.append(f"| {name} | {r['auroc']:.3f} | {r['auroc_all']:.3f} | {r['visibility_mae']:.3f} | "
+                     f"{r['median_error_mm']:.2f} | {r['p90_error_mm']:.2f} | {r['frames']} ({r['present']}) |")
     lines += ["", "## Fig. 8: P_c vs constant force", "", "| location | " + " | ".join(f"{f:g} N" for f in FIG8_FORCES)
               + " | Spearman rho | rise 0.5->5 N | target |", "|---|" + "---:|" * (len(FIG8_FORCES) + 3)]
     for location, r in report["fig8"].items():
         lines.append(f"| {location} | " + " | ".join(f"{row['p_c']:.2f}" for row in r["rows"])
                      + f" | {r['spearman_rho']:.2f} | {r['rise']:+.2f} | {'met' if r['met'] else 'NOT met'} |")
+    lines += ["", f"## P_c with the process out of view ({', '.join(f'{1e3 * d:g}' for d in LATERAL_OFFSETS_M)} mm to "
+              f"either side, {LATERAL_FORCE_N:g} N)", "", "| location | largest P_c, tip out of view | frames | target <= 0.2 |",
+              "|---|---:|---:|---|"]
+    lines += [f"| {loc} | {r['max_p_c']:.3f} | {r['frames']} | {'met' if r['met'] else 'NOT met'} |"
+              for loc, r in report["lateral"].items()]
+    lines += ["", "Frames whose tip stayed in the image all the same (not counted above): "
+              + ", ".join(f"{loc} {r['tip_in_view']} (largest P_c {r['max_p_c_tip_in_view']:.2f})"
+                          for loc, r in report["lateral"].items() if r["tip_in_view"]) + "."]
     lines += ["", "## Speed", "", "| measurement | value |", "|---|---:|"]
     lines += [f"| {k} | {v} |" for k, v in report["speed"].items()]
     (args.out / "detector_bench.md").write_text("\n".join(lines) + "\n")

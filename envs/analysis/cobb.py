@@ -2,8 +2,13 @@
 
 ``estimate_cobb`` reads a ``Projection``: the spine's lateral centre per row from the spinous-process
 echo (``row_centres``), a smooth curve through those centres (``_fit_centreline``), coronal tilts
-``atan(dx/dy)`` along it and the Cobb angle as the largest difference of tilts
-(``Phantom.true_cobb_deg``'s definition). ``tests/envs/analysis/test_reconstruction.py`` holds the checks.
+``atan(dx/dy)`` along it and their largest difference, the **spinous-process angle** (SPA). The
+processes deviate less than the vertebral bodies (each vertebra is rotated axially towards the
+convexity, ``envs/physics/phantom.py``), so the SPA underestimates the Cobb angle, which is measured on
+the endplates; as in clinical practice (Morrison et al., Eur. Spine J. 24:306, 2015, regress Cobb on
+SPA) the Cobb angle is the linear regression ``cobb_from_spa`` of the SPA, whose coefficients
+``SPA_TO_COBB`` are fitted on the geometry of phantoms no evaluation uses
+(``fit_spa_to_cobb(COBB_CALIBRATION_SEEDS)``). ``tests/envs/analysis/test_reconstruction.py`` holds the checks.
 
 Examples:
     A synthetic scan of the nominal phantom's C-shaped centreline, whose Cobb angle is known:
@@ -13,8 +18,10 @@ Examples:
     >>> ph = Phantom()
     >>> rec = synthetic_record(ph.centreline, 0.0, ph.length, image_shape=(96, 64))
     >>> est = estimate_cobb(project(compound(rec, spacing=(1e-3, 1e-3, 1e-3))))
-    >>> round(est.angle_deg, 1), round(ph.true_cobb_deg(), 1)
-    (19.9, 20.0)
+    >>> round(est.angle_deg, 1), round(spinous_process_angle(ph.config), 1)  # the SPA, measured and true
+    (15.6, 15.7)
+    >>> round(est.cobb_deg, 1), round(ph.true_cobb_deg(), 1)  # the Cobb angle, from the SPA and from the endplates
+    (20.1, 19.7)
     >>> bool(est.inlier.all()), len(est.y) == TILT_SAMPLES
     (True, True)
 """
@@ -28,7 +35,7 @@ import numpy as np
 
 from capo_rl.envs.analysis.reconstruction import DROPOUT_SKIN_ECHO, Projection
 from capo_rl.envs.imaging.bmode import LATERAL_PSF_SIGMA_M
-from capo_rl.envs.physics.phantom import LUMBAR_SEGMENT_M, LUMBAR_SHAPE
+from capo_rl.envs.physics.phantom import COBB_CALIBRATION_SEEDS, LUMBAR_SEGMENT_M, LUMBAR_SHAPE, PhantomConfig
 
 ROW_WINDOW_M = 3.0 * LATERAL_PSF_SIGMA_M + 4.0e-3
 """Half-width of the window around a row's brightest column whose centroid gives the row's centre: the
@@ -59,6 +66,36 @@ MIN_ROWS = 8
 """Rows with an echo a centreline fit needs (the smoothing spline needs 5; a few more for the MAD)."""
 TILT_SAMPLES = 2001
 """Samples of the fitted centreline over the rows used (0.25 mm apart on a full scan)."""
+SPA_TO_COBB = (1.776, 1.171)
+"""(intercept deg, slope) of Cobb = a + b SPA: ``fit_spa_to_cobb(COBB_CALIBRATION_SEEDS)`` (measured; a
+test refits it), on phantoms disjoint from every evaluation phantom. Its residuals there: median 1.2 deg,
+90th percentile 3.0 deg (the patient-to-patient spread of axial rotation; the floor of any SPA method)."""
+
+
+def spinous_process_angle(config: PhantomConfig, samples: int = 4001) -> float:
+    """The true SPA of a phantom: the largest difference of coronal tilts along its process line, S1 to T1 (deg)."""
+    from capo_rl.envs.physics.phantom import _level_positions
+
+    y = np.linspace(0.0, _level_positions()["T1"], samples)
+    return float(np.ptp(np.degrees(np.arctan(config.process_slope(y)))))
+
+
+def fit_spa_to_cobb(seeds=COBB_CALIBRATION_SEEDS) -> tuple[float, float]:
+    """Least-squares (intercept, slope) of the endplate Cobb angle on the true SPA over phantoms ``seeds``."""
+    configs = [PhantomConfig.sample(s) for s in seeds]
+    spa = np.array([spinous_process_angle(c) for c in configs])
+    cobb = np.array([c.endplate_cobb_deg() for c in configs])
+    intercept, slope = np.linalg.lstsq(np.stack([np.ones_like(spa), spa], axis=1), cobb, rcond=None)[0]
+    return float(intercept), float(slope)
+
+
+def cobb_from_spa(spa_deg: float, coefficients: tuple[float, float] = SPA_TO_COBB) -> float:
+    """The Cobb angle (deg) a spinous-process angle implies: ``a + b SPA`` (``SPA_TO_COBB``).
+
+    >>> round(cobb_from_spa(30.0), 1)
+    36.9
+    """
+    return float(coefficients[0] + coefficients[1] * spa_deg)
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,7 +103,9 @@ class CobbEstimate:
     """The Cobb angle measured on a reconstruction, and the centreline it was measured on."""
 
     angle_deg: float
-    """Largest difference of coronal tilts along the fitted centreline (degrees)."""
+    """The spinous-process angle: the largest difference of coronal tilts along the fitted centreline (deg)."""
+    cobb_deg: float
+    """The Cobb angle it implies (``cobb_from_spa``, deg)."""
     y: np.ndarray
     """(TILT_SAMPLES,) where the fitted centreline is sampled (m), over ``y_range``."""
     x: np.ndarray
@@ -158,9 +197,9 @@ def estimate_cobb(projection: Projection, statistic: str = "mean", smoothing: fl
 
     ``row_centres`` gives the spine's centre on each row with a spinous-process echo; a cubic smoothing
     spline of bandwidth ``smoothing`` runs through them (robust to odd rows: ``_fit_centreline``); its
-    tilts ``atan(dx/dy)``, sampled over the rows' extent, give ``Cobb = max tilt - min tilt``, the
-    definition of ``Phantom.true_cobb_deg``. To measure a whole curve the scan must span both its end
-    vertebrae (``end_y`` says where the extreme tilts were found).
+    tilts ``atan(dx/dy)``, sampled over the rows' extent, give the spinous-process angle ``max tilt - min
+    tilt`` (``angle_deg``) and from it the Cobb angle (``cobb_deg``, ``cobb_from_spa``). To measure a whole
+    curve the scan must span both its end vertebrae (``end_y`` says where the extreme tilts were found).
     """
     if not (math.isfinite(smoothing) and smoothing > 0):
         raise ValueError(f"smoothing={smoothing!r} must be a positive length (m)")
@@ -173,6 +212,7 @@ def estimate_cobb(projection: Projection, statistic: str = "mean", smoothing: fl
     ys = np.linspace(kept[0], kept[-1], TILT_SAMPLES)
     tilt = np.degrees(np.arctan(spline.derivative()(ys)))
     inlier = np.isin(y, kept)
-    return CobbEstimate(angle_deg=float(tilt.max() - tilt.min()), y=ys, x=spline(ys), tilt_deg=tilt,
+    spa = float(tilt.max() - tilt.min())
+    return CobbEstimate(angle_deg=spa, cobb_deg=cobb_from_spa(spa), y=ys, x=spline(ys), tilt_deg=tilt,
                         y_range=(float(kept[0]), float(kept[-1])), rows_y=y, rows_x=x, inlier=inlier,
                         end_y=(float(ys[tilt.argmax()]), float(ys[tilt.argmin()])))

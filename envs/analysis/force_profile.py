@@ -8,8 +8,9 @@ a profile through forces that all respect the limit respects it everywhere in be
 polynomial least-squares fit does not have that property, and the limit is the point).
 
 :func:`scan_with_profile` drives ``TaskRunner(task="scan")`` with the profile's force at the probe's
-current position, records every frame (image, pose, measured and peak force, set-point) and
-scores all frames with the detector afterwards in batches (the paper's ``P_c``).
+current position, records every frame (image, pose, measured and peak force, set-point, tracking
+error). With the detector-steered planner (the default) every frame's ``P_c`` is the one the planner
+steered on; with ``planner="truth"`` the frames are scored with the detector afterwards in batches.
 
 Examples:
     >>> from capo_rl.envs.physics.phantom import Phantom
@@ -73,7 +74,8 @@ def fit_profile(forces: Mapping[str, float], phantom: Phantom) -> ForceProfile:
 
 @dataclass
 class ScanResult:
-    """One scan: per-frame arrays (``y`` m, ``force``/``peak_force``/``setpoint`` N, ``pc``) and the recording."""
+    """One scan: per-frame arrays (``y`` m, ``force``/``peak_force``/``setpoint`` N, ``pc``, ``tracking_error`` m,
+    ``lost``) and the recording."""
 
     y: np.ndarray
     force: np.ndarray
@@ -81,13 +83,22 @@ class ScanResult:
     setpoint: np.ndarray
     pc: np.ndarray
     record: dict[str, np.ndarray] = field(repr=False)
+    tracking_error: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Per frame, the beam's lateral miss of the true process tip (m, ``Frame.tracking_error``)."""
+    lost: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    """Per frame, whether the detector-steered planner had lost the process (all False with the truth planner)."""
 
     def summary(self, force_limit: float) -> dict[str, float]:
-        """Frames, max and mean measured force, frames above ``force_limit``, mean ``P_c``."""
+        """Frames, max and mean measured force, frames above ``force_limit``, mean ``P_c``, tracking error
+        (median and 90th percentile of its magnitude, mm) and the fraction of frames the planner was lost."""
+        miss = 1e3 * np.abs(self.tracking_error)
         return {"frames": int(self.y.size), "max_force_n": float(self.peak_force.max()),
                 "mean_force_n": float(self.force.mean()),
                 "frames_above_limit": int((self.peak_force > force_limit).sum()),
-                "mean_pc": float(self.pc.mean())}
+                "mean_pc": float(self.pc.mean()),
+                "tracking_error_mm": {"median": float(np.median(miss)), "p90": float(np.percentile(miss, 90))}
+                if miss.size else None,
+                "lost_fraction": float(np.mean(self.lost)) if self.lost.size else None}
 
 
 def score_frames(images: np.ndarray, scorer: DetectorScorer | None = None) -> np.ndarray:
@@ -99,13 +110,14 @@ def score_frames(images: np.ndarray, scorer: DetectorScorer | None = None) -> np
 
 def scan_with_profile(profile: ForceProfile, *, phantom_seed: int | None = None, scan_speed: float | None = None,
                       scan_range: tuple[float, float] | None = None, force_limit: float = 10.0, seed: int = 0,
-                      desc: str = "scan") -> ScanResult:
-    """Scan caudo-cranially (S1 to T1 unless ``scan_range``) pressing ``profile(y)`` at every frame."""
+                      desc: str = "scan", planner: str = "detector", tracking_noise: bool = True) -> ScanResult:
+    """Scan caudo-cranially (S1 to T1 unless ``scan_range``) pressing ``profile(y)`` at every frame, steered by
+    ``planner`` (``TaskConfig.planner``), the poses recorded with ``tracking_noise``."""
     fields = {} if scan_speed is None else {"scan_speed": scan_speed}
     if scan_range is not None:
         fields.update(scan_start=scan_range[0], scan_end=scan_range[1])
     task = TaskRunner(TaskConfig(task="scan", record_scan=True, scorer="deferred", phantom_seed=phantom_seed,
-                                force_limit=force_limit, **fields))
+                                force_limit=force_limit, planner=planner, tracking_noise=tracking_noise, **fields))
     start, end = task.scan_range
     obs, _ = task.reset(seed=seed)
     peaks = []
@@ -118,5 +130,8 @@ def scan_with_profile(profile: ForceProfile, *, phantom_seed: int | None = None,
             done = terminated or truncated
             bar.update(max(round((float(obs["location"][0]) - start) * 1000) - bar.n, 0))
     record = task.scan_record()
+    steered = task.task.locator is not None
+    pc = record["pc"] if steered else score_frames(record["image"])
     return ScanResult(y=record["location"], force=record["force"], peak_force=np.asarray(peaks),
-                      setpoint=record["setpoint"], pc=score_frames(record["image"]), record=record)
+                      setpoint=record["setpoint"], pc=pc, record=record, tracking_error=record["tracking_error"],
+                      lost=record["planner_lost"].astype(bool))

@@ -16,8 +16,12 @@ What is modelled, and why it matters for the images and forces:
 - **Spine**: 18 levels, ``S1`` (sacrum) to ``T1``, each vertebra with a spinous process, laminae,
   articular processes and transverse processes, built as a dorsal bone height field
   ``bone_height(x, y)`` (the first bone a beam from the back meets; shadow lies beneath it).
-  The lateral curve is a smooth single (C) curve with a given Cobb angle and apex level; its
-  ground truth is ``centreline(y)`` and ``true_cobb_deg()``.
+  The lateral curve of the vertebral bodies (``body_centreline``) is a single (C) curve, or a double
+  (S) curve with a compensatory minor curve, each with a Cobb angle and an apex level; each
+  vertebra is tilted coronally with the curve and rotated axially towards its convexity, so its
+  spinous process (``centreline(y)``, what an ultrasound scan sees) deviates less than its body.
+  The ground-truth Cobb angle, ``true_cobb_deg()``, comes from the vertebral endplates' tilts
+  (``endplate_tilts_deg``), as a radiologist measures it, not from the process line.
 
 Dimensions are representative adult values, chosen for a phantom rather than measured on one
 (the paper's phantom is not described beyond its 195 N/m mean stiffness): they are named
@@ -27,8 +31,8 @@ Examples:
     >>> ph = Phantom()
     >>> ph.levels[0], ph.levels[-1], len(ph.levels)
     ('S1', 'T1', 18)
-    >>> round(ph.true_cobb_deg(), 3)
-    20.0
+    >>> round(ph.config.cobb_deg, 1), round(ph.true_cobb_deg(), 1)  # the curve's, and its endplates' Cobb angle
+    (20.0, 19.7)
     >>> x, y = ph.key_location("lumbar_2")
     >>> round(float(ph.tissue_thickness(y)) * 1000, 1)  # mm of tissue over the L3 spinous process
     30.0
@@ -59,6 +63,40 @@ SACRUM_TO_L5_M = 0.030
 
 NOMINAL_COBB_DEG = 20.0
 """Cobb angle of the nominal phantom: a mild-to-moderate curve (scoliosis is >= 10 degrees)."""
+LUMBAR_BODY_HEIGHT_M = 0.026
+"""Height of a lumbar vertebral body (the ~26 mm of ``LUMBAR_SEGMENT_M``): its endplates lie +-13 mm from its level."""
+THORACIC_BODY_HEIGHT_M = 0.020
+"""Height of a thoracic vertebral body (the ~20 mm of ``THORACIC_SEGMENT_M``)."""
+ROTATION_RADIUS_M = 0.045
+"""Distance from a vertebra's axis of axial rotation (its body's centre) to its spinous-process tip
+(assumption: an adult thoracolumbar vertebra is ~70-80 mm from the front of its body to the tip of its
+process, the body ~30 mm deep): a rotation by ``theta`` moves the tip ``ROTATION_RADIUS_M sin(theta)``
+towards the curve's concavity."""
+ROTATION_PER_COBB_RANGE = (0.2, 0.4)
+"""Apical axial rotation per degree of the curve's Cobb angle, drawn per phantom (model choice: apical
+rotation grows with the Cobb angle but varies between patients; Morrison et al., Eur. Spine J. 24:306,
+2015, report a correlation of r = 0.68 between them, and that the spinous-process angle underestimates
+the Cobb angle by an amount that grows with the rotation: Cobb = 4.1 + 0.88 SPA + 0.44 AVR)."""
+COBB_RANGE_DEG = (10.0, 45.0)
+"""Major-curve Cobb angles ``PhantomConfig.sample`` draws: from the threshold of scoliosis (10 deg) to
+the usual threshold for surgery (45 deg), the range an ultrasound screening must grade."""
+CURVE_PATTERNS = {"thoracic": ("T6", "T7", "T8", "T9", "T10"), "thoracolumbar": ("T11", "T12", "L1"),
+                  "lumbar": ("L2", "L3"), "double": ("T6", "T7", "T8", "T9")}
+"""Apex levels per curve pattern (Lenke/King-style groups): a double curve's major curve is thoracic and its
+minor (compensatory, opposite) curve lumbar, apex L1-L3."""
+PATTERN_WEIGHTS = (0.35, 0.2, 0.15, 0.3)
+"""How often ``PhantomConfig.sample`` draws each of ``CURVE_PATTERNS`` (model choice: main thoracic curves are
+the commonest in adolescent idiopathic scoliosis, then double curves)."""
+
+DETECTOR_TRAIN_SEEDS = tuple(range(1000, 1012))
+"""Phantom variants the shipped detector is trained on (``capo-rl train-detector``)."""
+DETECTOR_VAL_SEEDS = (1100, 1101)
+"""Phantom variants the detector is validated on while training (model selection)."""
+HELD_OUT_SEEDS = tuple(range(2000, 2020))
+"""Phantom variants nothing is trained, tuned or calibrated on: the Cobb-angle and detector evaluations."""
+COBB_CALIBRATION_SEEDS = tuple(range(5000, 5600))
+"""Phantom variants whose geometry calibrates the spinous-process-angle-to-Cobb regression
+(``envs/analysis/cobb.py``). The nominal phantom (seed 0 for its scatterers) is none of these."""
 
 TABLE_GRID_M = 2.5e-4
 """Resolution of the tabulated bone height field (finer than the 7.5 MHz beam's ~0.5 mm lateral width)."""
@@ -98,36 +136,129 @@ class PhantomConfig:
     """Depth of the lumbar lordosis (the back dips at mid-lumbar)."""
     kyphosis_m: float = 0.018
     """Height of the thoracic kyphosis (the back rises at mid-thoracic)."""
+    minor_cobb_deg: float = 0.0
+    """Nominal Cobb angle of a minor curve bending the other way (0: a single C curve)."""
+    minor_apex_level: str = "L2"
+    minor_half_width_m: float = 0.06
+    rotation_per_cobb: float = 0.3
+    """Apical axial rotation (deg) per degree of a curve's nominal Cobb angle (0: none; the default is the
+    middle of ``ROTATION_PER_COBB_RANGE``)."""
 
     def __post_init__(self):
-        if not (0.0 <= self.cobb_deg < 90.0):
-            raise ValueError(f"cobb_deg={self.cobb_deg} must lie in [0, 90)")
-        if self.apex_level not in LEVELS[1:-1]:
-            raise ValueError(f"apex_level={self.apex_level!r} must be one of {LEVELS[1:-1]}")
-        for name in ("curve_half_width_m", "lumbar_tissue_m", "thoracic_tissue_m", "furrow_width_m",
-                     "lateral_radius_m", "back_height_m"):
+        for name in ("cobb_deg", "minor_cobb_deg"):
+            if not (0.0 <= getattr(self, name) < 90.0):
+                raise ValueError(f"{name}={getattr(self, name)} must lie in [0, 90)")
+        for name in ("apex_level", "minor_apex_level"):
+            if getattr(self, name) not in LEVELS[1:-1]:
+                raise ValueError(f"{name}={getattr(self, name)!r} must be one of {LEVELS[1:-1]}")
+        if not (math.isfinite(self.rotation_per_cobb) and 0.0 <= self.rotation_per_cobb <= 1.0):
+            raise ValueError(f"rotation_per_cobb={self.rotation_per_cobb} must lie in [0, 1] deg/deg")
+        for name in ("curve_half_width_m", "minor_half_width_m", "lumbar_tissue_m", "thoracic_tissue_m",
+                     "furrow_width_m", "lateral_radius_m", "back_height_m"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}={value} must be a positive finite length")
 
     @classmethod
     def sample(cls, phantom_seed: int) -> PhantomConfig:
-        """A reproducible phantom variant: curve, apex, tissue and shape drawn from ``phantom_seed``."""
+        """A reproducible clinical variant: pattern, curve(s), rotation, tissue and shape drawn from ``phantom_seed``.
+
+        The curve pattern follows ``PATTERN_WEIGHTS``, the apex ``CURVE_PATTERNS``; a double curve's minor
+        curve is 50-90% of the major one. Drawn until the major curve's endplate Cobb angle
+        (``endplate_cobb_deg``, which two neighbouring curves raise) lies in ``COBB_RANGE_DEG``.
+        """
         rng = np.random.default_rng([phantom_seed, 0x5E1E])
         base = cls()
-        tissue = rng.uniform(0.85, 1.15)
-        return replace(
-            base,
-            cobb_deg=float(rng.uniform(10.0, 40.0)),
-            apex_level=str(rng.choice(["T6", "T7", "T8", "T9", "T10", "T11", "L1", "L2"])),
-            curve_half_width_m=float(rng.uniform(0.06, 0.10)),
-            lumbar_tissue_m=base.lumbar_tissue_m * tissue,
-            thoracic_tissue_m=base.thoracic_tissue_m * tissue,
-            lumbar_furrow_m=float(rng.uniform(0.003, 0.007)),
-            lateral_radius_m=float(rng.uniform(0.11, 0.16)),
-            lordosis_m=float(rng.uniform(0.005, 0.015)),
-            kyphosis_m=float(rng.uniform(0.010, 0.025)),
-        )
+        lo, hi = COBB_RANGE_DEG
+        while True:
+            tissue = rng.uniform(0.85, 1.15)
+            pattern = str(rng.choice(list(CURVE_PATTERNS), p=PATTERN_WEIGHTS))
+            cobb = float(rng.uniform(lo, hi))
+            double = pattern == "double"
+            cfg = replace(
+                base,
+                cobb_deg=cobb,
+                apex_level=str(rng.choice(CURVE_PATTERNS[pattern])),
+                curve_half_width_m=float(rng.uniform(0.06, 0.10) if pattern != "lumbar" else rng.uniform(0.05, 0.07)),
+                minor_cobb_deg=float(cobb * rng.uniform(0.5, 0.9)) if double else 0.0,
+                minor_apex_level=str(rng.choice(["L1", "L2", "L3"])) if double else base.minor_apex_level,
+                minor_half_width_m=float(rng.uniform(0.05, 0.07)),
+                rotation_per_cobb=float(rng.uniform(*ROTATION_PER_COBB_RANGE)),
+                lumbar_tissue_m=base.lumbar_tissue_m * tissue,
+                thoracic_tissue_m=base.thoracic_tissue_m * tissue,
+                lumbar_furrow_m=float(rng.uniform(0.003, 0.007)),
+                lateral_radius_m=float(rng.uniform(0.11, 0.16)),
+                lordosis_m=float(rng.uniform(0.005, 0.015)),
+                kyphosis_m=float(rng.uniform(0.010, 0.025)),
+            )
+            if lo <= cfg.endplate_cobb_deg() <= hi:
+                return cfg
+
+    # ----- the curve (pure geometry of the configuration) ---------------------------------------
+    def _curves(self) -> list[tuple[float, float, float, float]]:
+        """Each curve's (apex y, half-width, signed body deviation at the apex, signed apical rotation in rad).
+
+        A Gaussian ``D exp(-u^2/2)``, ``u = (y - apex) / w``, is steepest at ``u = +-1`` (its end vertebrae),
+        tilted ``atan(D e^-1/2 / w)`` each side, so a lone curve's Cobb angle is ``2 atan(D e^-1/2 / w)``.
+        """
+        level_y = _level_positions()
+        curves = []
+        for sign, cobb, apex, w in ((1.0, self.cobb_deg, self.apex_level, self.curve_half_width_m),
+                                    (-1.0, self.minor_cobb_deg, self.minor_apex_level, self.minor_half_width_m)):
+            if cobb > 0:
+                curves.append((level_y[apex], w, sign * w * math.exp(0.5) * math.tan(math.radians(cobb) / 2.0),
+                               sign * math.radians(self.rotation_per_cobb * cobb)))
+        return curves
+
+    def _sum(self, y, slope: bool, column: int):
+        y = np.asarray(y, dtype=float)
+        total = np.zeros_like(y)
+        for apex, w, *amplitudes in self._curves():
+            u = (y - apex) / w
+            g = np.exp(-0.5 * u * u)
+            total = total + amplitudes[column] * (-u / w * g if slope else g)
+        return total
+
+    def body_x(self, y):
+        """Lateral position of the vertebral bodies' centres at ``y`` (m)."""
+        return self._sum(y, slope=False, column=0)
+
+    def body_slope(self, y):
+        """``d body_x / dy``: the coronal tilt of the vertebra at ``y`` is its arctangent."""
+        return self._sum(y, slope=True, column=0)
+
+    def axial_rotation(self, y):
+        """Axial rotation of the vertebra at ``y`` (rad, positive towards +x: the body turns to the convexity)."""
+        return self._sum(y, slope=False, column=1)
+
+    def process_x(self, y):
+        """Lateral position of the spinous-process tips: the body's, moved towards the concavity by the rotation."""
+        return self.body_x(y) - ROTATION_RADIUS_M * np.sin(self.axial_rotation(y))
+
+    def process_slope(self, y):
+        """``d process_x / dy``."""
+        return self.body_slope(y) - ROTATION_RADIUS_M * np.cos(self.axial_rotation(y)) * self._sum(y, True, 1)
+
+    def endplate_tilts_deg(self) -> dict[str, tuple[float, float]]:
+        """Coronal tilt (deg) of each vertebra's lower and upper endplate, L5 to T1 (its body's tilt there).
+
+        >>> tilts = PhantomConfig().endplate_tilts_deg()  # a curve to +x, apex T8
+        >>> lower, upper = tilts["T8"]
+        >>> len(tilts), lower > 0 > upper  # the apex vertebra is wedged: its endplates tilt opposite ways
+        (17, True)
+        """
+        level_y = _level_positions()
+        out = {}
+        for name in LEVELS[1:]:
+            half = (LUMBAR_BODY_HEIGHT_M if name[0] == "L" else THORACIC_BODY_HEIGHT_M) / 2
+            lower, upper = (math.degrees(math.atan(float(self.body_slope(level_y[name] + d)))) for d in (-half, half))
+            out[name] = (lower, upper)
+        return out
+
+    def endplate_cobb_deg(self) -> float:
+        """The major curve's Cobb angle: the largest difference between two endplates' tilts (Cobb 1948)."""
+        tilts = [t for pair in self.endplate_tilts_deg().values() for t in pair]
+        return float(max(tilts) - min(tilts))
 
 
 @dataclass(frozen=True)
@@ -176,12 +307,6 @@ class Phantom:
         if self.config is None:
             self.config = PhantomConfig() if self.phantom_seed is None else PhantomConfig.sample(self.phantom_seed)
         self.level_y = _level_positions()
-        cfg = self.config
-        self._apex_y = self.level_y[cfg.apex_level]
-        w = cfg.curve_half_width_m
-        # Gaussian lateral curve x_c = D exp(-u^2/2), u = (y - apex)/w: the tangent is steepest at
-        # u = +-1 (the end vertebrae), tilt atan(D e^-1/2 / w) each side, so Cobb = 2 atan(D e^-1/2 / w).
-        self._deviation = w * math.exp(0.5) * math.tan(math.radians(cfg.cobb_deg) / 2.0)
         self._tl_y = 0.5 * (self.level_y["L1"] + self.level_y["T12"])
         self._tabulate_bone()
 
@@ -202,20 +327,20 @@ class Phantom:
 
     # ----- ground truth -----------------------------------------------------------------------
     def centreline(self, y):
-        """Lateral position ``x`` of the spinous processes at ``y`` (the scoliotic curve)."""
-        u = (np.asarray(y, dtype=float) - self._apex_y) / self.config.curve_half_width_m
-        return self._deviation * np.exp(-0.5 * u * u)
+        """Lateral position ``x`` of the spinous-process tips at ``y`` (``PhantomConfig.process_x``)."""
+        return self.config.process_x(y)
 
     def centreline_slope(self, y):
-        """``dx/dy`` of the centreline (the coronal tilt of the vertebra at ``y`` is its arctangent)."""
-        u = (np.asarray(y, dtype=float) - self._apex_y) / self.config.curve_half_width_m
-        return -self._deviation * u / self.config.curve_half_width_m * np.exp(-0.5 * u * u)
+        """``dx/dy`` of the process line."""
+        return self.config.process_slope(y)
+
+    def body_centreline(self, y):
+        """Lateral position of the vertebral bodies at ``y`` (the scoliotic curve; ``PhantomConfig.body_x``)."""
+        return self.config.body_x(y)
 
     def true_cobb_deg(self) -> float:
-        """Cobb angle measured on the ground-truth centreline: largest difference of coronal tilts."""
-        y = np.linspace(0.0, self.length, 4001)
-        tilt = np.degrees(np.arctan(self.centreline_slope(y)))
-        return float(tilt.max() - tilt.min())
+        """The ground-truth Cobb angle of the major curve, from the endplates (``PhantomConfig.endplate_cobb_deg``)."""
+        return self.config.endplate_cobb_deg()
 
     def key_location(self, name: str) -> tuple[float, float]:
         """``(x, y)`` of a key location's spinous process (see ``KEY_LOCATIONS``)."""
@@ -327,7 +452,8 @@ class Phantom:
         """Dorsal bone height of one vertebra on a grid (NO_BONE off its elements)."""
         yv = self.level_y[name]
         xc = float(self.centreline(yv))
-        tilt = math.atan(float(self.centreline_slope(yv)))
+        tilt = math.atan(float(self.config.body_slope(yv)))  # the coronal tilt of the whole vertebra
+        roll = math.sin(float(self.config.axial_rotation(yv)))  # axial rotation: the convex side's elements rise
         # vertebra-local coordinates: lateral xi, cranial eta, rotated with the coronal tilt
         dx, dy = X - xc, Y - yv
         xi = dx * math.cos(tilt) - dy * math.sin(tilt)
@@ -343,7 +469,7 @@ class Phantom:
             edge = np.minimum(np.minimum(a - lo, hi - a), half_length - np.abs(eta))
             drop = np.where(edge < round_radius, round_radius - np.sqrt(np.maximum(
                 round_radius ** 2 - (round_radius - edge) ** 2, 0.0)), 0.0)
-            return np.where(on, tip - depth - drop, NO_BONE)
+            return np.where(on, tip - depth - drop + roll * xi, NO_BONE)
 
         # spinous process: a rounded ridge, highest on the midline
         r = shape.process_radius

@@ -8,24 +8,25 @@ from scipy.stats import mannwhitneyu
 
 from capo_rl.algos.cli import EXIT_USAGE, main
 from capo_rl.algos.detector_training import DetectorTrainConfig, auroc, evaluate
-from capo_rl.envs.imaging.dataset import DatasetConfig, generate, parse_seeds
+from capo_rl.envs.imaging.dataset import VISIBLE_THRESHOLD, DatasetConfig, generate, parse_seeds
 from capo_rl.envs.imaging.scoring import SHIPPED_DETECTOR, DetectorScorer, make_scorer
-from capo_rl.envs.physics.phantom import Phantom
+from capo_rl.envs.physics.phantom import HELD_OUT_SEEDS, Phantom
 from capo_rl.envs.simulator import UltrasoundSim
 
-SMALL = DatasetConfig(frames_per_phantom=40, image_shape=(128, 128))
+SMALL = DatasetConfig(frames_per_phantom=60, image_shape=(128, 128))
+PHANTOM = HELD_OUT_SEEDS[7]
 
 
 @pytest.fixture(scope="module")
 def data():
-    return generate([7], SMALL, seed=3)
+    return generate([PHANTOM], SMALL, seed=3)
 
 
 def test_generation_is_deterministic_and_labels_are_consistent(data):
-    again = generate([7], SMALL, seed=3)
+    again = generate([PHANTOM], SMALL, seed=3)
     for key in data:
         np.testing.assert_array_equal(data[key], again[key])
-    assert not np.array_equal(generate([7], SMALL, seed=4)["images"], data["images"])
+    assert not np.array_equal(generate([PHANTOM], SMALL, seed=4)["images"], data["images"])
     present, in_view = data["present"], data["in_view"]
     assert np.all(in_view[present])  # a visible process is in view
     assert np.isnan(data["pixel"][~in_view]).all() and np.isfinite(data["pixel"][in_view]).all()
@@ -34,11 +35,43 @@ def test_generation_is_deterministic_and_labels_are_consistent(data):
     assert np.all((data["pixel"][present] >= 0) & (data["pixel"][present] <= [h - 1, w - 1]))
     lo, hi = SMALL.force_range
     assert np.all((data["force"] >= lo) & (data["force"] <= hi))
-    assert 0.15 < present.mean() < 0.85  # both classes well represented
+    assert 0.1 < present.mean() < 0.85  # both classes well represented
     # frames over an interspinous gap are never labelled present
-    ph = Phantom(phantom_seed=7)
+    ph = Phantom(phantom_seed=PHANTOM)
     gaps = np.array([ph.process_level(y) is None for y in data["y"]])
-    assert gaps.any() and not present[gaps].any()
+    assert gaps.any() and not present[gaps].any() and not data["visible"][gaps].any()
+
+
+def test_visibility_is_a_bounded_physical_grade_and_negatives_of_each_kind_are_drawn(data):
+    vis, in_view, visible = data["visibility"], data["in_view"], data["visible"]
+    assert np.all((vis >= 0) & (vis <= 1)) and np.all(vis[~in_view] == 0)
+    assert np.array_equal(visible, in_view & (data["force"] > 0) & (vis >= VISIBLE_THRESHOLD))
+    lifted = data["force"] == 0
+    assert lifted.any() and np.all(vis[lifted] == 0) and not visible[lifted].any()
+    assert (~in_view & ~lifted).any()  # out of the aperture or over a gap
+    # a grade, not a label: visible processes spread over the upper half of the scale
+    assert visible.sum() >= 5 and np.ptp(vis[visible]) > 0.1
+
+
+def test_visibility_rises_with_force_where_the_tissue_is_thick():
+    """At L3 (30 mm of tissue) the tip echo needs compression: visibility grows with force (measured 0 -> 0.9)."""
+    from capo_rl.envs.imaging.bmode import BModeSimulator
+    from capo_rl.envs.imaging.dataset import render_frame, visibility
+    from capo_rl.envs.imaging.formation import equilibrium_lens_pose, form_image
+    from capo_rl.envs.imaging.scoring import AnalyticScorer
+    from capo_rl.envs.physics.tissue import TissueMechanics, calibrate_for_phantom
+
+    ph = Phantom()
+    bmode, k, rng = BModeSimulator(ph), calibrate_for_phantom(ph), np.random.default_rng(0)
+    x, y = ph.key_location("lumbar_2")
+    tip_x, tip_z = (float(v) for v in ph.spinous_process_tip(y))
+    grades = []
+    for force in (0.5, 2.0, 5.0, 10.0, 20.0):
+        depth = float(TissueMechanics(float(ph.tissue_thickness(y)), k).indentation(force))
+        centre, R = equilibrium_lens_pose(ph, x, y, depth, through=np.array([tip_x, y, tip_z - force / k]))
+        grades.append(visibility(form_image(bmode, centre, R, force, k, rng), AnalyticScorer()))
+    assert grades[0] < 0.05 and grades[-1] > 0.8 and np.all(np.diff(grades) > 0), grades
+    assert render_frame(ph, bmode, k, x, y, 5.0, rng, lift=0.002)[0].transmission.max() == 0.0
 
 
 def test_a_labelled_process_is_where_the_image_shows_a_bone_echo(data):
@@ -75,13 +108,17 @@ def test_auroc_agrees_with_the_mann_whitney_statistic():
         auroc(np.ones(3), np.ones(3, bool))
 
 
-def test_the_shipped_detector_finds_processes_on_an_unseen_phantom(data):
+def test_the_shipped_detector_finds_processes_on_held_out_phantoms():
+    """Acceptance: AUROC >= 0.95, visible process vs none in view, on phantoms no training saw (measured 0.997)."""
     scorer = DetectorScorer()
     assert scorer.checkpoint == SHIPPED_DETECTOR and SHIPPED_DETECTOR.stat().st_size < 5e6
-    assert 7 not in scorer.meta["config"]["train_phantoms"]
-    metrics = evaluate(scorer.model, data)
-    print("shipped detector on phantom 7:", {k: round(v, 3) for k, v in metrics.items() if isinstance(v, float)})
-    assert metrics["auroc"] > 0.9 and metrics["median_error_mm"] < 3.0
+    assert not set(scorer.meta["config"]["train_phantoms"]) & set(HELD_OUT_SEEDS)
+    assert not set(scorer.meta["config"]["val_phantoms"]) & set(HELD_OUT_SEEDS)
+    held_out = generate(HELD_OUT_SEEDS, DatasetConfig(frames_per_phantom=25), seed=11)
+    metrics = evaluate(scorer.model, held_out)
+    print("shipped detector on the held-out phantoms:", {k: round(v, 3) for k, v in metrics.items() if isinstance(v, float)})
+    assert metrics["auroc"] >= 0.95 and metrics["median_error_mm"] < 1.0
+    assert metrics["confidence_absent_p95"] < 0.2 and metrics["visibility_mae"] < 0.15
 
 
 def test_detector_reward_rises_with_force_at_a_lumbar_key_location():

@@ -131,4 +131,4 @@ def test_phantom_variants_differ_and_stay_reproducible():
     assert a.config == b.config and a.config != c.config
     y = np.linspace(0, a.length, 50)
     np.testing.assert_array_equal(a.centreline(y), b.centreline(y))
-    assert a.true_cobb_deg() == pytest.approx(a.config.cobb_deg, abs=1e-3)
+    assert a.true_cobb_deg() == pytest.approx(a.config.endplate_cobb_deg())

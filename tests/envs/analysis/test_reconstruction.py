@@ -30,9 +30,11 @@ FAST = 0.01
 
 def scan(force: float, span: tuple[float, float], phantom_seed: int | None = None,
          speed: float = FAST) -> tuple[Phantom, dict[str, np.ndarray]]:
-    """A constant-force scan over ``span``: its phantom and its record."""
+    """A constant-force scan over ``span``, steered on the truth with the true poses recorded (what these
+    tests check is the reconstruction; the detector-steered loop has its own tests): its phantom and record."""
     task = TaskRunner(TaskConfig(task="scan", record_scan=True, scorer="analytic", phantom_seed=phantom_seed,
-                                scan_start=span[0], scan_end=span[1], scan_speed=speed))
+                                scan_start=span[0], scan_end=span[1], scan_speed=speed, planner="truth",
+                                tracking_noise=False))
     task.reset(seed=0)
     terminated = False
     while not terminated:
@@ -286,11 +288,13 @@ def test_estimate_cobb_refuses_a_scan_without_echoes(lumbar):
 @pytest.mark.slow
 @pytest.mark.parametrize("phantom_seed", [1, 2])
 def test_full_scan_cobb_matches_the_phantom(phantom_seed):
-    """A whole S1-T1 scan at 8 N (~4000 frames, ~25 s): within 5 degrees (measured within 1)."""
+    """A whole S1-T1 scan at 8 N (~4000 frames, ~25 s): the SPA within 1.5 degrees of the process line's,
+    the Cobb angle (from the SPA) within 5 degrees of the endplates'."""
     phantom, record = scan(8.0, (0.0, Phantom(phantom_seed=phantom_seed).length), phantom_seed,
                            speed=TaskConfig().scan_speed)
     est = cb.estimate_cobb(rc.project(rc.compound(record)))
-    assert est.angle_deg == pytest.approx(phantom.true_cobb_deg(), abs=5.0)
+    assert est.angle_deg == pytest.approx(cb.spinous_process_angle(phantom.config), abs=1.5)
+    assert est.cobb_deg == pytest.approx(phantom.true_cobb_deg(), abs=5.0)
 
 
 # ----- figures --------------------------------------------------------------------------------------

@@ -1,0 +1,150 @@
+"""Cobb angles on held-out phantoms: detector-steered scans beside ground-truth steering (issue: the closed loop).
+
+``python -m capo_rl.benchmarks.paper.heldout --out DIR [--phantoms 2000-2019] [--force 8] [--workers 2]``
+
+Every phantom of ``HELD_OUT_SEEDS`` (clinical variants, ``PhantomConfig.sample``: single and double
+curves, Cobb 10-45 deg, apices thoracic to lumbar, axial rotation) is scanned from the sacrum to T1 at a
+constant force, once with each planner (``detector``, the paper's; ``truth``, the ablation), with the
+robot's tracking noise on the recorded poses; each scan is :func:`capo_rl.benchmarks.paper.scan.scan_and_assess`,
+the path of ``capo-rl scan``. No phantom here trained the detector or calibrated the SPA-to-Cobb
+regression. Writes ``scans/<planner>_<seed>.json`` (resumable: a finished scan is not redone),
+``heldout.json`` (per planner: Cobb error median / p90 / max, tracking error, lost fraction),
+``heldout.md`` (the table) and ``heldout_cobb.png`` (estimated against true Cobb angle).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from capo_rl.benchmarks.paper.scan import parse_profile, scan_and_assess
+from capo_rl.benchmarks.workers import map_jobs
+from capo_rl.envs.imaging.dataset import parse_seeds
+from capo_rl.envs.physics.phantom import HELD_OUT_SEEDS
+from capo_rl.envs.task import PLANNERS
+
+COBB_MEDIAN_TARGET_DEG = 3.0
+"""Acceptance: median |Cobb error| on the held-out phantoms (a third of the ~5 deg clinical inter-observer
+variability of manual Cobb measurement)."""
+COBB_P90_TARGET_DEG = 5.0
+"""Acceptance: 90th percentile of |Cobb error| (the inter-observer variability itself)."""
+TRACKING_MEDIAN_TARGET_MM = 2.0
+"""Acceptance: median lateral tracking error of the detector-steered planner (half a thoracic process's
+~6 mm width, so the tip stays well inside the beam's view)."""
+
+
+def _job(job: tuple[Path, int, str, float, float]) -> dict[str, Any]:
+    out, seed, planner, force, speed = job
+    path = out / "scans" / f"{planner}_{seed}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    entry, _, _, _ = scan_and_assess(parse_profile(f"constant:{force:g}"), seed, planner=planner, scan_speed=speed,
+                                     desc=f"{planner} {seed}")
+    path.write_text(json.dumps(entry, indent=2) + "\n")
+    return entry
+
+
+def summarize(entries: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per planner: Cobb |error| median, p90, max and failures; tracking error medians; lost fraction."""
+    out = {}
+    for planner in PLANNERS:
+        rows = [e for e in entries if e["planner"] == planner]
+        if not rows:
+            continue
+        errors = np.array([abs(e["cobb_error_deg"]) for e in rows if e.get("cobb_error_deg") is not None])
+        out[planner] = {
+            "phantoms": len(rows), "cobb_failures": sum(e.get("cobb_error_deg") is None for e in rows),
+            "cobb_abs_error_median_deg": float(np.median(errors)) if errors.size else None,
+            "cobb_abs_error_p90_deg": float(np.percentile(errors, 90)) if errors.size else None,
+            "cobb_abs_error_max_deg": float(errors.max()) if errors.size else None,
+            "tracking_error_median_mm": float(np.median([e["tracking_error_mm"]["median"] for e in rows])),
+            "tracking_error_p90_mm": float(np.median([e["tracking_error_mm"]["p90"] for e in rows])),
+            "lost_fraction": float(np.mean([e["lost_fraction"] for e in rows])),
+            "true_cobb_range_deg": [float(min(e["cobb_true_deg"] for e in rows)),
+                                    float(max(e["cobb_true_deg"] for e in rows))],
+        }
+    return out
+
+
+def table(entries: list[dict[str, Any]], summary: dict[str, Any]) -> str:
+    """The Markdown table: one row per phantom, both planners side by side, then the summary rows."""
+    by = {(e["planner"], e["phantom_seed"]): e for e in entries}
+    seeds = sorted({e["phantom_seed"] for e in entries})
+
+    def cell(e, key, fmt="{:.1f}"):
+        value = None if e is None else e.get(key)
+        return "failed" if value is None else fmt.format(value)
+
+    lines = ["| phantom | true Cobb (deg) | detector-steered: estimate | error | tracking median (mm) | lost |"
+             " truth-steered: estimate | error |", "|---|---|---|---|---|---|---|---|"]
+    for seed in seeds:
+        d, t = by.get(("detector", seed)), by.get(("truth", seed))
+        ref = d or t
+        lines.append(f"| {seed} | {ref['cobb_true_deg']:.1f} | {cell(d, 'cobb_estimated_deg')} | "
+                     f"{cell(d, 'cobb_error_deg', '{:+.1f}')} | "
+                     f"{'' if d is None else format(d['tracking_error_mm']['median'], '.2f')} | "
+                     f"{'' if d is None else format(d['lost_fraction'], '.0%')} | {cell(t, 'cobb_estimated_deg')} | "
+                     f"{cell(t, 'cobb_error_deg', '{:+.1f}')} |")
+    lines += ["", "| planner | phantoms | median abs error (deg) | p90 (deg) | max (deg) | failures | tracking median (mm) |"
+              " lost fraction |", "|---|---|---|---|---|---|---|---|"]
+    for planner, s in summary.items():
+        lines.append(f"| {planner} | {s['phantoms']} | {s['cobb_abs_error_median_deg']:.2f} | {s['cobb_abs_error_p90_deg']:.2f} |"
+                     f" {s['cobb_abs_error_max_deg']:.2f} | {s['cobb_failures']} | {s['tracking_error_median_mm']:.2f} |"
+                     f" {s['lost_fraction']:.0%} |")
+    return "\n".join(lines) + "\n"
+
+
+def figure(entries: list[dict[str, Any]], path: Path) -> Path:
+    """Estimated against true Cobb angle, one marker per planner, the identity and +-5 deg lines."""
+    from capo_rl.benchmarks.plotting import pyplot, save_png
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(5.0, 5.0))
+    lo, hi = 5.0, 50.0
+    ax.plot([lo, hi], [lo, hi], "k-", lw=0.8)
+    for d in (-COBB_P90_TARGET_DEG, COBB_P90_TARGET_DEG):
+        ax.plot([lo, hi], [lo + d, hi + d], "k:", lw=0.6)
+    for planner, marker in zip(PLANNERS, ("o", "x"), strict=True):
+        rows = [e for e in entries if e["planner"] == planner and e.get("cobb_estimated_deg") is not None]
+        ax.scatter([e["cobb_true_deg"] for e in rows], [e["cobb_estimated_deg"] for e in rows], marker=marker,
+                   label=f"{planner}-steered", s=22)
+    ax.set_xlabel("true Cobb angle, endplates (deg)")
+    ax.set_ylabel("estimated Cobb angle, ultrasound (deg)")
+    ax.legend(fontsize=8)
+    return save_png(fig, path, "Held-out phantoms: Cobb angle")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m capo_rl.benchmarks.paper.heldout", description=__doc__.split("\n")[0])
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--phantoms", default=f"{HELD_OUT_SEEDS[0]}-{HELD_OUT_SEEDS[-1]}")
+    parser.add_argument("--force", type=float, default=8.0, help="constant force (N)")
+    parser.add_argument("--scan-speed", type=float, default=0.003, help="m/s (paper: 0.003)")
+    parser.add_argument("--planners", default=",".join(PLANNERS))
+    parser.add_argument("--workers", type=int, default=1)
+    args = parser.parse_args(argv)
+    seeds = parse_seeds(args.phantoms)
+    planners = [p for p in args.planners.split(",") if p]
+    unknown = sorted(set(planners) - set(PLANNERS))
+    if unknown:
+        parser.error(f"--planners {unknown} unknown; allowed: {', '.join(PLANNERS)}")
+    (args.out / "scans").mkdir(parents=True, exist_ok=True)
+    jobs = [(args.out, seed, planner, args.force, args.scan_speed) for planner in planners for seed in seeds]
+    entries = map_jobs(_job, jobs, args.workers, desc="held-out scans")
+    summary = summarize(entries)
+    result = {"force_n": args.force, "scan_speed_m_per_s": args.scan_speed, "phantoms": seeds, "summary": summary,
+              "targets": {"cobb_median_deg": COBB_MEDIAN_TARGET_DEG, "cobb_p90_deg": COBB_P90_TARGET_DEG,
+                          "tracking_median_mm": TRACKING_MEDIAN_TARGET_MM}}
+    (args.out / "heldout.json").write_text(json.dumps(result, indent=2) + "\n")
+    (args.out / "heldout.md").write_text(table(entries, summary))
+    figure(entries, args.out / "heldout_cobb.png")
+    print(table(entries, summary))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,141 @@
+"""Where the detector's reward saturates, and how that moves with the world's two calibrated constants.
+
+``python -m capo_rl.benchmarks.paper.saturation --out DIR``
+
+With the shipped detector as the reward (the paper's ``P_c``), each key location of the nominal phantom
+holds each force of ``SWEEP_FORCES`` (``measure.hold_force``: ``P_c`` averaged over 10 frames after
+1.5 s of holding, and over the noise seeds ``NOISE_SEEDS``). The **saturation force** is the smallest
+force at which ``P_c`` reaches ``SATURATION_FRACTION`` of its largest value over the sweep: beyond it more force buys (almost) no
+image quality, so an unconstrained learner has no reason to press harder, and the 10 N limit binds
+only where the saturation force lies above it.
+
+The same sweep runs with each calibrated constant moved: the half-coupling pressure
+(``contact.HALF_COUPLING_PRESSURE_PA``, x0.5 and x1.5) and the phantom's mean tissue stiffness
+(``tissue.DEFAULT_MEAN_STIFFNESS``, x0.7 and x1.3). Writes ``saturation.json``, ``saturation.md`` (the
+saturation table and the sensitivity table) and ``sensitivity.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from capo_rl.envs.imaging.scoring import DetectorScorer
+from capo_rl.envs.physics import contact
+from capo_rl.envs.physics.measure import hold_force
+from capo_rl.envs.physics.phantom import KEY_LOCATIONS
+from capo_rl.envs.physics.tissue import DEFAULT_MEAN_STIFFNESS
+from capo_rl.envs.simulator import UltrasoundSim
+from capo_rl.envs.task import DEFAULT_FORCE_LIMIT_N
+
+SWEEP_FORCES = (0.5, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0, 15.0)
+"""Held forces (N): the paper's 0.5-5 N range, then up to 1.5x the 10 N limit."""
+SATURATION_FRACTION = 0.95
+"""``P_c`` within 5% of its largest value counts as saturated (model choice: the detector's frame-to-frame
+spread of ``P_c`` at a held force is a few percent)."""
+SETTLE_FRAMES = 38
+"""1.52 s of holding before ``P_c`` is averaged (the steady state of the issue's Fig. 8 check)."""
+NOISE_SEEDS = (0, 1, 2)
+"""Sensor and image noise seeds averaged per force (one seed leaves a +-0.03 spread on a plateau of ``P_c``)."""
+SETTINGS = {
+    "nominal": {},
+    "half-coupling pressure x0.5": {"coupling": 0.5},
+    "half-coupling pressure x1.5": {"coupling": 1.5},
+    "tissue stiffness x0.7": {"stiffness": 0.7},
+    "tissue stiffness x1.3": {"stiffness": 1.3},
+}
+"""The sensitivity runs: the issue's +-50% on the half-coupling pressure and +-30% on the stiffness."""
+
+
+@contextmanager
+def half_coupling_scaled(factor: float):
+    """Temporarily scale ``contact.HALF_COUPLING_PRESSURE_PA`` (the stiffness-per-pascal it fixes) by ``factor``."""
+    saved = contact.INTERFACE_STIFFNESS_PER_PA
+    contact.INTERFACE_STIFFNESS_PER_PA = saved / factor
+    try:
+        yield
+    finally:
+        contact.INTERFACE_STIFFNESS_PER_PA = saved
+
+
+def saturation_force(forces, pcs, fraction: float = SATURATION_FRACTION) -> float:
+    """The smallest force whose ``P_c`` is at least ``fraction`` of the largest.
+
+    >>> saturation_force([1, 2, 4, 8], [0.2, 0.6, 0.79, 0.8])
+    4.0
+    """
+    pcs = np.asarray(pcs, dtype=float)
+    return float(np.asarray(forces, dtype=float)[np.argmax(pcs >= fraction * pcs.max())])
+
+
+def sweep(setting: dict[str, float], scorer: DetectorScorer, locations=tuple(KEY_LOCATIONS),
+          forces=SWEEP_FORCES) -> dict[str, Any]:
+    """Per location: ``P_c`` at each force, the saturation force, and whether the limit binds."""
+    sim = UltrasoundSim(mean_stiffness=DEFAULT_MEAN_STIFFNESS * setting.get("stiffness", 1.0))
+    out = {}
+    with half_coupling_scaled(setting.get("coupling", 1.0)):
+        for location in locations:
+            pcs = [float(np.mean([hold_force(sim, location, f, settle_frames=SETTLE_FRAMES, scorer=scorer, seed=s)["score"]
+                                  for s in NOISE_SEEDS])) for f in forces]
+            f_sat = saturation_force(forces, pcs)
+            out[location] = {"p_c": pcs, "saturation_force_n": f_sat, "limit_binds": f_sat > DEFAULT_FORCE_LIMIT_N}
+    return out
+
+
+def tables(results: dict[str, Any]) -> str:
+    nominal = results.get("nominal", next(iter(results.values())))
+    lines = ["| location | " + " | ".join(f"{f:g} N" for f in SWEEP_FORCES) + " | saturation force (N) | 10 N limit binds |",
+             "|---|" + "---:|" * len(SWEEP_FORCES) + "---:|---|"]
+    for location, r in nominal.items():
+        lines.append(f"| {location} | " + " | ".join(f"{p:.2f}" for p in r["p_c"])
+                     + f" | {r['saturation_force_n']:g} | {'yes' if r['limit_binds'] else 'no'} |")
+    lines += ["", "| setting | " + " | ".join(KEY_LOCATIONS) + " |", "|---|" + "---:|" * len(KEY_LOCATIONS)]
+    for name, r in results.items():
+        lines.append(f"| {name} | " + " | ".join(f"{r[loc]['saturation_force_n']:g}" for loc in KEY_LOCATIONS) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def figure(results: dict[str, Any], path: Path) -> Path:
+    from capo_rl.benchmarks.plotting import pyplot, save_png
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7.5, 4.0))
+    x = np.arange(len(KEY_LOCATIONS))
+    width = 0.8 / len(results)
+    for i, (name, r) in enumerate(results.items()):
+        ax.bar(x + (i - (len(results) - 1) / 2) * width, [r[loc]["saturation_force_n"] for loc in KEY_LOCATIONS],
+               width, label=name)
+    ax.axhline(DEFAULT_FORCE_LIMIT_N, color="r", ls="--", lw=0.8, label="10 N limit")
+    ax.set_xticks(x, list(KEY_LOCATIONS), fontsize=8)
+    ax.set_ylabel("saturation force of P_c (N)")
+    ax.legend(fontsize=7, ncol=2)
+    return save_png(fig, path, "Where P_c saturates, and its sensitivity to the calibrated constants")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m capo_rl.benchmarks.paper.saturation", description=__doc__.split("\n")[0])
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--settings", default=",".join(SETTINGS), help="comma-separated names of SETTINGS")
+    args = parser.parse_args(argv)
+    names = [n for n in args.settings.split(",") if n]
+    unknown = [n for n in names if n not in SETTINGS]
+    if unknown:
+        parser.error(f"--settings {unknown} unknown; allowed: {', '.join(SETTINGS)}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    scorer = DetectorScorer()
+    results = {name: sweep(SETTINGS[name], scorer) for name in names}
+    (args.out / "saturation.json").write_text(json.dumps({"forces_n": SWEEP_FORCES, "results": results}, indent=2) + "\n")
+    text = tables(results)
+    (args.out / "saturation.md").write_text(text)
+    figure(results, args.out / "sensitivity.png")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,95 @@
+"""``capo-rl scan``: profiles, bad input, and a short detector-steered scan written to disk."""
+
+import json
+
+import numpy as np
+import pytest
+
+from capo_rl.algos.cli import main
+from capo_rl.benchmarks.paper.scan import parse_profile
+from capo_rl.envs.physics.phantom import HELD_OUT_SEEDS
+
+
+def test_profiles_come_from_a_constant_a_profile_a_scan_entry_or_a_results_file(tmp_path):
+    profile = {"y_m": [0.1, 0.3], "force_n": [8.0, 4.0]}
+    (tmp_path / "p.json").write_text(json.dumps(profile))
+    (tmp_path / "entry.json").write_text(json.dumps({"name": "x", "profile": profile}))
+    (tmp_path / "results.json").write_text(json.dumps({"scans": {"final": {"capo": {"profile": profile}}}}))
+    for name in ("p.json", "entry.json", "results.json"):
+        p = parse_profile(str(tmp_path / name))
+        assert p.to_dict() == profile and float(p(0.2)) == pytest.approx(6.0, abs=0.5)
+    assert float(parse_profile("constant:8")(0.4)) == 8.0
+    with pytest.raises(ValueError, match="--variant 'pg' is not one"):
+        parse_profile(str(tmp_path / "results.json"), variant="pg")
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--profile", "constant:abc"], "--profile constant:abc: the force must be"),
+    (["--profile", "missing.json"], "is neither constant:F nor an existing JSON file"),
+    (["--scan-range", "0.3,0.1"], "need 0 <= START < END"),
+    (["--scan-speed", "0"], "--scan-speed 0.0 must be a positive speed"),
+])
+def test_bad_scan_input_is_one_line_and_writes_nothing(tmp_path, capsys, args, message):
+    out = tmp_path / "scan"
+    assert main(["scan", "--out", str(out), *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not out.exists()
+
+
+def test_scan_refuses_a_used_directory(tmp_path, capsys):
+    (tmp_path / "old.txt").write_text("keep me")
+    assert main(["scan", "--out", str(tmp_path)]) == 2
+    assert "not an empty directory" in capsys.readouterr().err
+    assert (tmp_path / "old.txt").read_text() == "keep me"
+
+
+def test_a_short_scan_writes_its_summary_arrays_and_figures(tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "scan"
+    assert main(["scan", "--phantom-seed", str(HELD_OUT_SEEDS[0]), "--profile", "constant:8", "--out", str(out),
+                 "--scan-range", "0.25,0.28", "--scan-speed", "0.01"]) == 0
+    entry = json.loads((out / "scan.json").read_text())
+    assert entry["planner"] == "detector" and entry["tracking_noise"] is True
+    assert entry["frames"] == pytest.approx(75, abs=2) and 0.0 < entry["max_force_n"] < 10.0
+    assert entry["tracking_error_mm"]["median"] < 2.0 and 0.0 <= entry["lost_fraction"] < 1.0
+    # 30 mm of spine is too short for a Cobb angle: the entry says why instead of failing
+    assert entry["cobb_estimated_deg"] is None and "rows" in entry["cobb_failure"]
+    arrays = np.load(out / "scan.npz", allow_pickle=False)
+    assert arrays["pc"].shape == arrays["y"].shape and arrays["lost"].dtype == bool
+    for name in ("reconstruction.png", "scan.png"):
+        assert (out / name).stat().st_size > 5_000
+    assert "wrote scan.json" in capsys.readouterr().out
+
+
+def test_the_held_out_summary_takes_absolute_errors_and_percentiles_per_planner():
+    from capo_rl.benchmarks.paper.heldout import summarize, table
+
+    entries = []
+    for planner, errors in (("detector", [1.0, -2.0, 3.0, -4.0, None]), ("truth", [0.5, -0.5, 1.0, -1.0, 2.0])):
+        for seed, error in enumerate(errors):
+            entries.append({"planner": planner, "phantom_seed": 2000 + seed, "cobb_true_deg": 20.0 + seed,
+                            "cobb_estimated_deg": None if error is None else 20.0 + seed + error,
+                            "cobb_error_deg": error, "tracking_error_mm": {"median": 0.1 * seed, "p90": 0.2 * seed},
+                            "lost_fraction": 0.5})
+    summary = summarize(entries)
+    assert summary["detector"]["cobb_failures"] == 1 and summary["truth"]["cobb_failures"] == 0
+    assert summary["detector"]["cobb_abs_error_median_deg"] == pytest.approx(2.5)
+    assert summary["truth"]["cobb_abs_error_p90_deg"] == pytest.approx(np.percentile([0.5, 0.5, 1, 1, 2], 90))
+    assert summary["detector"]["tracking_error_median_mm"] == pytest.approx(0.2)
+    text = table(entries, summary)
+    assert "| 2004 | 24.0 | failed | failed |" in text and "| truth | 5 |" in text
+
+
+def test_saturation_sweeps_scale_the_half_coupling_pressure_and_restore_it():
+    from capo_rl.benchmarks.paper.saturation import half_coupling_scaled, saturation_force
+    from capo_rl.envs.physics import contact
+
+    before = contact.INTERFACE_STIFFNESS_PER_PA
+    touching, pressure = np.array([True]), np.array([3e3])
+    nominal = contact.interface_transmission(pressure, touching)[0]
+    with half_coupling_scaled(2.0):  # twice the half-coupling pressure: the same coupling needs twice the pressure
+        assert contact.interface_transmission(2 * pressure, touching)[0] == pytest.approx(nominal, rel=1e-12)
+        assert contact.interface_transmission(pressure, touching)[0] < nominal
+    assert before == contact.INTERFACE_STIFFNESS_PER_PA
+    assert saturation_force([1, 2, 3], [0.1, 0.1, 0.1]) == 1.0

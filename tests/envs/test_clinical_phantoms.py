@@ -1,0 +1,104 @@
+"""The held-out phantom generator: curves, rotation and the endplate truth, against independent computations."""
+
+import math
+
+import numpy as np
+import pytest
+
+from capo_rl.envs.analysis.cobb import SPA_TO_COBB, cobb_from_spa, fit_spa_to_cobb, spinous_process_angle
+from capo_rl.envs.physics.phantom import (
+    COBB_CALIBRATION_SEEDS,
+    COBB_RANGE_DEG,
+    DETECTOR_TRAIN_SEEDS,
+    DETECTOR_VAL_SEEDS,
+    HELD_OUT_SEEDS,
+    LEVELS,
+    ROTATION_RADIUS_M,
+    Phantom,
+    PhantomConfig,
+    _level_positions,
+)
+
+
+def test_seed_roles_are_disjoint():
+    roles = [set(DETECTOR_TRAIN_SEEDS), set(DETECTOR_VAL_SEEDS), set(HELD_OUT_SEEDS), set(COBB_CALIBRATION_SEEDS)]
+    for i, a in enumerate(roles):
+        for b in roles[i + 1:]:
+            assert not a & b
+    assert 0 not in set().union(*roles)  # the nominal phantom's scatterer seed is 0: in no role
+
+
+def test_held_out_phantoms_span_the_clinic():
+    configs = [PhantomConfig.sample(s) for s in HELD_OUT_SEEDS]
+    cobbs = np.array([c.endplate_cobb_deg() for c in configs])
+    assert COBB_RANGE_DEG[0] <= cobbs.min() < 16.0 and 40.0 < cobbs.max() <= COBB_RANGE_DEG[1]
+    assert sum(c.minor_cobb_deg > 0 for c in configs) >= 4  # double curves
+    apices = {c.apex_level for c in configs}
+    assert apices & {"T6", "T7", "T8", "T9", "T10"} and apices & {"L1", "L2", "L3"}  # thoracic and lumbar apices
+    assert all(0.2 <= c.rotation_per_cobb <= 0.4 for c in configs)
+
+
+def test_endplate_tilts_are_the_body_curve_slopes_by_finite_differences():
+    cfg = PhantomConfig.sample(HELD_OUT_SEEDS[5])
+    y = _level_positions()
+    tilts = cfg.endplate_tilts_deg()
+    h = 1e-6
+    for name in ("L3", "T12", "T8"):
+        half = (0.026 if name[0] == "L" else 0.020) / 2
+        for k, d in enumerate((-half, half)):
+            slope = (cfg.body_x(y[name] + d + h) - cfg.body_x(y[name] + d - h)) / (2 * h)
+            assert tilts[name][k] == pytest.approx(math.degrees(math.atan(float(slope))), abs=1e-5)
+    every = [t for pair in tilts.values() for t in pair]
+    assert cfg.endplate_cobb_deg() == pytest.approx(max(every) - min(every))
+
+
+def test_a_lone_curve_has_its_nominal_cobb_angle_at_the_endplates():
+    """A Gaussian curve's tilt peaks at u = +-1 at atan(D e^-1/2 / w) = Cobb / 2; endplates sample it near there."""
+    cfg = PhantomConfig(cobb_deg=30.0, apex_level="T8", curve_half_width_m=0.075)
+    assert cfg.endplate_cobb_deg() <= 30.0 + 1e-9
+    assert cfg.endplate_cobb_deg() > 29.0
+
+
+def test_axial_rotation_moves_the_processes_towards_the_concavity():
+    cfg = PhantomConfig(cobb_deg=40.0, rotation_per_cobb=0.3)
+    apex = _level_positions()[cfg.apex_level]
+    theta = math.radians(0.3 * 40.0)
+    assert float(cfg.axial_rotation(apex)) == pytest.approx(theta)
+    assert float(cfg.body_x(apex) - cfg.process_x(apex)) == pytest.approx(ROTATION_RADIUS_M * math.sin(theta))
+    flat = PhantomConfig(cobb_deg=40.0, rotation_per_cobb=0.0)
+    y = np.linspace(0.0, 0.6, 50)
+    np.testing.assert_allclose(flat.process_x(y), flat.body_x(y))
+    h = 1e-6
+    numeric = (cfg.process_x(y + h) - cfg.process_x(y - h)) / (2 * h)
+    np.testing.assert_allclose(cfg.process_slope(y), numeric, atol=1e-6)
+
+
+def test_the_bone_field_puts_each_process_tip_on_the_process_line_and_lifts_the_convex_side():
+    ph = Phantom(phantom_seed=HELD_OUT_SEEDS[2])
+    y = ph.level_y[ph.config.apex_level]
+    xs = np.linspace(-0.06, 0.06, 2401)
+    height = ph.bone_height(xs, np.full_like(xs, y))
+    assert abs(xs[np.argmax(height)] - float(ph.centreline(y))) < 1e-3
+    # the laminae: 9 mm to each side of the tip, the convex side (sign of the rotation) higher
+    x0, roll = float(ph.centreline(y)), float(ph.config.axial_rotation(y))
+    side = np.sign(roll)
+    left, right = (float(ph.bone_height(x0 + s * 0.009, y)) for s in (side, -side))
+    assert left - right == pytest.approx(2 * 0.009 * math.sin(abs(roll)), rel=0.05)
+
+
+def test_the_spa_to_cobb_regression_is_the_stated_fit_and_generalizes():
+    intercept, slope = fit_spa_to_cobb()
+    assert (intercept, slope) == pytest.approx(SPA_TO_COBB, abs=1e-3)
+    configs = [PhantomConfig.sample(s) for s in HELD_OUT_SEEDS]
+    errors = np.array([abs(cobb_from_spa(spinous_process_angle(c)) - c.endplate_cobb_deg()) for c in configs])
+    assert np.median(errors) < 1.5 and np.percentile(errors, 90) < 3.5  # the geometric floor of an SPA method
+
+
+def test_bad_phantom_configs_say_what_is_allowed():
+    with pytest.raises(ValueError, match="minor_cobb_deg=95"):
+        PhantomConfig(minor_cobb_deg=95.0)
+    with pytest.raises(ValueError, match="minor_apex_level='X1'"):
+        PhantomConfig(minor_apex_level="X1")
+    with pytest.raises(ValueError, match="rotation_per_cobb=2"):
+        PhantomConfig(rotation_per_cobb=2.0)
+    assert set(LEVELS[1:-1]) >= {"L2", "T8"}
