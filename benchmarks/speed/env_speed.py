@@ -34,6 +34,8 @@ from capo_rl.envs.simulator import UltrasoundSim
 from capo_rl.envs.torchrl_env import SpineUltrasoundEnv
 
 TARGET_FULL_STEPS_PER_S = 300.0
+TARGET_DETECTOR_STEPS_PER_S = 250.0
+"""The detector-reward step's target, single process (the perception-loop issue)."""
 LOCATION = "lumbar_2"
 SETPOINT_N = 5.0
 
@@ -113,19 +115,27 @@ def run(out: Path, frames: int, workers: int, image_shape: tuple[int, int]) -> d
     results["cpu_count"] = os.cpu_count()
     results["target_full_steps_per_s"] = TARGET_FULL_STEPS_PER_S
     results["target_met"] = results["full_step"]["frames_per_s"] >= TARGET_FULL_STEPS_PER_S
+    results["target_detector_steps_per_s"] = TARGET_DETECTOR_STEPS_PER_S
+    results["detector_target_met"] = results["full_step_detector_reward"]["frames_per_s"] >= TARGET_DETECTOR_STEPS_PER_S
+    physics = results["physics_only"]["frames_per_s"]
+    for name in ("full_step", "full_step_detector_reward"):
+        results[name]["ratio_to_physics_only"] = round(results[name]["frames_per_s"] / physics, 3)
     out.mkdir(parents=True, exist_ok=True)
     (out / "env_speed.json").write_text(json.dumps(results, indent=2))
-    rows = ["| measurement | frames/s | physics steps/s | x real time |", "|---|---:|---:|---:|"]
+    rows = ["| measurement | frames/s | physics steps/s | x real time | / physics only |", "|---|---:|---:|---:|---:|"]
     for name in ("physics_only", "full_step", "full_step_detector_reward", f"full_step_parallel_{workers}"):
         r = results[name]
         label = name.replace("_", " ")
         if "workers" in r:
             label += f" (total; {r['frames_per_s_per_worker']} per worker)"
-        rows.append(f"| {label} | {r['frames_per_s']} | {r['physics_steps_per_s']} | {r['realtime_factor']} |")
+        rows.append(f"| {label} | {r['frames_per_s']} | {r['physics_steps_per_s']} | {r['realtime_factor']} | "
+                    f"{r.get('ratio_to_physics_only', '')} |")
     verdict = "met" if results["target_met"] else "NOT met"
+    detector_verdict = "met" if results["detector_target_met"] else "NOT met"
     text = (f"# Ultrasound env speed ({image_shape[0]} x {image_shape[1]} images, {LOCATION}, {SETPOINT_N} N)\n\n"
             + "\n".join(rows)
-            + f"\n\nTarget >= {TARGET_FULL_STEPS_PER_S:.0f} full steps/s per process: **{verdict}**. "
+            + f"\n\nTarget >= {TARGET_FULL_STEPS_PER_S:.0f} full steps/s per process: **{verdict}**; with the "
+            f"detector's reward >= {TARGET_DETECTOR_STEPS_PER_S:.0f}: **{detector_verdict}**. "
             f"One frame = 40 ms of simulated time (10 physics steps of 4 ms). "
             f"{os.cpu_count()} CPUs, {torch.get_num_threads()} torch threads.\n")
     (out / "env_speed.md").write_text(text)

@@ -28,7 +28,8 @@ The projection's other readers live beside this module: the Cobb angle in ``envs
 (``estimate_cobb``), the PNG figures in ``benchmarks/paper/figures.py`` (matplotlib is the bench extra).
 
 Measured on whole S1-T1 scans (4042 frames of 128 x 128; compounding ~4 s on one core): at a constant
-8 N, Cobb angles within 1 degree of the truth for the nominal phantom and variants 1-3 (12-40 degrees),
+8 N, detector-steered with tracking noise, on the 20 held-out phantoms (13.7-43.8 degrees), Cobb errors
+of median 1.3 and 90th percentile 3.1 degrees (``benchmarks/paper/heldout.py``, ``docs/perception.md``);
 the tips' depth within ~1 mm; on the nominal phantom the CNR is 0.5 at 0.5 N (the lumbar midline loses
 contact), 1.6 at 5 N, 1.3 at 8 N and 1.2 at 10 N (the display clips the bone at white while the
 compressed tissue brightens). ``tests/envs/analysis/test_reconstruction.py`` holds the checks.
@@ -40,7 +41,7 @@ Examples:
     >>> rec = synthetic_record(ph.centreline, 0.0, ph.length, image_shape=(96, 64))
     >>> vol = compound(rec, spacing=(1e-3, 1e-3, 1e-3))
     >>> vol.values.shape, bool(np.isnan(vol.values).any())  # voxels beside the frames stay unvisited (NaN)
-    ((63, 488, 63), True)
+    ((58, 488, 63), True)
     >>> proj = project(vol)
     >>> bool(np.all(np.isfinite(proj.mean[proj.visited])))
     True

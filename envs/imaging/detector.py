@@ -60,6 +60,7 @@ __all__ = [
     "INPUT_MULTIPLE",
     "SpineDetector",
     "decode",
+    "fold_batchnorm",
     "gaussian_heatmap_targets",
     "heatmap_loss",
     "load_detector",
@@ -423,6 +424,49 @@ def predict(
     finally:
         model.train(was_training)
     return torch.cat(confs).numpy().astype(np.float32), torch.cat(points).numpy().astype(np.float32)
+
+
+def _fold(conv: nn.Module, bn: nn.BatchNorm2d) -> None:
+    """Fold eval-mode ``bn`` into ``conv`` in place: ``bn(conv(x)) == conv'(x)`` (a ConvTranspose2d's output
+    channels are its weight's dim 1)."""
+    scale = bn.weight.detach() / torch.sqrt(bn.running_var + bn.eps)
+    shape = (1, -1, 1, 1) if isinstance(conv, nn.ConvTranspose2d) else (-1, 1, 1, 1)
+    bias = conv.bias.detach() if conv.bias is not None else torch.zeros_like(bn.running_mean)
+    conv.weight = nn.Parameter(conv.weight.detach() * scale.reshape(shape))
+    conv.bias = nn.Parameter((bias - bn.running_mean) * scale + bn.bias.detach())
+
+
+def fold_batchnorm(model: SpineDetector) -> SpineDetector:
+    """An inference copy of ``model`` with every BatchNorm folded into the convolution before it (eval mode).
+
+    The same function (outputs agree to float rounding, ~1e-6) with 20 fewer layers per forward pass; the
+    original is untouched.
+
+    Examples:
+        >>> import torch
+        >>> net = SpineDetector(width=8).eval()
+        >>> x = torch.rand(2, 1, 64, 64)
+        >>> bool(torch.allclose(fold_batchnorm(net)(x), net(x), atol=1e-5))
+        True
+    """
+    import copy
+
+    folded = copy.deepcopy(model).eval()
+    _fold(folded.stem[0], folded.stem[1])
+    folded.stem[1] = nn.Identity()
+    for stage in folded.stages:
+        for block in stage:
+            _fold(block.conv1, block.bn1)
+            _fold(block.conv2, block.bn2)
+            block.bn1, block.bn2 = nn.Identity(), nn.Identity()
+            if block.downsample is not None:
+                _fold(block.downsample[0], block.downsample[1])
+                block.downsample[1] = nn.Identity()
+    for i, layer in enumerate(folded.deconvs):
+        if isinstance(layer, nn.BatchNorm2d):
+            _fold(folded.deconvs[i - 1], layer)
+            folded.deconvs[i] = nn.Identity()
+    return folded
 
 
 _PLAIN_SCALARS = (str, int, float, bool, type(None))

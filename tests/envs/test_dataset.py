@@ -34,7 +34,8 @@ def test_generation_is_deterministic_and_labels_are_consistent(data):
     h, w = SMALL.image_shape
     assert np.all((data["pixel"][present] >= 0) & (data["pixel"][present] <= [h - 1, w - 1]))
     lo, hi = SMALL.force_range
-    assert np.all((data["force"] >= lo) & (data["force"] <= hi))
+    pressed = data["force"] > 0  # the others were lifted off the skin
+    assert np.all((data["force"][pressed] >= lo) & (data["force"][pressed] <= hi))
     assert 0.1 < present.mean() < 0.85  # both classes well represented
     # frames over an interspinous gap are never labelled present
     ph = Phantom(phantom_seed=PHANTOM)
