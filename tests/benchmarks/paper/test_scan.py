@@ -93,3 +93,16 @@ def test_saturation_sweeps_scale_the_half_coupling_pressure_and_restore_it():
         assert contact.interface_transmission(pressure, touching)[0] < nominal
     assert before == contact.INTERFACE_STIFFNESS_PER_PA
     assert saturation_force([1, 2, 3], [0.1, 0.1, 0.1]) == 1.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", HELD_OUT_SEEDS[:3])
+def test_detector_steered_scans_measure_held_out_cobb_angles(seed):
+    """Whole S1-T1 scans at 8 N and 0.01 m/s, detector-steered with tracking noise (~35 s each): the Cobb angle
+    within 5 deg of the endplates' (the held-out benchmark at 0.003 m/s measured a 90th percentile of 3.1 deg)
+    and the process tracked to a 1 mm median."""
+    from capo_rl.benchmarks.paper.scan import scan_and_assess
+
+    entry, _, _, _ = scan_and_assess(parse_profile("constant:8"), seed, scan_speed=0.01)
+    assert abs(entry["cobb_error_deg"]) <= 5.0, entry
+    assert entry["tracking_error_mm"]["median"] < 1.0 and entry["max_force_n"] < 10.0
