@@ -230,7 +230,7 @@ class SpineUltrasoundTask(composer.Task):
         frame = self._frame = self.sim.end_frame()
         self.frames += 1
         pc = self._steer(frame)
-        self._reward = pc if self.locator is self.scorer and self.locator is not None else float(self.scorer.score(frame.bmode))
+        self._reward = pc if self.locator is self.scorer else float(self.scorer.score(frame.bmode))  # one inference for both
         self._cost = frame_cost(frame, self.config)
         if self.config.record_scan:
             self._record(frame)

@@ -35,7 +35,13 @@ import numpy as np
 
 from capo_rl.envs.analysis.reconstruction import DROPOUT_SKIN_ECHO, Projection
 from capo_rl.envs.imaging.bmode import LATERAL_PSF_SIGMA_M
-from capo_rl.envs.physics.phantom import COBB_CALIBRATION_SEEDS, LUMBAR_SEGMENT_M, LUMBAR_SHAPE, PhantomConfig
+from capo_rl.envs.physics.phantom import (
+    COBB_CALIBRATION_SEEDS,
+    LUMBAR_SEGMENT_M,
+    LUMBAR_SHAPE,
+    PhantomConfig,
+    _level_positions,
+)
 
 ROW_WINDOW_M = 3.0 * LATERAL_PSF_SIGMA_M + 4.0e-3
 """Half-width of the window around a row's brightest column whose centroid gives the row's centre: the
@@ -74,8 +80,6 @@ test refits it), on phantoms disjoint from every evaluation phantom. Its residua
 
 def spinous_process_angle(config: PhantomConfig, samples: int = 4001) -> float:
     """The true SPA of a phantom: the largest difference of coronal tilts along its process line, S1 to T1 (deg)."""
-    from capo_rl.envs.physics.phantom import _level_positions
-
     y = np.linspace(0.0, _level_positions()["T1"], samples)
     return float(np.ptp(np.degrees(np.arctan(config.process_slope(y)))))
 

@@ -83,10 +83,16 @@ class ScanResult:
     setpoint: np.ndarray
     pc: np.ndarray
     record: dict[str, np.ndarray] = field(repr=False)
-    tracking_error: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    """Per frame, the beam's lateral miss of the true process tip (m, ``Frame.tracking_error``)."""
-    lost: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
-    """Per frame, whether the detector-steered planner had lost the process (all False with the truth planner)."""
+
+    @property
+    def tracking_error(self) -> np.ndarray:
+        """Per frame, the beam's lateral miss of the true process tip (m, ``Frame.tracking_error``)."""
+        return self.record["tracking_error"]
+
+    @property
+    def lost(self) -> np.ndarray:
+        """Per frame, whether the detector-steered planner had lost the process (all False with the truth planner)."""
+        return self.record["planner_lost"].astype(bool)
 
     def summary(self, force_limit: float) -> dict[str, float]:
         """Frames, max and mean measured force, frames above ``force_limit``, mean ``P_c``, tracking error
@@ -133,5 +139,4 @@ def scan_with_profile(profile: ForceProfile, *, phantom_seed: int | None = None,
     steered = task.task.locator is not None
     pc = record["pc"] if steered else score_frames(record["image"])
     return ScanResult(y=record["location"], force=record["force"], peak_force=np.asarray(peaks),
-                      setpoint=record["setpoint"], pc=pc, record=record, tracking_error=record["tracking_error"],
-                      lost=record["planner_lost"].astype(bool))
+                      setpoint=record["setpoint"], pc=pc, record=record)
