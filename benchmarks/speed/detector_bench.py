@@ -159,20 +159,28 @@ def plot_fig8(result: dict, path: Path) -> Path:
 
 
 def inference_speed(sizes=("small", "paper"), repeats: int = 5) -> dict:
-    """ms per 128x128 image at batch 1 and 32 (median of ``repeats``), untrained weights (same cost)."""
+    """ms per 128x128 image at batch 1 and 32 (median of ``repeats``), untrained weights (same cost), for the
+    reference model (``{size}_batch{N}_ms_per_image``) and the env's inference path, ``ChannelsLastDetector``
+    (``{size}_fast_batch{N}_ms_per_image``), timed alternately."""
+    from capo_rl.envs.imaging.detector_inference import ChannelsLastDetector
+
     out = {}
     for size in sizes:
         model = make_detector(size).eval()
+        paths = {"": model, "_fast": ChannelsLastDetector(model)}
         for batch in (1, 32):
             x = torch.rand(batch, 1, 128, 128)
-            with torch.no_grad():
-                model(x)
-                times = []
+            times: dict[str, list[float]] = {name: [] for name in paths}
+            with torch.inference_mode():
+                for net in paths.values():
+                    net(x)
                 for _ in range(repeats):
-                    t0 = time.perf_counter()
-                    model(x)
-                    times.append(time.perf_counter() - t0)
-            out[f"{size}_batch{batch}_ms_per_image"] = round(1e3 * float(np.median(times)) / batch, 3)
+                    for name, net in paths.items():
+                        t0 = time.perf_counter()
+                        net(x)
+                        times[name].append(time.perf_counter() - t0)
+            for name, t in times.items():
+                out[f"{size}{name}_batch{batch}_ms_per_image"] = round(1e3 * float(np.median(t)) / batch, 3)
         out[f"{size}_parameters"] = sum(p.numel() for p in model.parameters())
     return out
 

@@ -6,8 +6,11 @@ One run measures, on the same key location and model:
    and the whole control stack; no image);
 2. **full step**, single process: the TorchRL ``SpineUltrasoundEnv`` at ``H x W`` images
    (physics + B-mode image + analytic scorer + tensordict), via ``env.rollout``; then the same
-   with the default reward, the detector's ``P_c`` (one network inference per step);
+   with the default reward, the detector's ``P_c`` (one network inference per step), in TorchRL
+   and in Gymnasium (``env.step`` one frame at a time);
 3. **full step, ParallelEnv** with ``--workers`` processes (total and per worker).
+
+The single-process ones run ``--repeats`` times, interleaved, and report medians and every run.
 
 Each is reported in frames/s, physics steps/s, and as a multiple of real time (one frame is
 40 ms of simulated time). Writes ``env_speed.md`` and ``env_speed.json``. Target: >= 300 full
@@ -99,44 +102,87 @@ def measure_parallel(workers: int = 2, frames: int = 1000, image_shape: tuple[in
     return out
 
 
-def run(out: Path, frames: int, workers: int, image_shape: tuple[int, int]) -> dict:
-    """Measure all three and write the report."""
+def measure_gym(frames: int = 1000, image_shape: tuple[int, int] = (128, 128), scorer: str = "detector") -> dict:
+    """Frames/s of the Gymnasium env's ``step`` (one frame per call, as OmniSafe and Gymnasium users step it)."""
+    from capo_rl.envs.gym_env import SpineUltrasoundGymEnv
+
+    env = SpineUltrasoundGymEnv(location=LOCATION, image_shape=image_shape, scorer=scorer)
+    env.reset(seed=0)
+    action = [SETPOINT_N]
+    for _ in range(20):
+        env.step(action)
+    t0 = time.perf_counter()
+    for _ in range(frames):
+        env.step(action)
+    sim = env.task.sim
+    return _rates(frames, time.perf_counter() - t0, sim.frame_period, sim.substeps)
+
+
+SINGLE_PROCESS = ("physics_only", "full_step", "full_step_detector_reward", "gymnasium_step_detector_reward")
+"""The single-process measurements, interleaved ``repeats`` times so that a drift in the machine's speed
+(a shared VM's neighbours) falls on all of them alike."""
+
+
+def _median_run(runs: list[dict]) -> dict:
+    """The run with the median frames/s, plus the spread of all runs.
+
+    >>> _median_run([{"frames_per_s": 3.0}, {"frames_per_s": 1.0}, {"frames_per_s": 2.0}])
+    {'frames_per_s': 2.0, 'runs_frames_per_s': [3.0, 1.0, 2.0]}
+    """
+    ordered = sorted(runs, key=lambda r: r["frames_per_s"])
+    out = dict(ordered[len(ordered) // 2])
+    out["runs_frames_per_s"] = [r["frames_per_s"] for r in runs]
+    return out
+
+
+def run(out: Path, frames: int, workers: int, image_shape: tuple[int, int], repeats: int = 3) -> dict:
+    """Measure them all (the single-process ones ``repeats`` times, interleaved; medians) and write the report."""
     from tqdm import tqdm
 
-    results = {}
-    steps = [("physics_only", lambda: measure_physics(frames)),
-             ("full_step", lambda: measure_env(frames, image_shape)),
-             ("full_step_detector_reward", lambda: measure_env(frames // 2, image_shape, scorer="detector")),
-             (f"full_step_parallel_{workers}", lambda: measure_parallel(workers, frames // 2, image_shape))]
-    for name, fn in tqdm(steps, desc="env speed"):
-        results[name] = fn()
-    results["image_shape"] = list(image_shape)
-    results["torch_threads"] = torch.get_num_threads()
-    results["cpu_count"] = os.cpu_count()
-    results["target_full_steps_per_s"] = TARGET_FULL_STEPS_PER_S
+    measure = {"physics_only": lambda: measure_physics(frames),
+               "full_step": lambda: measure_env(frames, image_shape),
+               "full_step_detector_reward": lambda: measure_env(frames // 2, image_shape, scorer="detector"),
+               "gymnasium_step_detector_reward": lambda: measure_gym(frames // 2, image_shape, scorer="detector")}
+    runs: dict[str, list[dict]] = {name: [] for name in SINGLE_PROCESS}
+    with tqdm(total=repeats * len(SINGLE_PROCESS) + 1, desc="env speed") as bar:
+        for _ in range(repeats):
+            for name in SINGLE_PROCESS:
+                runs[name].append(measure[name]())
+                bar.update()
+        parallel = f"full_step_parallel_{workers}"
+        results = {name: _median_run(r) for name, r in runs.items()}
+        results[parallel] = measure_parallel(workers, frames // 2, image_shape)
+        bar.update()
+    results.update(image_shape=list(image_shape), repeats=repeats, torch_threads=torch.get_num_threads(),
+                   cpu_count=os.cpu_count(), target_full_steps_per_s=TARGET_FULL_STEPS_PER_S,
+                   target_detector_steps_per_s=TARGET_DETECTOR_STEPS_PER_S)
     results["target_met"] = results["full_step"]["frames_per_s"] >= TARGET_FULL_STEPS_PER_S
-    results["target_detector_steps_per_s"] = TARGET_DETECTOR_STEPS_PER_S
     results["detector_target_met"] = results["full_step_detector_reward"]["frames_per_s"] >= TARGET_DETECTOR_STEPS_PER_S
     physics = results["physics_only"]["frames_per_s"]
-    for name in ("full_step", "full_step_detector_reward"):
+    for name in SINGLE_PROCESS[1:]:
         results[name]["ratio_to_physics_only"] = round(results[name]["frames_per_s"] / physics, 3)
+    results["full_step_detector_reward"]["ratio_to_full_step"] = round(
+        results["full_step_detector_reward"]["frames_per_s"] / results["full_step"]["frames_per_s"], 3)
     out.mkdir(parents=True, exist_ok=True)
     (out / "env_speed.json").write_text(json.dumps(results, indent=2))
-    rows = ["| measurement | frames/s | physics steps/s | x real time | / physics only |", "|---|---:|---:|---:|---:|"]
-    for name in ("physics_only", "full_step", "full_step_detector_reward", f"full_step_parallel_{workers}"):
+    rows = ["| measurement | frames/s (median) | runs | physics steps/s | x real time | / physics only |",
+            "|---|---:|---|---:|---:|---:|"]
+    for name in (*SINGLE_PROCESS, parallel):
         r = results[name]
         label = name.replace("_", " ")
         if "workers" in r:
             label += f" (total; {r['frames_per_s_per_worker']} per worker)"
-        rows.append(f"| {label} | {r['frames_per_s']} | {r['physics_steps_per_s']} | {r['realtime_factor']} | "
+        spread = ", ".join(str(v) for v in r.get("runs_frames_per_s", [r["frames_per_s"]]))
+        rows.append(f"| {label} | {r['frames_per_s']} | {spread} | {r['physics_steps_per_s']} | {r['realtime_factor']} | "
                     f"{r.get('ratio_to_physics_only', '')} |")
     verdict = "met" if results["target_met"] else "NOT met"
     detector_verdict = "met" if results["detector_target_met"] else "NOT met"
     text = (f"# Ultrasound env speed ({image_shape[0]} x {image_shape[1]} images, {LOCATION}, {SETPOINT_N} N)\n\n"
             + "\n".join(rows)
             + f"\n\nTarget >= {TARGET_FULL_STEPS_PER_S:.0f} full steps/s per process: **{verdict}**; with the "
-            f"detector's reward >= {TARGET_DETECTOR_STEPS_PER_S:.0f}: **{detector_verdict}**. "
-            f"One frame = 40 ms of simulated time (10 physics steps of 4 ms). "
+            f"detector's reward >= {TARGET_DETECTOR_STEPS_PER_S:.0f}: **{detector_verdict}** (the detector step runs at "
+            f"{results['full_step_detector_reward']['ratio_to_full_step']} of the analytic one). "
+            f"One frame = 40 ms of simulated time (10 physics steps of 4 ms). Medians of {repeats} interleaved runs; "
             f"{os.cpu_count()} CPUs, {torch.get_num_threads()} torch threads.\n")
     (out / "env_speed.md").write_text(text)
     print(text)
@@ -149,10 +195,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--frames", type=int, default=2000, help="frames per measurement")
     parser.add_argument("--workers", type=int, default=2, help="ParallelEnv processes")
     parser.add_argument("--image", type=int, nargs=2, default=(128, 128), metavar=("H", "W"))
+    parser.add_argument("--repeats", type=int, default=3, help="interleaved runs of each single-process measurement")
     args = parser.parse_args(argv)
-    if args.frames < 10 or args.workers < 1:
-        parser.error(f"--frames={args.frames} must be >= 10 and --workers={args.workers} >= 1")
-    run(args.out, args.frames, args.workers, tuple(args.image))
+    if args.frames < 10 or args.workers < 1 or args.repeats < 1:
+        parser.error(f"--frames={args.frames} must be >= 10, --workers={args.workers} >= 1 and --repeats={args.repeats} >= 1")
+    run(args.out, args.frames, args.workers, tuple(args.image), args.repeats)
 
 
 if __name__ == "__main__":

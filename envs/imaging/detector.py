@@ -40,6 +40,7 @@ Examples:
 
 from __future__ import annotations
 
+import itertools
 import math
 from pathlib import Path
 from typing import Any
@@ -59,6 +60,7 @@ __all__ = [
     "HEATMAP_STRIDE",
     "INPUT_MULTIPLE",
     "SpineDetector",
+    "check_image",
     "decode",
     "fold_batchnorm",
     "gaussian_heatmap_targets",
@@ -197,15 +199,27 @@ class SpineDetector(nn.Module):
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         """Heatmap logits ``(N, 1, H / 4, W / 4)`` of images ``(N, in_channels, H, W)``."""
-        c = self.size_args["in_channels"]
-        if image.ndim != 4 or image.shape[1] != c:
-            raise ValueError(f"image must have shape (N, {c}, H, W), got {tuple(image.shape)}")
-        H, W = image.shape[-2:]
-        if H % INPUT_MULTIPLE or W % INPUT_MULTIPLE or H == 0 or W == 0:
-            raise ValueError(f"image height and width must be positive multiples of {INPUT_MULTIPLE}, got {H}x{W}")
-        if not image.is_floating_point():
-            raise ValueError(f"image must be a floating tensor in [0, 1], got dtype {image.dtype}")
+        check_image(image, self.size_args["in_channels"])
         return self.head(self.deconvs(self.stages(self.stem(image))))
+
+
+def check_image(image: torch.Tensor, in_channels: int) -> None:
+    """ValueError unless ``image`` is a floating ``(N, in_channels, H, W)`` batch with ``H, W`` multiples of 32.
+
+    Examples:
+        >>> check_image(torch.zeros(1, 1, 64, 32), 1)
+        >>> check_image(torch.zeros(1, 3, 64, 32), 1)
+        Traceback (most recent call last):
+        ...
+        ValueError: image must have shape (N, 1, H, W), got (1, 3, 64, 32)
+    """
+    if image.ndim != 4 or image.shape[1] != in_channels:
+        raise ValueError(f"image must have shape (N, {in_channels}, H, W), got {tuple(image.shape)}")
+    H, W = image.shape[-2:]
+    if H % INPUT_MULTIPLE or W % INPUT_MULTIPLE or H == 0 or W == 0:
+        raise ValueError(f"image height and width must be positive multiples of {INPUT_MULTIPLE}, got {H}x{W}")
+    if not image.is_floating_point():
+        raise ValueError(f"image must be a floating tensor in [0, 1], got dtype {image.dtype}")
 
 
 def make_detector(size: str) -> SpineDetector:
@@ -411,7 +425,7 @@ def predict(
         x = x[:, None]
     if x.ndim != 4 or x.shape[0] < 1:
         raise ValueError(f"images must have shape (N, H, W) or (N, 1, H, W) with N >= 1, got {tuple(x.shape)}")
-    param = next(model.parameters())
+    param = next(itertools.chain(model.parameters(), model.buffers()))  # the fast path holds buffers only
     was_training = model.training
     model.eval()
     try:

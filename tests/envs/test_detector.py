@@ -381,18 +381,24 @@ def test_quality_focal_loss_is_finite_and_minimised_at_the_graded_target():
     assert torch.isfinite(quality_focal_loss(torch.zeros_like(y), torch.zeros_like(y)))
 
 
-def test_the_folded_inference_path_gives_the_reference_p_c():
-    """The env's detector runs with BatchNorm folded into the convolutions: P_c within 1e-3 of the reference."""
+def test_the_fast_inference_paths_give_the_reference_p_c():
+    """The env scores with BatchNorm folded and channels-last convs: P_c within 1e-3 of the reference model,
+    frame by frame (batch 1, as the env calls it) and in one batch, on a held-out phantom's frames."""
     from capo_rl.envs.imaging.dataset import DatasetConfig, generate
     from capo_rl.envs.imaging.detector import fold_batchnorm, load_detector, predict
-    from capo_rl.envs.imaging.scoring import SHIPPED_DETECTOR
+    from capo_rl.envs.imaging.scoring import SHIPPED_DETECTOR, DetectorScorer
     from capo_rl.envs.physics.phantom import HELD_OUT_SEEDS
 
     model, _ = load_detector(SHIPPED_DETECTOR)
     images = generate([HELD_OUT_SEEDS[3]], DatasetConfig(frames_per_phantom=24), seed=5)["images"].astype(np.float32) / 255
     reference, ref_points = predict(model, images)
+    assert reference.max() > 0.5 and reference.min() < 0.2  # the frames span confident and unconfident
     folded = fold_batchnorm(model)
-    fast, points = predict(folded, images)
-    assert np.abs(fast - reference).max() < 1e-3 and np.abs(points - ref_points).max() < 0.05
+    scorer = DetectorScorer()
+    one_by_one = [scorer.locate(image[None]) for image in images]
+    for fast, points in (predict(folded, images), scorer.locate(images),
+                         (np.concatenate([c for c, _ in one_by_one]), np.concatenate([p for _, p in one_by_one]))):
+        assert np.abs(fast - reference).max() < 1e-3 and np.abs(points - ref_points).max() < 0.05
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
     assert any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())  # the original is untouched
+    assert model.stem[0].weight.is_contiguous()  # ... and keeps its layout
