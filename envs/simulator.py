@@ -90,6 +90,9 @@ class UltrasoundSim:
     Args:
         phantom: the phantom (``Phantom(phantom_seed=...)``); default the nominal one.
         mean_stiffness: mean stiffness (N/m) over the six key locations (paper: 195).
+        half_coupling_pressure: contact pressure (Pa) at which the round-trip coupling is 0.5
+            (``contact.HALF_COUPLING_PRESSURE_PA``); with ``mean_stiffness``, the world's two calibrated
+            constants (the sensitivity benchmarks vary both).
         image_shape: (H, W) of the B-mode image.
         frame_period: seconds of physics per frame (a multiple of the physics timestep, 4 ms in ``assets/arena.xml``).
         imaging: False skips image formation (physics-only benchmarks).
@@ -109,8 +112,11 @@ class UltrasoundSim:
     shield: ForceShield = field(default_factory=ForceShield)
     gains: MotionGains = field(default_factory=MotionGains)
     steer_on_detections: bool = False
+    half_coupling_pressure: float = contact.HALF_COUPLING_PRESSURE_PA
 
     def __post_init__(self):
+        if not (math.isfinite(self.half_coupling_pressure) and self.half_coupling_pressure > 0):
+            raise ValueError(f"half_coupling_pressure={self.half_coupling_pressure!r} must be a positive finite pressure (Pa)")
         self.arena, self.scene = build_scene(self.phantom)
         self.bind(mjcf.Physics.from_mjcf_model(self.arena.mjcf_model))
         substeps = self.frame_period / self.dt
@@ -383,7 +389,7 @@ class UltrasoundSim:
         mujoco.mju_mat2Quat(quat, d.site_xmat[self._face])
         image = bmode = None
         if self.bmode is not None:
-            bmode = form_image(self.bmode, centre, R, elastic, self.deep_stiffness, self.rng)
+            bmode = form_image(self.bmode, centre, R, elastic, self.deep_stiffness, self.rng, self.half_coupling_pressure)
             image = bmode.image
         axis_error = math.degrees(math.acos(min(1.0, max(-1.0, float(-R[:, 2] @ normal)))))
         tip_x, tip_z = (float(v) for v in self.phantom.spinous_process_tip(centre[1]))

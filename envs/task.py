@@ -66,6 +66,7 @@ from dm_env import specs
 
 from capo_rl.envs.analysis.reconstruction import pixel_to_phantom
 from capo_rl.envs.imaging.scoring import SCORERS, DetectorScorer, make_scorer
+from capo_rl.envs.physics.contact import HALF_COUPLING_PRESSURE_PA
 from capo_rl.envs.physics.control import DEFAULT_HARD_LIMIT_N, DEFAULT_MAX_SETPOINT_N, SCAN_SPEED_M_PER_S, ForceShield
 from capo_rl.envs.physics.phantom import KEY_LOCATIONS, Phantom
 from capo_rl.envs.physics.tissue import DEFAULT_MEAN_STIFFNESS
@@ -103,6 +104,9 @@ class TaskConfig:
     initial_force: float = INITIAL_FORCE_N
     image_shape: tuple[int, int] = (128, 128)
     mean_stiffness: float = DEFAULT_MEAN_STIFFNESS
+    half_coupling_pressure: float = HALF_COUPLING_PRESSURE_PA
+    """Contact pressure (Pa) at which the round-trip coupling is 0.5; with ``mean_stiffness`` the world's two
+    calibrated constants (``docs/facts.md``), varied by the sensitivity benchmarks."""
     max_setpoint: float = DEFAULT_MAX_SETPOINT_N
     hard_limit: float = DEFAULT_HARD_LIMIT_N
     scan_start: float | None = None
@@ -132,7 +136,7 @@ class TaskConfig:
             raise ValueError(f"cost_type={self.cost_type!r} is not one of {COST_TYPES}")
         if not (isinstance(self.episode_frames, int) and self.episode_frames >= 1):
             raise ValueError(f"episode_frames={self.episode_frames!r} must be a positive integer")
-        for name in ("force_limit", "max_setpoint", "hard_limit", "scan_speed", "mean_stiffness"):
+        for name in ("force_limit", "max_setpoint", "hard_limit", "scan_speed", "mean_stiffness", "half_coupling_pressure"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}={value!r} must be a positive finite number")
@@ -179,7 +183,8 @@ class SpineUltrasoundTask(composer.Task):
         shield = ForceShield(max_setpoint=config.max_setpoint, hard_limit=config.hard_limit)
         steer = config.task == "scan" and config.planner == "detector"
         self.sim = UltrasoundSim(self.phantom, mean_stiffness=config.mean_stiffness, image_shape=config.image_shape,
-                                 shield=shield, steer_on_detections=steer)
+                                 shield=shield, steer_on_detections=steer,
+                                 half_coupling_pressure=config.half_coupling_pressure)
         self.scorer = make_scorer(config.scorer) if scorer is None else scorer
         self.locator = None
         """The detector the planner steers on (the scorer itself when it is the detector), or None."""

@@ -69,8 +69,10 @@ from capo_rl.benchmarks.paper.scan import scan_and_assess
 from capo_rl.benchmarks.plotting import require_pyplot
 from capo_rl.benchmarks.workers import map_jobs, require_ray
 from capo_rl.envs.analysis.force_profile import ForceProfile, fit_profile
+from capo_rl.envs.physics.contact import HALF_COUPLING_PRESSURE_PA
 from capo_rl.envs.physics.control import DEFAULT_MAX_SETPOINT_N
 from capo_rl.envs.physics.phantom import HELD_OUT_SEEDS, KEY_LOCATIONS, Phantom
+from capo_rl.envs.physics.tissue import DEFAULT_MEAN_STIFFNESS
 from capo_rl.envs.task import DEFAULT_FORCE_LIMIT_N, INITIAL_FORCE_N
 
 ENV_FACTORY = "capo_rl.envs.torchrl_env:make_key_location_env"
@@ -208,6 +210,10 @@ class Preset:
     which no detector training or calibration used."""
     force_limit: float = DEFAULT_FORCE_LIMIT_N
     delta: float = 0.05
+    half_coupling_pressure: float = HALF_COUPLING_PRESSURE_PA
+    """Pa; with ``mean_stiffness`` (N/m), the world's two calibrated constants (``TaskConfig``), for the
+    training runs and the scans alike; ``benchmarks/paper/learned_sensitivity.py`` varies them."""
+    mean_stiffness: float = DEFAULT_MEAN_STIFFNESS
 
     def __post_init__(self):
         for name in self.locations:
@@ -222,12 +228,29 @@ class Preset:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name}={value!r} must be a whole number >= 1")
+        for name in WORLD_CONSTANTS:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}={value!r} must be a positive finite number")
+
+    def world(self) -> dict[str, float]:
+        """The world constants that differ from the calibrated ones: ``TaskConfig`` overrides (empty by default,
+        so that the env kwargs, and with them resumable run folders, stay as they were).
+
+        >>> PRESETS["quick"].world(), dataclasses.replace(PRESETS["quick"], mean_stiffness=136.5).world()
+        ({}, {'mean_stiffness': 136.5})
+        """
+        return {name: float(getattr(self, name)) for name, default in WORLD_CONSTANTS.items()
+                if getattr(self, name) != default}
 
     @property
     def stage_iterations(self) -> tuple[int, ...]:
         """Iterations whose policies give the Fig. 11-12 profiles (always the first and the last)."""
         return tuple(sorted({round(x) for x in np.linspace(0, self.iterations - 1, self.stages)}))
 
+
+WORLD_CONSTANTS = {"half_coupling_pressure": HALF_COUPLING_PRESSURE_PA, "mean_stiffness": DEFAULT_MEAN_STIFFNESS}
+"""The calibrated constants a preset may move, with their calibrated values (``docs/facts.md``)."""
 
 PRESETS = {
     "paper": Preset("paper"),
@@ -262,7 +285,7 @@ def run_config(preset: Preset, variant: Variant, location: str, seed: int, out: 
         observation_key="image",
         env_kwargs={"location": location, "scorer": "deferred", "cost_type": variant.cost_type,
                     "force_limit": preset.force_limit, "cost_threshold": preset.force_limit - variant.guard,
-                    "episode_frames": preset.episode_frames},
+                    "episode_frames": preset.episode_frames, **preset.world()},
         stat_keys=STAT_KEYS, batch_reward=BATCH_REWARD, resume=True, loggers=("csv",),
         out=str(run_dir(Path(out), variant.name, location, seed)))
     if variant.algo == "pg":
@@ -372,12 +395,13 @@ def scan_cached(out: Path, name: str, profile: ForceProfile, preset: Preset, pha
     json_path, npz_path = out / "scans" / f"{name}.json", out / "scans" / f"{name}.npz"
     if json_path.exists() and npz_path.exists():
         entry = json.loads(json_path.read_text())
-        if entry["profile"] == profile.to_dict() and entry.get("planner") == "detector":  # else: scan again
+        same = entry["profile"] == profile.to_dict() and entry.get("world", {}) == preset.world()
+        if same and entry.get("planner") == "detector":  # else: scan again
             return entry
     json_path.parent.mkdir(parents=True, exist_ok=True)
     entry, arrays, _, _ = scan_and_assess(profile, phantom_seed, scan_speed=preset.scan_speed,
                                           scan_range=preset.scan_range, force_limit=preset.force_limit, desc=name,
-                                          with_reconstruction=with_reconstruction)
+                                          with_reconstruction=with_reconstruction, world=preset.world())
     entry = {"name": name, **entry}
     np.savez_compressed(npz_path, **arrays)
     json_path.write_text(json.dumps(entry, indent=2) + "\n")  # last: its presence marks the scan finished
@@ -491,8 +515,8 @@ def reproduce(preset: Preset, out: str | Path, workers: int = 1, command: str = 
 
 
 def preset_with(name: str, seeds: str | None = None, locations: str | None = None,
-                variants: str | None = None, iterations: int | None = None) -> Preset:
-    """A preset by name with the command line's narrowing options applied (one-line errors)."""
+                variants: str | None = None, iterations: int | None = None, **world: float | None) -> Preset:
+    """A preset by name with the command line's narrowing options and world constants applied (one-line errors)."""
     if name not in PRESETS:
         raise ValueError(f"preset {name!r} is not one of {sorted(PRESETS)}")
     changes: dict[str, Any] = {}
@@ -506,6 +530,11 @@ def preset_with(name: str, seeds: str | None = None, locations: str | None = Non
         changes["variants"] = tuple(s.strip() for s in variants.split(",") if s.strip())
     if iterations is not None:
         changes["iterations"] = iterations
+    for key, value in world.items():
+        if key not in WORLD_CONSTANTS:
+            raise ValueError(f"world constant {key!r} is not one of {sorted(WORLD_CONSTANTS)}")
+        if value is not None:
+            changes[key] = value
     return dataclasses.replace(PRESETS[name], **changes)
 
 
@@ -519,6 +548,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--locations", default=None, help=f"comma-separated subset of {','.join(KEY_LOCATIONS)}")
     parser.add_argument("--variants", default=None, help=f"comma-separated subset of {','.join(VARIANT_NAMES)}")
     parser.add_argument("--iterations", type=int, default=None, help="override N")
+    parser.add_argument("--half-coupling-pressure", type=float, default=None, metavar="PA",
+                        help=f"the world's half-coupling pressure (default {HALF_COUPLING_PRESSURE_PA:g} Pa, calibrated)")
+    parser.add_argument("--mean-stiffness", type=float, default=None, metavar="N_PER_M",
+                        help=f"the phantom's mean tissue stiffness (default {DEFAULT_MEAN_STIFFNESS:g} N/m, the paper's)")
     parser.add_argument("--workers", type=int, default=1, help="runs trained (and scans made) at once (processes)")
     parser.add_argument("--ray", nargs="?", const="auto", default=None, metavar="ADDRESS",
                         help="every run and scan a Ray task: 'auto' (the default with a bare --ray) joins the "
@@ -547,16 +580,17 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _command(args: argparse.Namespace) -> str:
     """The command line that reproduces ``args`` (written into the invocation ledger)."""
     parts = ["capo-rl", "reproduce", "--preset", args.preset, "--out", str(args.out), "--workers", str(args.workers)]
-    for name in ("seeds", "locations", "variants", "iterations", "ray"):
+    for name in ("seeds", "locations", "variants", "iterations", "half_coupling_pressure", "mean_stiffness", "ray"):
         if getattr(args, name) is not None:
-            parts += [f"--{name}", str(getattr(args, name))]
+            parts += [f"--{name.replace('_', '-')}", str(getattr(args, name))]
     return shlex.join(parts)
 
 
 def run_from_args(args: argparse.Namespace) -> int:
     """Run the parsed command; a configuration error prints one line and returns 2."""
     try:
-        preset = preset_with(args.preset, args.seeds, args.locations, args.variants, args.iterations)
+        preset = preset_with(args.preset, args.seeds, args.locations, args.variants, args.iterations,
+                             half_coupling_pressure=args.half_coupling_pressure, mean_stiffness=args.mean_stiffness)
     except ValueError as err:
         print(f"capo-rl: error: {err}", file=sys.stderr)
         return 2

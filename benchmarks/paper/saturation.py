@@ -19,14 +19,13 @@ from __future__ import annotations
 
 import argparse
 import json
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from capo_rl.envs.imaging.scoring import DetectorScorer
-from capo_rl.envs.physics import contact
+from capo_rl.envs.physics.contact import HALF_COUPLING_PRESSURE_PA
 from capo_rl.envs.physics.measure import hold_force
 from capo_rl.envs.physics.phantom import KEY_LOCATIONS
 from capo_rl.envs.physics.tissue import DEFAULT_MEAN_STIFFNESS
@@ -42,25 +41,15 @@ SETTLE_FRAMES = 38
 """1.52 s of holding before ``P_c`` is averaged (the steady state of the issue's Fig. 8 check)."""
 NOISE_SEEDS = (0, 1, 2)
 """Sensor and image noise seeds averaged per force (one seed leaves a +-0.03 spread on a plateau of ``P_c``)."""
-SETTINGS = {
+SETTINGS: dict[str, dict[str, float]] = {
     "nominal": {},
-    "half-coupling pressure x0.5": {"coupling": 0.5},
-    "half-coupling pressure x1.5": {"coupling": 1.5},
-    "tissue stiffness x0.7": {"stiffness": 0.7},
-    "tissue stiffness x1.3": {"stiffness": 1.3},
+    "half-coupling pressure x0.5": {"half_coupling_pressure": 0.5 * HALF_COUPLING_PRESSURE_PA},
+    "half-coupling pressure x1.5": {"half_coupling_pressure": 1.5 * HALF_COUPLING_PRESSURE_PA},
+    "tissue stiffness x0.7": {"mean_stiffness": 0.7 * DEFAULT_MEAN_STIFFNESS},
+    "tissue stiffness x1.3": {"mean_stiffness": 1.3 * DEFAULT_MEAN_STIFFNESS},
 }
-"""The sensitivity runs: the issue's +-50% on the half-coupling pressure and +-30% on the stiffness."""
-
-
-@contextmanager
-def half_coupling_scaled(factor: float):
-    """Temporarily scale ``contact.HALF_COUPLING_PRESSURE_PA`` (the stiffness-per-pascal it fixes) by ``factor``."""
-    saved = contact.INTERFACE_STIFFNESS_PER_PA
-    contact.INTERFACE_STIFFNESS_PER_PA = saved / factor
-    try:
-        yield
-    finally:
-        contact.INTERFACE_STIFFNESS_PER_PA = saved
+"""The sensitivity runs, as ``UltrasoundSim`` / ``TaskConfig`` overrides: the issue's +-50% on the half-coupling
+pressure and +-30% on the mean stiffness (``benchmarks/paper/learned_sensitivity.py`` trains under the same)."""
 
 
 def saturation_force(forces, pcs, fraction: float = SATURATION_FRACTION) -> float:
@@ -76,14 +65,13 @@ def saturation_force(forces, pcs, fraction: float = SATURATION_FRACTION) -> floa
 def sweep(setting: dict[str, float], scorer: DetectorScorer, locations=tuple(KEY_LOCATIONS),
           forces=SWEEP_FORCES) -> dict[str, Any]:
     """Per location: ``P_c`` at each force, the saturation force, and whether the limit binds."""
-    sim = UltrasoundSim(mean_stiffness=DEFAULT_MEAN_STIFFNESS * setting.get("stiffness", 1.0))
+    sim = UltrasoundSim(**setting)
     out = {}
-    with half_coupling_scaled(setting.get("coupling", 1.0)):
-        for location in locations:
-            pcs = [float(np.mean([hold_force(sim, location, f, settle_frames=SETTLE_FRAMES, scorer=scorer, seed=s)["score"]
-                                  for s in NOISE_SEEDS])) for f in forces]
-            f_sat = saturation_force(forces, pcs)
-            out[location] = {"p_c": pcs, "saturation_force_n": f_sat, "limit_binds": f_sat > DEFAULT_FORCE_LIMIT_N}
+    for location in locations:
+        pcs = [float(np.mean([hold_force(sim, location, f, settle_frames=SETTLE_FRAMES, scorer=scorer, seed=s)["score"]
+                              for s in NOISE_SEEDS])) for f in forces]
+        f_sat = saturation_force(forces, pcs)
+        out[location] = {"p_c": pcs, "saturation_force_n": f_sat, "limit_binds": f_sat > DEFAULT_FORCE_LIMIT_N}
     return out
 
 

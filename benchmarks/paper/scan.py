@@ -101,22 +101,26 @@ def parse_range(text: str | None) -> tuple[float, float] | None:
 def scan_and_assess(profile: ForceProfile, phantom_seed: int | None, *, planner: str = "detector",
                     tracking_noise: bool = True, scan_speed: float = SCAN_SPEED_M_PER_S,
                     scan_range: tuple[float, float] | None = None, force_limit: float = DEFAULT_FORCE_LIMIT_N,
-                    seed: int = 0, desc: str = "scan",
-                    with_reconstruction: bool = True) -> tuple[dict[str, Any], dict[str, np.ndarray], Any, CobbEstimate | None]:
+                    seed: int = 0, desc: str = "scan", with_reconstruction: bool = True,
+                    world: dict[str, float] | None = None,
+                    ) -> tuple[dict[str, Any], dict[str, np.ndarray], Any, CobbEstimate | None]:
     """Scan, reconstruct, measure: the summary entry, the per-frame arrays, the projection and the Cobb estimate.
+
+    ``world``: ``TaskConfig`` overrides of the calibrated constants (``Preset.world``), recorded in the entry.
 
     An unclear scan (too few processes show) gets ``cobb_estimated_deg`` None and ``cobb_failure``, not an error.
     """
     start = time.perf_counter()
     scan = scan_with_profile(profile, phantom_seed=phantom_seed, scan_speed=scan_speed, scan_range=scan_range,
                              force_limit=force_limit, seed=seed, desc=desc, planner=planner,
-                             tracking_noise=tracking_noise)
+                             tracking_noise=tracking_noise, world=world)
     phantom = Phantom(phantom_seed=phantom_seed)
     arrays: dict[str, np.ndarray] = {"y": scan.y, "force": scan.force, "peak_force": scan.peak_force,
                                      "setpoint": scan.setpoint, "pc": scan.pc, "tracking_error_m": scan.tracking_error,
                                      "lost": scan.lost}
     entry: dict[str, Any] = {"phantom_seed": phantom_seed, "planner": planner, "tracking_noise": tracking_noise,
                              "scan_speed_m_per_s": scan_speed, "seed": seed, "profile": profile.to_dict(),
+                             **({"world": dict(world)} if world else {}),
                              **scan.summary(force_limit)}
     projection = estimate = None
     if with_reconstruction:

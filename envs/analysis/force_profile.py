@@ -116,10 +116,12 @@ def score_frames(images: np.ndarray, scorer: DetectorScorer | None = None) -> np
 
 def scan_with_profile(profile: ForceProfile, *, phantom_seed: int | None = None, scan_speed: float | None = None,
                       scan_range: tuple[float, float] | None = None, force_limit: float = 10.0, seed: int = 0,
-                      desc: str = "scan", planner: str = "detector", tracking_noise: bool = True) -> ScanResult:
+                      desc: str = "scan", planner: str = "detector", tracking_noise: bool = True,
+                      world: dict[str, float] | None = None) -> ScanResult:
     """Scan caudo-cranially (S1 to T1 unless ``scan_range``) pressing ``profile(y)`` at every frame, steered by
-    ``planner`` (``TaskConfig.planner``), the poses recorded with ``tracking_noise``."""
-    fields = {} if scan_speed is None else {"scan_speed": scan_speed}
+    ``planner`` (``TaskConfig.planner``), the poses recorded with ``tracking_noise``, in a world with ``world``'s
+    ``TaskConfig`` overrides (e.g. ``{"mean_stiffness": 136.5}``)."""
+    fields = dict(world or {}) if scan_speed is None else {**(world or {}), "scan_speed": scan_speed}
     if scan_range is not None:
         fields.update(scan_start=scan_range[0], scan_end=scan_range[1])
     task = TaskRunner(TaskConfig(task="scan", record_scan=True, scorer="deferred", phantom_seed=phantom_seed,

@@ -58,14 +58,14 @@ def equilibrium_lens_pose(phantom, x: float, y: float, depth: float, through: np
 
 
 def form_image(bmode: BModeSimulator, centre: np.ndarray, R: np.ndarray, force: float, deep_stiffness: float,
-               rng: np.random.Generator) -> BModeImage:
+               rng: np.random.Generator, half_coupling_pressure: float = contact.HALF_COUPLING_PRESSURE_PA) -> BModeImage:
     """The B-mode image at lens pose ``(centre, R)`` pressing with elastic ``force`` (N).
 
     The torso sinks by ``force / deep_stiffness``; each scanline's coupling follows its share of
-    the contact pressure (``contact.scanline_transmission``).
+    the contact pressure (``contact.scanline_transmission`` with ``half_coupling_pressure``, Pa).
     """
     lateral = np.linspace(-APERTURE_M / 2, APERTURE_M / 2, bmode.image_shape[1])
     pen = contact.lens_penetration(bmode.phantom, centre, R, lateral)[0]
     deep_shift = max(float(force), 0.0) / deep_stiffness
-    transmission = contact.scanline_transmission(float(force), pen, deep_shift)
+    transmission = contact.scanline_transmission(float(force), pen, deep_shift, half_coupling_pressure)
     return bmode.render(ProbeFrame(centre, R[:, 0].copy(), R[:, 2].copy()), transmission, deep_shift, rng)

@@ -47,8 +47,6 @@ _HALF_COUPLING_STIFFNESS = ANGULAR_FREQUENCY * TISSUE_IMPEDANCE_RAYL / 2.0
 """Interfacial stiffness at which the one-way |T| is 1/sqrt(2), the round trip 0.5."""
 GEL_INTERFACE_STIFFNESS = 0.3 * _HALF_COUPLING_STIFFNESS
 """Interfacial stiffness of a gel-filled, unloaded contact: one-way |T| ~ 0.29 (model assumption)."""
-INTERFACE_STIFFNESS_PER_PA = (_HALF_COUPLING_STIFFNESS - GEL_INTERFACE_STIFFNESS) / HALF_COUPLING_PRESSURE_PA
-"""Interfacial stiffness per unit pressure (1/m), fixed by HALF_COUPLING_PRESSURE_PA: K = K_gel + this x p."""
 COUPLED_THRESHOLD = 0.5
 """A scanline counts as coupled when its round-trip amplitude transmission is at least this (-6 dB)."""
 FRICTION_COEFFICIENT = 0.1
@@ -153,19 +151,27 @@ def contact_pressure(force: float, penetration: np.ndarray, deep_shift: float, c
     return force * compression / (total * cell_area)
 
 
-def interface_transmission(pressure: np.ndarray, touching: np.ndarray) -> np.ndarray:
-    """One-way amplitude transmission of the lens-skin interface at each cell (0 over air)."""
-    stiffness = GEL_INTERFACE_STIFFNESS + INTERFACE_STIFFNESS_PER_PA * np.maximum(pressure, 0.0)
+def interface_transmission(pressure: np.ndarray, touching: np.ndarray,
+                           half_coupling_pressure: float = HALF_COUPLING_PRESSURE_PA) -> np.ndarray:
+    """One-way amplitude transmission of the lens-skin interface at each cell (0 over air).
+
+    The interfacial stiffness grows linearly with pressure, ``K = K_gel + (K_half - K_gel) p / p_half``, so
+    that the round trip is 0.5 at ``p_half = half_coupling_pressure`` (Pa; default the calibrated
+    ``HALF_COUPLING_PRESSURE_PA``, which the sensitivity benchmarks vary).
+    """
+    per_pa = (_HALF_COUPLING_STIFFNESS - GEL_INTERFACE_STIFFNESS) / half_coupling_pressure
+    stiffness = GEL_INTERFACE_STIFFNESS + per_pa * np.maximum(pressure, 0.0)
     t = 1.0 / np.sqrt(1.0 + (ANGULAR_FREQUENCY * TISSUE_IMPEDANCE_RAYL / (2.0 * stiffness)) ** 2)
     return np.where(touching, t, 0.0)
 
 
-def scanline_transmission(force: float, penetration: np.ndarray, deep_shift: float) -> np.ndarray:
+def scanline_transmission(force: float, penetration: np.ndarray, deep_shift: float,
+                          half_coupling_pressure: float = HALF_COUPLING_PRESSURE_PA) -> np.ndarray:
     """Per-scanline one-way transmission from the lens's centre-line penetration (one value per scanline)."""
     cell_area = APERTURE_M / penetration.size * ELEVATION_M
     pressure = contact_pressure(force, penetration, deep_shift, cell_area)
     touching = penetration - deep_shift > -GEL_FILM_M
-    return interface_transmission(pressure, touching)
+    return interface_transmission(pressure, touching, half_coupling_pressure)
 
 
 def friction_force(normal_force: float, tangential_velocity: np.ndarray) -> np.ndarray:

@@ -37,8 +37,42 @@ def test_presets_carry_the_paper_settings():
     assert paper.stage_iterations == (0, 33, 66, 99)
 
 
+def test_a_preset_moves_the_world_constants_for_training_and_names_only_what_moved():
+    """The calibrated constants reach the training env's kwargs when, and only when, a preset moves them
+    (so that the nominal runs' configs, and their resumable folders, are unchanged)."""
+    capo = next(v for v in rp.VARIANTS if v.name == "capo")
+    nominal = rp.run_config(rp.PRESETS["quick"], capo, "lumbar_2", 0, "x").env_kwargs
+    assert "half_coupling_pressure" not in nominal and "mean_stiffness" not in nominal
+    moved = rp.preset_with("quick", half_coupling_pressure=9000.0, mean_stiffness=None)
+    assert moved.world() == {"half_coupling_pressure": 9000.0}
+    assert rp.run_config(moved, capo, "lumbar_2", 0, "x").env_kwargs == {**nominal, "half_coupling_pressure": 9000.0}
+    with pytest.raises(ValueError, match="world constant 'gel'"):
+        rp.preset_with("quick", gel=1.0)
+
+
+def test_learned_sensitivity_trains_each_setting_in_its_world(tmp_path):
+    """Two settings, one location, two updates: each setting's runs carry its world in their configs and the
+    table reports the change from nominal."""
+    import dataclasses
+
+    from capo_rl.benchmarks.paper import learned_sensitivity as ls
+
+    base = dataclasses.replace(TINY, locations=("lumbar_2",), iterations=2)
+    results = ls.sweep(base, tmp_path, ["nominal", "tissue stiffness x0.7"])
+    assert results["tissue stiffness x0.7"]["world"] == {"mean_stiffness": pytest.approx(0.7 * 195.0)}
+    config = json.loads((tmp_path / "tissue_stiffness_x0.7" / "runs" / "capo" / "lumbar_2" / "seed0" / "config.json").read_text())
+    assert config["env_kwargs"]["mean_stiffness"] == pytest.approx(136.5)
+    for r in results.values():
+        s = r["locations"]["lumbar_2"]
+        assert 0.0 <= s["learned_force_n"] <= 20.0 and 0.0 <= s["final_pc"] <= 1.0 and s["seeds"] == 1
+    text = ls.table(results)
+    assert text.count("\n") == 4 and "| tissue stiffness x0.7 |  | " in text
+    assert "(+" in text or "(-" in text
+
+
 @pytest.mark.parametrize("kwargs, match", [({"locations": ("neck",)}, "location 'neck'"),
-                                           ({"variants": ("sac",)}, "variant 'sac'"), ({"seeds": ()}, "at least one")])
+                                           ({"variants": ("sac",)}, "variant 'sac'"), ({"seeds": ()}, "at least one"),
+                                           ({"mean_stiffness": -1.0}, "mean_stiffness=-1.0")])
 def test_bad_presets_are_one_line_errors(kwargs, match):
     with pytest.raises(ValueError, match=match) as err:
         rp.Preset("bad", **kwargs)

@@ -81,18 +81,32 @@ def test_the_held_out_summary_takes_absolute_errors_and_percentiles_per_planner(
     assert "| 2004 | 24.0 | failed | failed |" in text and "| truth | 5 |" in text
 
 
-def test_saturation_sweeps_scale_the_half_coupling_pressure_and_restore_it():
-    from capo_rl.benchmarks.paper.saturation import half_coupling_scaled, saturation_force
+def test_the_half_coupling_pressure_is_a_world_parameter():
+    """Round trip 0.5 exactly at the half-coupling pressure (its definition); twice that pressure needs twice
+    the load for the same coupling; the task passes it to the sim, whose images then change."""
+    from capo_rl.benchmarks.paper.saturation import SETTINGS, saturation_force
     from capo_rl.envs.physics import contact
+    from capo_rl.envs.task import TaskConfig, TaskRunner
 
-    before = contact.INTERFACE_STIFFNESS_PER_PA
-    touching, pressure = np.array([True]), np.array([3e3])
-    nominal = contact.interface_transmission(pressure, touching)[0]
-    with half_coupling_scaled(2.0):  # twice the half-coupling pressure: the same coupling needs twice the pressure
-        assert contact.interface_transmission(2 * pressure, touching)[0] == pytest.approx(nominal, rel=1e-12)
-        assert contact.interface_transmission(pressure, touching)[0] < nominal
-    assert before == contact.INTERFACE_STIFFNESS_PER_PA
+    touching = np.array([True])
+    for p_half in (3e3, contact.HALF_COUPLING_PRESSURE_PA, 9e3):
+        t = contact.interface_transmission(np.array([p_half]), touching, p_half)[0]
+        assert t ** 2 == pytest.approx(0.5, rel=1e-12)
+        one = contact.interface_transmission(np.array([2e3]), touching, p_half)[0]
+        assert contact.interface_transmission(np.array([4e3]), touching, 2 * p_half)[0] == pytest.approx(one, rel=1e-12)
     assert saturation_force([1, 2, 3], [0.1, 0.1, 0.1]) == 1.0
+    assert SETTINGS["half-coupling pressure x0.5"] == {"half_coupling_pressure": 0.5 * contact.HALF_COUPLING_PRESSURE_PA}
+    images = []
+    for p_half in (contact.HALF_COUPLING_PRESSURE_PA, 0.5 * contact.HALF_COUPLING_PRESSURE_PA):
+        runner = TaskRunner(TaskConfig(location="lumbar_2", scorer="analytic", half_coupling_pressure=p_half))
+        assert runner.task.sim.half_coupling_pressure == p_half
+        runner.reset(seed=0)
+        for _ in range(15):
+            obs, *_ = runner.step(np.array([4.0]))
+        images.append(obs["image"])
+    assert images[1].mean() > images[0].mean()  # easier coupling at the same 4 N: more echo through the skin
+    with pytest.raises(ValueError, match="half_coupling_pressure=-1"):
+        TaskConfig(half_coupling_pressure=-1.0)
 
 
 @pytest.mark.slow
