@@ -195,12 +195,20 @@ class PhantomConfig:
                 return cfg
 
     # ----- the curve (pure geometry of the configuration) ---------------------------------------
-    def _curves(self) -> list[tuple[float, float, float, float]]:
+    def _curves(self) -> tuple[tuple[float, float, float, float], ...]:
         """Each curve's (apex y, half-width, signed body deviation at the apex, signed apical rotation in rad).
 
         A Gaussian ``D exp(-u^2/2)``, ``u = (y - apex) / w``, is steepest at ``u = +-1`` (its end vertebrae),
         tilted ``atan(D e^-1/2 / w)`` each side, so a lone curve's Cobb angle is ``2 atan(D e^-1/2 / w)``.
+        Computed once per (frozen) configuration: the physics asks for it ~16 times a frame.
         """
+        cached = self.__dict__.get("_curves_cache")
+        if cached is None:
+            cached = self._compute_curves()
+            object.__setattr__(self, "_curves_cache", cached)  # a cache, not a field: eq, hash, asdict ignore it
+        return cached
+
+    def _compute_curves(self) -> tuple[tuple[float, float, float, float], ...]:
         level_y = _level_positions()
         curves = []
         for sign, cobb, apex, w in ((1.0, self.cobb_deg, self.apex_level, self.curve_half_width_m),
@@ -208,7 +216,7 @@ class PhantomConfig:
             if cobb > 0:
                 curves.append((level_y[apex], w, sign * w * math.exp(0.5) * math.tan(math.radians(cobb) / 2.0),
                                sign * math.radians(self.rotation_per_cobb * cobb)))
-        return curves
+        return tuple(curves)
 
     def _sum(self, y, slope: bool, column: int):
         y = np.asarray(y, dtype=float)
@@ -492,10 +500,17 @@ class Phantom:
 
 
 def _level_positions() -> dict[str, float]:
-    """y of each level's spinous process: S1 at 0, then L5..L1 and T12..T1 at the segment spacings."""
+    """y of each level's spinous process: S1 at 0, then L5..L1 and T12..T1 at the segment spacings (a fresh copy)."""
+    return dict(_LEVEL_POSITIONS)
+
+
+def _compute_level_positions() -> dict[str, float]:
     positions, y = {"S1": 0.0}, SACRUM_TO_L5_M
     for name in LEVELS[1:]:
         positions[name] = y
         y += LUMBAR_SEGMENT_M if name.startswith("L") else THORACIC_SEGMENT_M
     # the L1 -> T12 step is a lumbar segment; the loop adds it after L1 (name "L1") as above
     return positions
+
+
+_LEVEL_POSITIONS = _compute_level_positions()
