@@ -102,3 +102,21 @@ def test_bad_phantom_configs_say_what_is_allowed():
     with pytest.raises(ValueError, match="rotation_per_cobb=2"):
         PhantomConfig(rotation_per_cobb=2.0)
     assert set(LEVELS[1:-1]) >= {"L2", "T8"}
+
+
+def test_the_curve_cache_is_invisible():
+    """The curve terms are cached on the frozen configuration: equality, hashing and asdict do not see it, a
+    replaced configuration gets its own, and the level positions handed out are copies."""
+    import dataclasses
+
+    cfg = PhantomConfig.sample(HELD_OUT_SEEDS[5])
+    y = np.linspace(0.0, 0.4, 7)
+    first = cfg.process_x(y)
+    assert "_curves_cache" in cfg.__dict__ and np.array_equal(cfg.process_x(y), first)
+    twin = dataclasses.replace(cfg)
+    assert twin == cfg and hash(twin) == hash(cfg) and "_curves_cache" not in dataclasses.asdict(cfg)
+    steeper = dataclasses.replace(cfg, cobb_deg=cfg.cobb_deg + 10.0)
+    assert not np.allclose(steeper.process_x(y), first)  # its own curves, not the cached ones
+    positions = _level_positions()
+    positions["S1"] = 1.0
+    assert _level_positions()["S1"] == 0.0
