@@ -25,10 +25,9 @@ from typing import Any
 import numpy as np
 
 from capo_rl.benchmarks.paper.pipeline import PRESETS, Preset, train_all
-from capo_rl.benchmarks.paper.saturation import SETTINGS
+from capo_rl.benchmarks.paper.saturation import SETTINGS, setting_bars, setting_names
 from capo_rl.envs.physics.control import DEFAULT_MAX_SETPOINT_N
 from capo_rl.envs.physics.phantom import KEY_LOCATIONS
-from capo_rl.envs.task import DEFAULT_FORCE_LIMIT_N
 
 TAIL = 5
 """Iterations averaged for a run's learned force (model choice: CAPO's KL-bounded step moves the mean set-point
@@ -107,23 +106,14 @@ def table(results: dict[str, Any]) -> str:
 
 
 def figure(results: dict[str, Any], path: Path) -> Path:
-    """Grouped bars: the learned force at each location under each setting, with the limit."""
-    from capo_rl.benchmarks.plotting import pyplot, save_png
-
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(7.5, 4.0))
-    x = np.arange(len(KEY_LOCATIONS))
-    width = 0.8 / len(results)
-    for i, (name, r) in enumerate(results.items()):
+    """Grouped bars: the learned force at each location under each setting (error bars: half the seed spread)."""
+    forces, errors = {}, {}
+    for name, r in results.items():
         locs = r["locations"]
-        heights = [locs[loc]["learned_force_n"] if loc in locs else np.nan for loc in KEY_LOCATIONS]
-        spread = [locs[loc]["force_spread_n"] / 2 if loc in locs else 0.0 for loc in KEY_LOCATIONS]
-        ax.bar(x + (i - (len(results) - 1) / 2) * width, heights, width, yerr=spread, capsize=2, label=name)
-    ax.axhline(DEFAULT_FORCE_LIMIT_N, color="r", ls="--", lw=0.8, label="10 N limit")
-    ax.set_xticks(x, list(KEY_LOCATIONS), fontsize=8)
-    ax.set_ylabel("force CAPO learned (N)")
-    ax.legend(fontsize=7, ncol=2)
-    return save_png(fig, path, "Learned force vs the calibrated constants (bars: seed spread)")
+        forces[name] = [locs[loc]["learned_force_n"] if loc in locs else np.nan for loc in KEY_LOCATIONS]
+        errors[name] = [locs[loc]["force_spread_n"] / 2 if loc in locs else 0.0 for loc in KEY_LOCATIONS]
+    return setting_bars(forces, path, "force CAPO learned (N)",
+                        "Learned force vs the calibrated constants (bars: seed spread)", errors)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -135,10 +125,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", default=",".join(map(str, DEFAULT_SEEDS)), help="e.g. 0,1 or 0-2")
     parser.add_argument("--workers", type=int, default=1, help="runs trained at once (processes)")
     args = parser.parse_args(argv)
-    names = [n for n in args.settings.split(",") if n]
-    unknown = [n for n in names if n not in SETTINGS]
-    if unknown:
-        parser.error(f"--settings {unknown} unknown; allowed: {', '.join(SETTINGS)}")
+    try:
+        names = setting_names(args.settings)
+    except ValueError as err:
+        parser.error(str(err))
     if args.iterations < TAIL or args.workers < 1:
         parser.error(f"--iterations={args.iterations} must be >= {TAIL} and --workers={args.workers} >= 1")
     from capo_rl.envs.imaging.dataset import parse_seeds

@@ -52,6 +52,23 @@ SETTINGS: dict[str, dict[str, float]] = {
 pressure and +-30% on the mean stiffness (``benchmarks/paper/learned_sensitivity.py`` trains under the same)."""
 
 
+def setting_names(text: str) -> list[str]:
+    """Comma-separated names of ``SETTINGS`` (the ``--settings`` option); a one-line error names unknown ones.
+
+    >>> setting_names("nominal,tissue stiffness x1.3")
+    ['nominal', 'tissue stiffness x1.3']
+    >>> setting_names("nominal,stiff")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ValueError: --settings ['stiff'] unknown; allowed: nominal, half-coupling pressure x0.5, ...
+    """
+    names = [n for n in text.split(",") if n]
+    unknown = [n for n in names if n not in SETTINGS]
+    if unknown or not names:
+        raise ValueError(f"--settings {unknown or text!r} unknown; allowed: {', '.join(SETTINGS)}")
+    return names
+
+
 def saturation_force(forces, pcs, fraction: float = SATURATION_FRACTION) -> float:
     """The smallest force whose ``P_c`` is at least ``fraction`` of the largest.
 
@@ -88,21 +105,30 @@ def tables(results: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def figure(results: dict[str, Any], path: Path) -> Path:
+def setting_bars(forces: dict[str, list[float]], path: Path, ylabel: str, title: str,
+                 errors: dict[str, list[float]] | None = None) -> Path:
+    """Grouped bars, one group per key location and one bar per setting (``forces[setting]``, in
+    ``KEY_LOCATIONS`` order; NaN for none), optional error bars, and the force limit."""
     from capo_rl.benchmarks.plotting import pyplot, save_png
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7.5, 4.0))
     x = np.arange(len(KEY_LOCATIONS))
-    width = 0.8 / len(results)
-    for i, (name, r) in enumerate(results.items()):
-        ax.bar(x + (i - (len(results) - 1) / 2) * width, [r[loc]["saturation_force_n"] for loc in KEY_LOCATIONS],
-               width, label=name)
+    width = 0.8 / len(forces)
+    for i, (name, heights) in enumerate(forces.items()):
+        yerr = None if errors is None else errors[name]
+        ax.bar(x + (i - (len(forces) - 1) / 2) * width, heights, width, yerr=yerr, capsize=2, label=name)
     ax.axhline(DEFAULT_FORCE_LIMIT_N, color="r", ls="--", lw=0.8, label="10 N limit")
     ax.set_xticks(x, list(KEY_LOCATIONS), fontsize=8)
-    ax.set_ylabel("saturation force of P_c (N)")
+    ax.set_ylabel(ylabel)
     ax.legend(fontsize=7, ncol=2)
-    return save_png(fig, path, "Where P_c saturates, and its sensitivity to the calibrated constants")
+    return save_png(fig, path, title)
+
+
+def figure(results: dict[str, Any], path: Path) -> Path:
+    forces = {name: [r[loc]["saturation_force_n"] for loc in KEY_LOCATIONS] for name, r in results.items()}
+    return setting_bars(forces, path, "saturation force of P_c (N)",
+                        "Where P_c saturates, and its sensitivity to the calibrated constants")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -110,10 +136,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--settings", default=",".join(SETTINGS), help="comma-separated names of SETTINGS")
     args = parser.parse_args(argv)
-    names = [n for n in args.settings.split(",") if n]
-    unknown = [n for n in names if n not in SETTINGS]
-    if unknown:
-        parser.error(f"--settings {unknown} unknown; allowed: {', '.join(SETTINGS)}")
+    try:
+        names = setting_names(args.settings)
+    except ValueError as err:
+        parser.error(str(err))
     args.out.mkdir(parents=True, exist_ok=True)
     scorer = DetectorScorer()
     results = {name: sweep(SETTINGS[name], scorer) for name in names}
