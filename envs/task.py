@@ -380,8 +380,9 @@ def tracked_pose(position: np.ndarray, quaternion: np.ndarray, rng: np.random.Ge
     """
     noisy_position = np.asarray(position, dtype=float) + rng.normal(0.0, position_sigma, 3)
     rotvec = np.radians(rng.normal(0.0, rotation_sigma_deg, 3))
+    angle = float(np.linalg.norm(rotvec))
     dq, q = np.zeros(4), np.zeros(4)
-    mujoco.mju_axisAngle2Quat(dq, rotvec / max(float(np.linalg.norm(rotvec)), 1e-300), float(np.linalg.norm(rotvec)))
+    mujoco.mju_axisAngle2Quat(dq, rotvec / max(angle, 1e-300), angle)
     mujoco.mju_mulQuat(q, dq, np.asarray(quaternion, dtype=float))  # a world-frame perturbation of the pose
     return noisy_position, q / np.linalg.norm(q)
 

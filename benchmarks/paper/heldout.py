@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from capo_rl.benchmarks.paper.scan import parse_profile, scan_and_assess
+from capo_rl.benchmarks.paper.scan import parse_names, parse_profile, scan_and_assess
 from capo_rl.benchmarks.workers import map_jobs
 from capo_rl.envs.imaging.dataset import parse_seeds
 from capo_rl.envs.physics.phantom import HELD_OUT_SEEDS
@@ -128,10 +128,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=1)
     args = parser.parse_args(argv)
     seeds = parse_seeds(args.phantoms)
-    planners = [p for p in args.planners.split(",") if p]
-    unknown = sorted(set(planners) - set(PLANNERS))
-    if unknown:
-        parser.error(f"--planners {unknown} unknown; allowed: {', '.join(PLANNERS)}")
+    try:
+        planners = parse_names(args.planners, PLANNERS, "--planners")
+    except ValueError as err:
+        parser.error(str(err))
     (args.out / "scans").mkdir(parents=True, exist_ok=True)
     jobs = [(args.out, seed, planner, args.force, args.scan_speed) for planner in planners for seed in seeds]
     entries = map_jobs(_job, jobs, args.workers, desc="held-out scans")

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from capo_rl.benchmarks.paper.scan import parse_names
 from capo_rl.envs.imaging.scoring import DetectorScorer
 from capo_rl.envs.physics.contact import HALF_COUPLING_PRESSURE_PA
 from capo_rl.envs.physics.measure import hold_force
@@ -53,20 +54,12 @@ pressure and +-30% on the mean stiffness (``benchmarks/paper/learned_sensitivity
 
 
 def setting_names(text: str) -> list[str]:
-    """Comma-separated names of ``SETTINGS`` (the ``--settings`` option); a one-line error names unknown ones.
+    """Comma-separated names of ``SETTINGS`` (the ``--settings`` option; ``scan.parse_names``).
 
     >>> setting_names("nominal,tissue stiffness x1.3")
     ['nominal', 'tissue stiffness x1.3']
-    >>> setting_names("nominal,stiff")  # doctest: +ELLIPSIS
-    Traceback (most recent call last):
-    ...
-    ValueError: --settings ['stiff'] unknown; allowed: nominal, half-coupling pressure x0.5, ...
     """
-    names = [n for n in text.split(",") if n]
-    unknown = [n for n in names if n not in SETTINGS]
-    if unknown or not names:
-        raise ValueError(f"--settings {unknown or text!r} unknown; allowed: {', '.join(SETTINGS)}")
-    return names
+    return parse_names(text, SETTINGS, "--settings")
 
 
 def saturation_force(forces, pcs, fraction: float = SATURATION_FRACTION) -> float:

@@ -81,6 +81,23 @@ def parse_profile(text: str, variant: str = "capo") -> ForceProfile:
     return ForceProfile(tuple(float(v) for v in data["y_m"]), tuple(float(v) for v in data["force_n"]))
 
 
+def parse_names(text: str, allowed, option: str) -> list[str]:
+    """Comma-separated names, each one of ``allowed`` (a command line's ``option``); a one-line error names the rest.
+
+    >>> parse_names("truth,detector", ("detector", "truth"), "--planners")
+    ['truth', 'detector']
+    >>> parse_names("truth,gps", ("detector", "truth"), "--planners")
+    Traceback (most recent call last):
+    ...
+    ValueError: --planners ['gps'] unknown; allowed: detector, truth
+    """
+    names = [n for n in text.split(",") if n]
+    unknown = [n for n in names if n not in allowed]
+    if unknown or not names:
+        raise ValueError(f"{option} {unknown or text!r} unknown; allowed: {', '.join(allowed)}")
+    return names
+
+
 def parse_range(text: str | None) -> tuple[float, float] | None:
     """``"0.1,0.3"`` -> ``(0.1, 0.3)`` (m from S1); None stays None (the whole spine).
 

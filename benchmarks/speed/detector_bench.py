@@ -263,7 +263,8 @@ def main(argv: list[str] | None = None) -> None:
         lines.append(f"| {location} | " + " | ".join(f"{row['p_c']:.2f}" for row in r["rows"])
                      + f" | {r['spearman_rho']:.2f} | {r['rise']:+.2f} | {'met' if r['met'] else 'NOT met'} |")
     lines += ["", f"## P_c with the process out of view ({', '.join(f'{1e3 * d:g}' for d in LATERAL_OFFSETS_M)} mm to "
-              f"either side, {LATERAL_FORCE_N:g} N)", "", "| location | largest P_c, tip out of view | frames | target <= 0.2 |",
+              f"either side, {LATERAL_FORCE_N:g} N)", "",
+              f"| location | largest P_c, tip out of view | frames | target <= {LATERAL_TARGET:g} |",
               "|---|---:|---:|---|"]
     lines += [f"| {loc} | {r['max_p_c']:.3f} | {r['frames']} | {'met' if r['met'] else 'NOT met'} |"
               for loc, r in report["lateral"].items()]

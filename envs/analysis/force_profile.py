@@ -121,7 +121,9 @@ def scan_with_profile(profile: ForceProfile, *, phantom_seed: int | None = None,
     """Scan caudo-cranially (S1 to T1 unless ``scan_range``) pressing ``profile(y)`` at every frame, steered by
     ``planner`` (``TaskConfig.planner``), the poses recorded with ``tracking_noise``, in a world with ``world``'s
     ``TaskConfig`` overrides (e.g. ``{"mean_stiffness": 136.5}``)."""
-    fields = dict(world or {}) if scan_speed is None else {**(world or {}), "scan_speed": scan_speed}
+    fields = dict(world or {})
+    if scan_speed is not None:
+        fields["scan_speed"] = scan_speed
     if scan_range is not None:
         fields.update(scan_start=scan_range[0], scan_end=scan_range[1])
     task = TaskRunner(TaskConfig(task="scan", record_scan=True, scorer="deferred", phantom_seed=phantom_seed,
