@@ -13,7 +13,9 @@ One run writes into ``--out``:
    ``P_c(5 N) - P_c(0.5 N)`` (targets: rho >= 0.9 and a rise of 0.3 or more at each location).
 3. ``lateral``: ``P_c`` with the lens 25 and 30 mm to either side of the process at 8 N, at each key
    location of the nominal phantom and of held-out phantoms (``--lateral-phantoms``): the process is out
-   of the aperture, laminae and transverse processes are in view (target: ``P_c <= 0.2``).
+   of the aperture, laminae and transverse processes are in view (target: ``P_c <= 0.2``). With how far
+   beyond the image's edge each tip lies (the tilted lens can leave it only 0.2-2 mm beyond), and the same
+   test over the frames whose tip lies at least the process crown's radius beyond the edge.
 4. ``speed``: ms per image for each size at batch 1 and 32, and the TorchRL env's full step rate
    with the detector's reward vs the analytic scorer's.
 5. ``heatmaps.png``: frames at 0.5 N and 5 N with the predicted heatmap over them.
@@ -43,7 +45,7 @@ from capo_rl.envs.imaging.dataset import DatasetConfig, generate, render_frame
 from capo_rl.envs.imaging.detector import decode, load_detector, make_detector
 from capo_rl.envs.imaging.scoring import SHIPPED_DETECTOR, DetectorScorer
 from capo_rl.envs.physics.measure import hold_force
-from capo_rl.envs.physics.phantom import HELD_OUT_SEEDS, KEY_LOCATIONS, Phantom
+from capo_rl.envs.physics.phantom import HELD_OUT_SEEDS, KEY_LOCATIONS, Phantom, vertebra_shape
 from capo_rl.envs.physics.tissue import calibrate_for_phantom
 from capo_rl.envs.simulator import UltrasoundSim
 
@@ -78,33 +80,80 @@ def lateral_frame(phantom: Phantom, bmode: BModeSimulator, deep_stiffness: float
     return b, achieved
 
 
-def lateral_rejection(scorer: DetectorScorer, phantom_seeds, offsets=LATERAL_OFFSETS_M, force: float = LATERAL_FORCE_N,
-                      noise_seed: int = 0) -> dict:
-    """Per key location, over ``phantom_seeds`` (None: nominal), both sides and ``offsets`` (the lens centre's
-    lateral distance from the process tip): the largest ``P_c`` of the frames whose tip is out of the image
-    (``max_p_c``), and how many frames kept the tip in view all the same (``tip_in_view``: a deep lumbar
-    tip under a lens tilted on the flank of the back can lie inside the image 25 mm off) with their largest ``P_c``."""
+def beyond_edge(b, aperture: float) -> float | None:
+    """How far (m) beyond the image's lateral edge the process tip of frame ``b`` lies, along the aperture axis
+    (negative: inside the image); None where the image plane does not meet the tip line.
+
+    >>> from types import SimpleNamespace
+    >>> round(beyond_edge(SimpleNamespace(sp_lateral=-0.021), aperture=0.038), 4)
+    0.002
+    """
+    return None if b.sp_lateral is None else abs(float(b.sp_lateral)) - aperture / 2
+
+
+def lateral_frames(phantom_seeds, offsets=LATERAL_OFFSETS_M, force: float = LATERAL_FORCE_N,
+                   noise_seed: int = 0) -> dict[str, list[tuple[np.ndarray, bool, float | None]]]:
+    """The lateral test's frames, per key location, over ``phantom_seeds`` (None: nominal), ``offsets`` (the lens
+    centre's lateral distance from the process tip, in the phantom frame) and both sides, at ``force`` (N): each
+    as ``(image, tip in view, how far the tip lies beyond the image's edge in mm or None)``."""
     rng = np.random.default_rng(noise_seed)
-    out = {location: {"max_p_c": 0.0, "frames": 0, "tip_in_view": 0, "max_p_c_tip_in_view": None}
-           for location in KEY_LOCATIONS}
+    out = {location: [] for location in KEY_LOCATIONS}
     for seed in phantom_seeds:
         phantom = Phantom(phantom_seed=seed)
         bmode = BModeSimulator(phantom)
         k = calibrate_for_phantom(phantom)
         for location in KEY_LOCATIONS:
-            frames = [lateral_frame(phantom, bmode, k, location, d, side, force, rng)[0]
-                      for d in offsets for side in (-1.0, 1.0)]
-            pc = scorer.locate(np.stack([b.image for b in frames]))[0]
-            seen = np.array([b.sp_pixel is not None for b in frames])
-            row = out[location]
-            row["max_p_c"] = max(row["max_p_c"], float(pc[~seen].max(initial=0.0)))
-            row["frames"] += int((~seen).sum())
-            row["tip_in_view"] += int(seen.sum())
-            if seen.any():
-                row["max_p_c_tip_in_view"] = max(row["max_p_c_tip_in_view"] or 0.0, float(pc[seen].max()))
-    for row in out.values():
-        row["met"] = bool(row["max_p_c"] <= LATERAL_TARGET)
+            for d in offsets:
+                for side in (-1.0, 1.0):
+                    b = lateral_frame(phantom, bmode, k, location, d, side, force, rng)[0]
+                    edge = beyond_edge(b, bmode.aperture)
+                    out[location].append((b.image, b.sp_pixel is not None, None if edge is None else 1e3 * edge))
     return out
+
+
+def lateral_summary(frames: dict[str, list[tuple[np.ndarray, bool, float | None]]],
+                    p_c: dict[str, np.ndarray]) -> dict:
+    """The lateral test's verdicts from ``lateral_frames`` and each frame's ``P_c`` (same order), per location:
+    the largest ``P_c`` of the frames whose tip is out of the image (``max_p_c``) and how far beyond the image's
+    edge that frame's tip lies (``max_p_c_beyond_edge_mm``), the nearest any of them comes
+    (``min_beyond_edge_mm``), and how many frames kept the tip in view all the same (``tip_in_view``: a deep
+    lumbar tip under a lens tilted on the flank of the back can lie inside the image 25 mm off) with their
+    largest ``P_c``.
+
+    ``crown_out``: the same over the frames whose tip lies at least the process crown's radius
+    (``VertebraShape.process_radius``, 3-4 mm) beyond the edge, so that no part of the rounded tip is in the
+    image. The lens tilts on the sloping back, so a lens centre 25 mm off can leave the tip only 0.2-2 mm beyond
+    the 19 mm half-aperture, its crown partly in view."""
+    out = {}
+    for location, level in KEY_LOCATIONS.items():
+        row = {"max_p_c": 0.0, "frames": 0, "max_p_c_beyond_edge_mm": None, "min_beyond_edge_mm": None,
+               "tip_in_view": 0, "max_p_c_tip_in_view": None,
+               "crown_out": {"radius_mm": 1e3 * vertebra_shape(level).process_radius, "max_p_c": 0.0, "frames": 0}}
+        crown = row["crown_out"]
+        for (_, in_view, edge_mm), pc in zip(frames[location], np.asarray(p_c[location]).tolist(), strict=True):
+            if in_view:
+                row["tip_in_view"] += 1
+                row["max_p_c_tip_in_view"] = max(row["max_p_c_tip_in_view"] or 0.0, pc)
+                continue
+            row["frames"] += 1
+            if pc >= row["max_p_c"]:
+                row["max_p_c"], row["max_p_c_beyond_edge_mm"] = pc, edge_mm
+            if edge_mm is not None and (row["min_beyond_edge_mm"] is None or edge_mm < row["min_beyond_edge_mm"]):
+                row["min_beyond_edge_mm"] = edge_mm
+            if edge_mm is None or edge_mm >= crown["radius_mm"]:
+                crown["frames"] += 1
+                crown["max_p_c"] = max(crown["max_p_c"], pc)
+        row["met"] = bool(row["max_p_c"] <= LATERAL_TARGET)
+        crown["met"] = bool(crown["max_p_c"] <= LATERAL_TARGET)
+        out[location] = row
+    return out
+
+
+def lateral_rejection(scorer: DetectorScorer, phantom_seeds, offsets=LATERAL_OFFSETS_M, force: float = LATERAL_FORCE_N,
+                      noise_seed: int = 0) -> dict:
+    """The lateral test of ``scorer`` (``lateral_summary`` of ``lateral_frames``)."""
+    frames = lateral_frames(phantom_seeds, offsets, force, noise_seed)
+    return lateral_summary(frames, {loc: scorer.locate(np.stack([f[0] for f in rows]))[0] for loc, rows in frames.items()})
 
 
 def accuracy(checkpoints: dict[str, Path], val_phantoms, frames_per_phantom: int) -> dict:
@@ -117,26 +166,59 @@ def accuracy(checkpoints: dict[str, Path], val_phantoms, frames_per_phantom: int
     return out
 
 
-def fig8(scorer: DetectorScorer, locations, seeds=FIG8_SEEDS, forces=FIG8_FORCES) -> dict:
-    """Mean and spread of ``P_c`` vs constant force at each location; Spearman rho and the rise."""
+class _SettledFrames:
+    """A scorer stand-in for ``hold_force``: keeps each settled frame it is shown (scores 0)."""
+
+    def __init__(self):
+        self.frames = []
+
+    def score(self, b) -> float:
+        self.frames.append(b)
+        return 0.0
+
+
+def settled_frames(sim: UltrasoundSim, location: str, force: float, seed: int) -> list:
+    """The frames Fig. 8 averages: ``force`` (N) held at ``location`` for 1.5 s, then ``AVERAGE_FRAMES`` frames."""
+    keep = _SettledFrames()
+    hold_force(sim, location, force, settle_frames=FIG8_SETTLE_FRAMES, scorer=keep, seed=seed)
+    return keep.frames
+
+
+def fig8_summary(p_c: dict[str, list[np.ndarray]], forces=FIG8_FORCES) -> dict:
+    """Fig. 8's rows and verdicts from ``p_c[location][i]``, the ``P_c`` of each settled frame at ``forces[i]``
+    as an array (noise seeds, frames): per force the mean and its spread (the mean over seeds of the
+    frame-to-frame standard deviation, plus the standard deviation of the seeds' means); Spearman rho of the
+    means against force, and the rise from the first force to the last.
+
+    >>> r = fig8_summary({"lumbar_2": [np.full((2, 3), 0.1 * i) for i in range(1, 11)]})["lumbar_2"]
+    >>> round(r["spearman_rho"], 3), round(r["rise"], 3), r["met"]
+    (1.0, 0.9, True)
+    """
     from scipy.stats import spearmanr
 
-    sim = UltrasoundSim()
     out = {}
-    for location in locations:
+    for location, per_force in p_c.items():
         rows = []
-        for f in forces:
-            per_seed = [hold_force(sim, location, f, settle_frames=FIG8_SETTLE_FRAMES, scorer=scorer, seed=s)
-                        for s in seeds]
-            scores = [r["score"] for r in per_seed]
-            rows.append({"force": f, "p_c": float(np.mean(scores)),
-                         "p_c_spread": float(np.mean([r["score_std"] for r in per_seed]) + np.std(scores))})
+        for f, scores in zip(forces, per_force, strict=True):
+            scores = np.asarray(scores, dtype=float)
+            means = scores.mean(axis=1)
+            rows.append({"force": f, "p_c": float(means.mean()),
+                         "p_c_spread": float(scores.std(axis=1).mean() + means.std())})
         means = [r["p_c"] for r in rows]
         rho = float(spearmanr(forces, means).statistic)
         rise = means[-1] - means[0]
         out[location] = {"rows": rows, "spearman_rho": rho, "rise": rise,
                          "met": bool(rho >= RHO_TARGET and rise >= RISE_TARGET)}
     return out
+
+
+def fig8(scorer, locations, seeds=FIG8_SEEDS, forces=FIG8_FORCES, sim: UltrasoundSim | None = None) -> dict:
+    """Mean and spread of ``P_c`` vs constant force at each location; Spearman rho and the rise
+    (``fig8_summary``), on ``sim``'s phantom (default: the nominal one)."""
+    sim = UltrasoundSim() if sim is None else sim
+    return fig8_summary({location: [np.array([[scorer.score(b) for b in settled_frames(sim, location, f, s)]
+                                               for s in seeds]) for f in forces]
+                         for location in locations}, forces)
 
 
 def plot_fig8(result: dict, path: Path) -> Path:
@@ -220,6 +302,10 @@ def heatmap_examples(scorer: DetectorScorer, path: Path) -> Path:
     return save_png(fig, path, "Detector heatmaps at low and high force")
 
 
+def _mm(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1f}"
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("runs/detector_bench"))
@@ -264,10 +350,19 @@ def main(argv: list[str] | None = None) -> None:
                      + f" | {r['spearman_rho']:.2f} | {r['rise']:+.2f} | {'met' if r['met'] else 'NOT met'} |")
     lines += ["", f"## P_c with the process out of view ({', '.join(f'{1e3 * d:g}' for d in LATERAL_OFFSETS_M)} mm to "
               f"either side, {LATERAL_FORCE_N:g} N)", "",
-              f"| location | largest P_c, tip out of view | frames | target <= {LATERAL_TARGET:g} |",
-              "|---|---:|---:|---|"]
-    lines += [f"| {loc} | {r['max_p_c']:.3f} | {r['frames']} | {'met' if r['met'] else 'NOT met'} |"
+              f"| location | largest P_c, tip out of view | its tip beyond the image edge (mm) | nearest tip (mm) "
+              f"| frames | target <= {LATERAL_TARGET:g} | largest P_c, crown out of view | crown radius (mm) | frames "
+              f"| target <= {LATERAL_TARGET:g} |",
+              "|---|---:|---:|---:|---:|---|---:|---:|---:|---|"]
+    lines += [f"| {loc} | {r['max_p_c']:.3f} | {_mm(r['max_p_c_beyond_edge_mm'])} | {_mm(r['min_beyond_edge_mm'])} "
+              f"| {r['frames']} | {'met' if r['met'] else 'NOT met'} | {r['crown_out']['max_p_c']:.3f} "
+              f"| {r['crown_out']['radius_mm']:g} | {r['crown_out']['frames']} "
+              f"| {'met' if r['crown_out']['met'] else 'NOT met'} |"
               for loc, r in report["lateral"].items()]
+    lines += ["", "The lens centre is placed 25 or 30 mm to the side of the tip in the phantom frame. The lens tilts "
+              "on the sloping back, so the tip can end up only a few mm beyond the image's edge, along the aperture "
+              "axis. 'Crown out of view': the frames whose tip lies at least the process crown's radius beyond the "
+              "edge, so that no part of the rounded tip is in the image."]
     lines += ["", "Frames whose tip stayed in the image all the same (not counted above): "
               + ", ".join(f"{loc} {r['tip_in_view']} (largest P_c {r['max_p_c_tip_in_view']:.2f})"
                           for loc, r in report["lateral"].items() if r["tip_in_view"]) + "."]

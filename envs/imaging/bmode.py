@@ -199,6 +199,10 @@ class BModeImage:
     """Current (compressed) depth of the tip below the lens along the beam, m; None where the image
     plane does not meet the tip line within the image's caudo-cranial extent (it is given even when
     the tip lies laterally outside the aperture or below the image)."""
+    sp_lateral: float | None = None
+    """Where the tip lies along the aperture axis from the lens centre, m (negative: towards column 0);
+    None where ``sp_depth`` is. Given outside the aperture too: ``abs(sp_lateral) - aperture / 2`` is how far
+    beyond the image's edge a tip out of view lies (``detector_bench``'s lateral test reports it)."""
 
 
 def _db(value_db: float) -> float:
@@ -504,9 +508,10 @@ class BModeSimulator:
         disp += self._log_offset
         np.clip(disp, 0.0, 1.0, out=disp)
         disp = np.ascontiguousarray(disp.T)
-        sp_pixel, sp_depth = self._tip_pixel(frame, shift, iy0, iy1)
+        sp_pixel, sp_depth, sp_lateral = self._tip_pixel(frame, shift, iy0, iy1)
         return BModeImage(image=disp, sp_pixel=sp_pixel, transmission=T2,
-                          coupled_fraction=float(np.mean(T2 >= COUPLED_THRESHOLD)), sp_depth=sp_depth)
+                          coupled_fraction=float(np.mean(T2 >= COUPLED_THRESHOLD)), sp_depth=sp_depth,
+                          sp_lateral=sp_lateral)
 
     def _add_bone_echo(self, buf, cols, j1, g, flat, entry, T2, b):
         """Add each hit scanline's specular echo into ``buf`` (the image plus guard rows): R x incidence
@@ -537,7 +542,7 @@ class BModeSimulator:
         buf.reshape(-1)[(rows + self._guard_rows) * W + cols] += w.astype(np.float32)
 
     def _tip_pixel(self, frame: ProbeFrame, shift: float, iy0: int, iy1: int):
-        """Where the image plane meets the (deep-shifted) spinous-process tip line: (row, col), depth.
+        """Where the image plane meets the (deep-shifted) spinous-process tip line: (row, col), depth, lateral.
 
         The tip is bone: compression of the tissue above it does not move it, the deep shift does.
         """
@@ -548,7 +553,7 @@ class BModeSimulator:
         side = tip @ np.array([ex, ey, ez]) - (ex * ox + ey * oy + ez * (oz + shift))
         cross = np.flatnonzero((side[:-1] * side[1:] <= 0) & (side[:-1] != side[1:]))
         if cross.size == 0:
-            return None, None
+            return None, None, None
         k = int(cross[np.argmin(np.abs(tip[cross, 1] - oy))]) if cross.size > 1 else int(cross[0])
         t = side[k] / (side[k] - side[k + 1])
         px, py, pz = (tip[k] + t * (tip[k + 1] - tip[k])).tolist()
@@ -556,8 +561,8 @@ class BModeSimulator:
         depth, lateral = px * bx + py * by + pz * bz, px * lx + py * ly + pz * lz
         H, W = self.image_shape
         if not (0.0 <= depth <= self.depth and abs(lateral) <= self.aperture / 2):
-            return None, depth
-        return (depth / self.depth * (H - 1), (lateral + self.aperture / 2) / self.aperture * (W - 1)), depth
+            return None, depth, lateral
+        return (depth / self.depth * (H - 1), (lateral + self.aperture / 2) / self.aperture * (W - 1)), depth, lateral
 
 
 def _hash_scalar(n: int) -> int:

@@ -51,7 +51,7 @@ from capo_rl.envs.imaging.formation import equilibrium_lens_pose, footprint_norm
 from capo_rl.envs.imaging.scoring import AnalyticScorer
 from capo_rl.envs.physics.contact import COUPLED_THRESHOLD
 from capo_rl.envs.physics.control import axis_angle_matrix, orientation_target
-from capo_rl.envs.physics.phantom import LUMBAR_SHAPE, THORACIC_SHAPE, Phantom
+from capo_rl.envs.physics.phantom import Phantom, vertebra_shape
 from capo_rl.envs.physics.tissue import TissueMechanics, calibrate_for_phantom
 
 VISIBLE_THRESHOLD = 0.5
@@ -137,7 +137,7 @@ def _frames_for(phantom: Phantom, bmode: BModeSimulator, deep_stiffness: float, 
     for i in range(n):
         if rng.random() < cfg.on_process_fraction:
             level = levels[int(rng.integers(len(levels)))]
-            length = (LUMBAR_SHAPE if level[0] == "L" else THORACIC_SHAPE).process_length
+            length = vertebra_shape(level).process_length
             y = phantom.level_y[level] + float(rng.uniform(-0.45, 0.45)) * length
         else:
             y = float(rng.uniform(y_lo, y_hi))

@@ -299,6 +299,15 @@ THORACIC_SHAPE = VertebraShape(0.012, 0.003, 0.011, (0.005, 0.013), 0.009, (0.01
 """Thoracic vertebra: narrow spinous process, shallow laminae, shorter transverse processes."""
 
 
+def vertebra_shape(level: str) -> VertebraShape:
+    """The shape of ``level``'s vertebra: ``LUMBAR_SHAPE`` for L1-L5 and S1, ``THORACIC_SHAPE`` otherwise.
+
+    >>> vertebra_shape("L3") is LUMBAR_SHAPE, vertebra_shape("T9") is THORACIC_SHAPE
+    (True, True)
+    """
+    return LUMBAR_SHAPE if level[0] in "LS" else THORACIC_SHAPE
+
+
 @dataclass
 class Phantom:
     """The phantom's geometry: skin, tissue thickness, tabulated bone height field, ground truth.
@@ -370,8 +379,7 @@ class Phantom:
         ('L3', None)
         """
         level = self.nearest_level(y)
-        shape = LUMBAR_SHAPE if level[0] in "LS" else THORACIC_SHAPE
-        return level if abs(float(y) - self.level_y[level]) <= shape.process_length / 2 else None
+        return level if abs(float(y) - self.level_y[level]) <= vertebra_shape(level).process_length / 2 else None
 
     def nearest_level(self, y) -> str:
         """The level whose spinous process is closest to ``y``."""
@@ -450,7 +458,7 @@ class Phantom:
         bone = np.full((ys.size, xs.size), NO_BONE)
         for name in LEVELS:
             yv = self.level_y[name]
-            shape = LUMBAR_SHAPE if (name.startswith("L") or name == "S1") else THORACIC_SHAPE
+            shape = vertebra_shape(name)
             rows = np.nonzero(np.abs(ys - yv) < 0.03)[0]
             X, Y = np.meshgrid(xs, ys[rows])
             bone[rows] = np.maximum(bone[rows], self._vertebra_height(name, shape, X, Y))

@@ -276,3 +276,22 @@ def test_render_time(ph, sim):
     t = np.median(timeit.repeat(lambda: sim.render(f, T, 0.0, rng), number=1, repeat=200))
     print(f"\nBModeSimulator.render at {H}x{W}: {t * 1e3:.2f} ms (median of 200)")
     assert t < 0.010
+
+
+@pytest.mark.parametrize("dx", [0.005, -0.012, 0.021, -0.025, 0.030])
+@pytest.mark.parametrize("tilt_deg", [0.0, 12.0])
+def test_the_tip_s_lateral_position_is_its_projection_on_the_aperture_axis(ph, sim, dx, tilt_deg):
+    """Closed form: with the lens ``dx`` to the side of the tip and the image plane tilted by ``tilt`` about the
+    caudo-cranial axis, the tip lies at ``(tip - lens) . lateral`` along the aperture, in view or not."""
+    x, y = ph.key_location("lumbar_2")
+    tip_x, tip_z = (float(v) for v in ph.spinous_process_tip(y))
+    t = math.radians(tilt_deg)
+    lateral, beam = np.array([math.cos(t), 0.0, math.sin(t)]), np.array([math.sin(t), 0.0, -math.cos(t)])
+    origin = np.array([x + dx, y, float(ph.skin_height(x + dx, y))])
+    b = render(sim, ProbeFrame(origin, lateral, beam))
+    expected = (tip_x - origin[0]) * lateral[0] + (tip_z - origin[2]) * lateral[2]
+    assert b.sp_lateral == pytest.approx(expected, abs=1e-4)
+    inside = abs(expected) <= sim.aperture / 2
+    assert (b.sp_pixel is not None) == inside
+    if inside:
+        assert b.sp_pixel[1] == pytest.approx((expected + sim.aperture / 2) / sim.aperture * (W - 1), abs=0.05)
