@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"checkpoint file(s) not found: {', '.join(missing)}")
     scorers = {name: DetectorScorer(path) for name, path in checkpoints.items()}
     recording = record(phantoms, progress=True)
-    assessments = {name: assess(scorer, recording) for name, scorer in scorers.items()}
+    assessments = {name: assess(scorers[name], recording) for name in tqdm(scorers, desc="scoring", unit="detector")}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "detector_select.json").write_text(json.dumps(
         {"phantoms": phantoms, "checkpoints": {k: str(v) for k, v in checkpoints.items()},
