@@ -40,6 +40,7 @@ import torch
 
 from capo_rl.algos.detector_training import DetectorTrainConfig, evaluate
 from capo_rl.benchmarks.plotting import pyplot, save_png
+from capo_rl.envs.entities.probe import APERTURE_M
 from capo_rl.envs.imaging.bmode import BModeSimulator
 from capo_rl.envs.imaging.dataset import DatasetConfig, generate, render_frame
 from capo_rl.envs.imaging.detector import decode, load_detector, make_detector
@@ -61,19 +62,31 @@ LATERAL_TARGET = 0.2
 """Acceptance: ``P_c`` at most this with the process >= 25 mm to the side (out of the 38 mm aperture)."""
 
 
+LATERAL_AXES = ("phantom", "aperture")
+"""How the lateral test measures the lens's ``distance`` from the tip: across the phantom (its x axis, the
+verdict's reading) or along the lens's aperture axis (the image's columns: the tip then lies
+``distance - aperture / 2`` beyond the image's edge whatever the lens's tilt)."""
+
+
 def lateral_frame(phantom: Phantom, bmode: BModeSimulator, deep_stiffness: float, location: str, distance: float,
-                  side: float, force: float, rng: np.random.Generator):
+                  side: float, force: float, rng: np.random.Generator, along: str = "phantom"):
     """The settled frame with the lens centre ``distance`` (m) to one ``side`` (+-1) of the process tip, laterally.
 
-    The lens sits normal to the sloping back and sinks along its tilted beam, so its centre ends up nearer
-    the midline than the skin point it starts from: the skin offset is iterated until the centre is
-    ``distance`` from the tip (to 0.1 mm). Returns the frame and the achieved distance (m).
+    ``along="phantom"``: ``distance`` across the phantom, lens centre to tip. The lens sits normal to the
+    sloping back and sinks along its tilted beam, so its centre ends up nearer the midline than the skin
+    point it starts from. ``along="aperture"``: ``distance`` along the lens's aperture axis
+    (``BModeImage.sp_lateral``). Either way the skin offset is iterated until the distance is reached (to
+    0.1 mm, within 8 tries: on some held-out backs the aperture reading stops up to 1 mm short). Returns the
+    frame and the achieved distance (m).
     """
+    if along not in LATERAL_AXES:
+        raise ValueError(f"along={along!r}; allowed: {', '.join(LATERAL_AXES)}")
     tip_x, y = phantom.key_location(location)
     offset = distance
     for _ in range(8):
         b, centre = render_frame(phantom, bmode, deep_stiffness, tip_x + side * offset, y, force, rng)
-        achieved = abs(float(centre[0]) - tip_x)
+        on_aperture = along == "aperture" and b.sp_lateral is not None
+        achieved = abs(float(b.sp_lateral)) if on_aperture else abs(float(centre[0]) - tip_x)
         if abs(achieved - distance) < 1e-4:
             break
         offset += distance - achieved
@@ -92,10 +105,10 @@ def beyond_edge(b, aperture: float) -> float | None:
 
 
 def lateral_frames(phantom_seeds, offsets=LATERAL_OFFSETS_M, force: float = LATERAL_FORCE_N,
-                   noise_seed: int = 0) -> dict[str, list[tuple[np.ndarray, bool, float | None]]]:
+                   noise_seed: int = 0, along: str = "phantom") -> dict[str, list[tuple[np.ndarray, bool, float | None]]]:
     """The lateral test's frames, per key location, over ``phantom_seeds`` (None: nominal), ``offsets`` (the lens
-    centre's lateral distance from the process tip, in the phantom frame) and both sides, at ``force`` (N): each
-    as ``(image, tip in view, how far the tip lies beyond the image's edge in mm or None)``."""
+    centre's lateral distance from the process tip, measured ``along`` one of ``LATERAL_AXES``) and both sides,
+    at ``force`` (N): each as ``(image, tip in view, how far the tip lies beyond the image's edge in mm or None)``."""
     rng = np.random.default_rng(noise_seed)
     out = {location: [] for location in KEY_LOCATIONS}
     for seed in phantom_seeds:
@@ -105,7 +118,7 @@ def lateral_frames(phantom_seeds, offsets=LATERAL_OFFSETS_M, force: float = LATE
         for location in KEY_LOCATIONS:
             for d in offsets:
                 for side in (-1.0, 1.0):
-                    b = lateral_frame(phantom, bmode, k, location, d, side, force, rng)[0]
+                    b = lateral_frame(phantom, bmode, k, location, d, side, force, rng, along)[0]
                     edge = beyond_edge(b, bmode.aperture)
                     out[location].append((b.image, b.sp_pixel is not None, None if edge is None else 1e3 * edge))
     return out
@@ -150,9 +163,9 @@ def lateral_summary(frames: dict[str, list[tuple[np.ndarray, bool, float | None]
 
 
 def lateral_rejection(scorer: DetectorScorer, phantom_seeds, offsets=LATERAL_OFFSETS_M, force: float = LATERAL_FORCE_N,
-                      noise_seed: int = 0) -> dict:
+                      noise_seed: int = 0, along: str = "phantom") -> dict:
     """The lateral test of ``scorer`` (``lateral_summary`` of ``lateral_frames``)."""
-    frames = lateral_frames(phantom_seeds, offsets, force, noise_seed)
+    frames = lateral_frames(phantom_seeds, offsets, force, noise_seed, along)
     return lateral_summary(frames, {loc: scorer.locate(np.stack([f[0] for f in rows]))[0] for loc, rows in frames.items()})
 
 
@@ -330,7 +343,9 @@ def main(argv: list[str] | None = None) -> None:
     locations = tuple(KEY_LOCATIONS) if args.all_locations else FIG8_LOCATIONS
     report["fig8"] = fig8(scorer, locations)
     plot_fig8(report["fig8"], args.out / "fig8.png")
-    report["lateral"] = lateral_rejection(scorer, [None, *parse_seeds(args.lateral_phantoms)])
+    lateral_seeds = [None, *parse_seeds(args.lateral_phantoms)]
+    report["lateral"] = lateral_rejection(scorer, lateral_seeds)
+    report["lateral_along_aperture"] = lateral_rejection(scorer, lateral_seeds, along="aperture")
     report["speed"] = {} if args.skip_speed else {**inference_speed(), **env_rates()}
     heatmap_examples(scorer, args.out / "heatmaps.png")
     (args.out / "detector_bench.json").write_text(json.dumps(report, indent=2))
@@ -366,6 +381,11 @@ def main(argv: list[str] | None = None) -> None:
     lines += ["", "Frames whose tip stayed in the image all the same (not counted above): "
               + ", ".join(f"{loc} {r['tip_in_view']} (largest P_c {r['max_p_c_tip_in_view']:.2f})"
                           for loc, r in report["lateral"].items() if r["tip_in_view"]) + "."]
+    lines += ["", "The same with the distance measured along the lens's aperture axis (the tip then "
+              f"{1e3 * (LATERAL_OFFSETS_M[0] - APERTURE_M / 2):g} mm or more beyond the image's edge):", "",
+              f"| location | largest P_c | frames | target <= {LATERAL_TARGET:g} |", "|---|---:|---:|---|"]
+    lines += [f"| {loc} | {r['max_p_c']:.3f} | {r['frames']} | {'met' if r['met'] else 'NOT met'} |"
+              for loc, r in report["lateral_along_aperture"].items()]
     lines += ["", "## Speed", "", "| measurement | value |", "|---|---:|"]
     lines += [f"| {k} | {v} |" for k, v in report["speed"].items()]
     (args.out / "detector_bench.md").write_text("\n".join(lines) + "\n")

@@ -78,3 +78,18 @@ def test_selection_rejects_bad_checkpoint_lists():
                        ("a=x.pt,a=y.pt", "given twice")):
         with pytest.raises(ValueError, match=match):
             parse_checkpoints(bad)
+
+
+def test_measured_along_the_aperture_every_tip_lies_the_offset_minus_the_half_aperture_beyond_the_edge():
+    along = lateral_rejection(MeanBrightness(), [None], along="aperture")
+    expected = 1e3 * (min(LATERAL_OFFSETS_M) - APERTURE_M / 2)  # 6 mm: the lens's tilt no longer matters
+    for location, row in along.items():
+        assert row["tip_in_view"] == 0 and row["frames"] == 2 * len(LATERAL_OFFSETS_M), location
+        assert row["min_beyond_edge_mm"] == pytest.approx(expected, abs=0.15), location
+
+
+def test_lateral_axis_must_be_known():
+    from capo_rl.benchmarks.speed.detector_bench import lateral_frames
+
+    with pytest.raises(ValueError, match="along='image'"):
+        lateral_frames([None], along="image")
