@@ -162,11 +162,15 @@ def lateral_summary(frames: dict[str, list[tuple[np.ndarray, bool, float | None]
     return out
 
 
+def score_lateral(scorer, frames: dict[str, list[tuple[np.ndarray, bool, float | None]]]) -> dict:
+    """``lateral_summary`` of ``lateral_frames`` ``frames`` scored by ``scorer`` (one batch per location)."""
+    return lateral_summary(frames, {loc: scorer.locate(np.stack([f[0] for f in rows]))[0] for loc, rows in frames.items()})
+
+
 def lateral_rejection(scorer: DetectorScorer, phantom_seeds, offsets=LATERAL_OFFSETS_M, force: float = LATERAL_FORCE_N,
                       noise_seed: int = 0, along: str = "phantom") -> dict:
-    """The lateral test of ``scorer`` (``lateral_summary`` of ``lateral_frames``)."""
-    frames = lateral_frames(phantom_seeds, offsets, force, noise_seed, along)
-    return lateral_summary(frames, {loc: scorer.locate(np.stack([f[0] for f in rows]))[0] for loc, rows in frames.items()})
+    """The lateral test of ``scorer`` on freshly rendered ``lateral_frames``."""
+    return score_lateral(scorer, lateral_frames(phantom_seeds, offsets, force, noise_seed, along))
 
 
 def accuracy(checkpoints: dict[str, Path], val_phantoms, frames_per_phantom: int) -> dict:

@@ -40,7 +40,7 @@ from capo_rl.benchmarks.speed.detector_bench import (
     RHO_TARGET,
     fig8_summary,
     lateral_frames,
-    lateral_summary,
+    score_lateral,
     settled_frames,
 )
 from capo_rl.envs.imaging.scoring import DetectorScorer
@@ -54,7 +54,9 @@ def record(phantom_seeds, seeds=FIG8_SEEDS, forces=FIG8_FORCES, progress: bool =
     holds = [(p, loc, f) for p in phantom_seeds for loc in KEY_LOCATIONS for f in forces]
     fig8, sims = {}, {}
     for p, loc, f in tqdm(holds, desc="Fig. 8 holds", unit="hold", disable=not progress):
-        sim = sims.setdefault(p, UltrasoundSim(phantom=Phantom(phantom_seed=p)))
+        if p not in sims:  # one simulator per phantom, built once (hold_force resets it for every hold)
+            sims[p] = UltrasoundSim(phantom=Phantom(phantom_seed=p))
+        sim = sims[p]
         images = np.stack([np.stack([b.image for b in settled_frames(sim, loc, f, s)]) for s in seeds])
         fig8.setdefault((p, loc), []).append(images)
     return {"phantoms": list(phantom_seeds), "seeds": list(seeds), "forces": list(forces), "fig8": fig8,
@@ -71,8 +73,7 @@ def assess(scorer, recording: dict) -> dict:
     its ``checks`` (each with its value, target, ``met`` and ``shortfall``), ``met`` and ``shortfall`` in all."""
     fig8 = fig8_summary({f"{p}/{loc}": [_p_c(scorer, images) for images in per_force]
                          for (p, loc), per_force in recording["fig8"].items()}, recording["forces"])
-    lateral = lateral_summary(recording["lateral"],
-                              {loc: _p_c(scorer, np.stack([f[0] for f in rows])) for loc, rows in recording["lateral"].items()})
+    lateral = score_lateral(scorer, recording["lateral"])
     rhos = {name: r["spearman_rho"] if math.isfinite(r["spearman_rho"]) else -1.0 for name, r in fig8.items()}
     # a flat curve has no rank correlation (NaN): it counts as the worst, rho -1
     checks = [{"check": f"Fig. 8 rho {name}", "value": rho, "target": f">= {RHO_TARGET:g}",
