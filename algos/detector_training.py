@@ -57,7 +57,8 @@ class DetectorTrainConfig:
     train_phantoms: tuple[int, ...] = DETECTOR_TRAIN_SEEDS
     val_phantoms: tuple[int, ...] = DETECTOR_VAL_SEEDS
     frames_per_phantom: int = 1000
-    epochs: int = 12
+    epochs: int = 10
+    """Passes over the training frames (7500 steps at 24 phantoms; the checkpoint kept is the best on validation)."""
     batch_size: int = 32
     lr: float = 2e-3
     weight_decay: float = 1e-4

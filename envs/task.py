@@ -280,6 +280,12 @@ class SpineUltrasoundTask(composer.Task):
             raise ValueError(f"scan range [{start}, {end}] m must lie inside [0, {self.phantom.length:.3f}] m, start < end")
         return start, end
 
+    @property
+    def last_frame(self) -> Frame:
+        """The last frame, ground truth included (``Frame.bmode`` holds the true tip): for diagnostics and
+        benchmarks, never for a policy."""
+        return self._frame
+
     def info(self) -> dict:
         """The last frame's diagnostics (Safety-Gymnasium's ``info``: ``cost`` and more)."""
         frame, b = self._frame, self._frame.bmode
@@ -429,6 +435,11 @@ class TaskRunner:
     @property
     def scorer(self):
         return self.task.scorer
+
+    @property
+    def last_frame(self) -> Frame:
+        """See :attr:`SpineUltrasoundTask.last_frame`."""
+        return self.task.last_frame
 
     @property
     def scan_range(self) -> tuple[float, float]:

@@ -8,7 +8,9 @@ One run measures, on the same key location and model:
    (physics + B-mode image + analytic scorer + tensordict), via ``env.rollout``; then the same
    with the default reward, the detector's ``P_c`` (one network inference per step), in TorchRL
    and in Gymnasium (``env.step`` one frame at a time);
-3. **full step, ParallelEnv** with ``--workers`` processes (total and per worker).
+3. **full step, ParallelEnv** with ``--workers`` processes (total and per worker);
+4. **where a frame's time goes**: milliseconds per frame of the path targets, the physics steps, the
+   observation with its image, and the detector's ``P_c`` (``measure_breakdown``).
 
 The single-process ones run ``--repeats`` times, interleaved, and report medians and every run.
 
@@ -118,6 +120,46 @@ def measure_gym(frames: int = 1000, image_shape: tuple[int, int] = (128, 128), s
     return _rates(frames, time.perf_counter() - t0, sim.frame_period, sim.substeps)
 
 
+STEP_PARTS = ("targets", "physics", "image", "detector")
+"""The parts of one frame that ``measure_breakdown`` times: the path and orientation targets
+(``begin_frame``), the 10 physics steps with their control cycles, the observation with its B-mode image
+(``end_frame``), and the detector's ``P_c`` (``DetectorScorer.score``)."""
+
+
+def measure_breakdown(frames: int = 500, image_shape: tuple[int, int] = (128, 128)) -> dict:
+    """Milliseconds per frame of each of ``STEP_PARTS`` and their ``total``, stepping the simulator as the
+    env does (without dm_control's hooks, the observables and a wrapper around it).
+
+    Examples:
+        >>> parts = measure_breakdown(frames=3, image_shape=(64, 64))
+        >>> all(parts[p] > 0 for p in STEP_PARTS) and abs(parts["total"] - sum(parts[p] for p in STEP_PARTS)) < 0.01
+        True
+    """
+    from capo_rl.envs.imaging.scoring import DetectorScorer
+
+    sim, scorer = UltrasoundSim(image_shape=image_shape), DetectorScorer()
+    sim.reset(location=LOCATION, force=SETPOINT_N)
+    seconds = dict.fromkeys(STEP_PARTS, 0.0)
+    for i in range(frames + 20):  # the first 20 warm up
+        t0 = time.perf_counter()
+        sim.begin_frame(SETPOINT_N)
+        t1 = time.perf_counter()
+        for _ in range(sim.substeps):
+            sim.control()
+            sim.physics.step()
+        t2 = time.perf_counter()
+        frame = sim.end_frame()
+        t3 = time.perf_counter()
+        scorer.score(frame.bmode)
+        t4 = time.perf_counter()
+        if i >= 20:
+            for part, dt in zip(STEP_PARTS, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
+                seconds[part] += dt
+    out = {part: round(1e3 * t / frames, 3) for part, t in seconds.items()}
+    out["total"] = round(sum(out.values()), 3)
+    return out
+
+
 SINGLE_PROCESS = ("physics_only", "full_step", "full_step_detector_reward", "gymnasium_step_detector_reward")
 """The single-process measurements, interleaved ``repeats`` times so that a drift in the machine's speed
 (a shared VM's neighbours) falls on all of them alike."""
@@ -144,7 +186,7 @@ def run(out: Path, frames: int, workers: int, image_shape: tuple[int, int], repe
                "full_step_detector_reward": lambda: measure_env(frames // 2, image_shape, scorer="detector"),
                "gymnasium_step_detector_reward": lambda: measure_gym(frames // 2, image_shape, scorer="detector")}
     runs: dict[str, list[dict]] = {name: [] for name in SINGLE_PROCESS}
-    with tqdm(total=repeats * len(SINGLE_PROCESS) + 1, desc="env speed") as bar:
+    with tqdm(total=repeats * len(SINGLE_PROCESS) + 2, desc="env speed") as bar:
         for _ in range(repeats):
             for name in SINGLE_PROCESS:
                 runs[name].append(measure[name]())
@@ -152,6 +194,8 @@ def run(out: Path, frames: int, workers: int, image_shape: tuple[int, int], repe
         parallel = f"full_step_parallel_{workers}"
         results = {name: _median_run(r) for name, r in runs.items()}
         results[parallel] = measure_parallel(workers, frames // 2, image_shape)
+        bar.update()
+        results["breakdown_ms_per_frame"] = measure_breakdown(frames // 4, image_shape)
         bar.update()
     results.update(image_shape=list(image_shape), repeats=repeats, torch_threads=torch.get_num_threads(),
                    cpu_count=os.cpu_count(), target_full_steps_per_s=TARGET_FULL_STEPS_PER_S,
@@ -175,6 +219,12 @@ def run(out: Path, frames: int, workers: int, image_shape: tuple[int, int], repe
         spread = ", ".join(str(v) for v in r.get("runs_frames_per_s", [r["frames_per_s"]]))
         rows.append(f"| {label} | {r['frames_per_s']} | {spread} | {r['physics_steps_per_s']} | {r['realtime_factor']} | "
                     f"{r.get('ratio_to_physics_only', '')} |")
+    parts = results["breakdown_ms_per_frame"]
+    columns = (*STEP_PARTS, "total")
+    breakdown = ["", "Where a frame's time goes (ms per frame, the simulator stepped as the env does, without dm_control's",
+                 "hooks, the observables and a wrapper; measured after the runs above, so compare it with them loosely):",
+                 "", "| " + " | ".join(columns) + " |", "|" + "---:|" * len(columns),
+                 "| " + " | ".join(f"{parts[c]:.2f}" for c in columns) + " |"]
     verdict = "met" if results["target_met"] else "NOT met"
     detector_verdict = "met" if results["detector_target_met"] else "NOT met"
     text = (f"# Ultrasound env speed ({image_shape[0]} x {image_shape[1]} images, {LOCATION}, {SETPOINT_N} N)\n\n"
@@ -183,7 +233,7 @@ def run(out: Path, frames: int, workers: int, image_shape: tuple[int, int], repe
             f"detector's reward >= {TARGET_DETECTOR_STEPS_PER_S:.0f}: **{detector_verdict}** (the detector step runs at "
             f"{results['full_step_detector_reward']['ratio_to_full_step']} of the analytic one). "
             f"One frame = 40 ms of simulated time (10 physics steps of 4 ms). Medians of {repeats} interleaved runs; "
-            f"{os.cpu_count()} CPUs, {torch.get_num_threads()} torch threads.\n")
+            f"{os.cpu_count()} CPUs, {torch.get_num_threads()} torch threads.\n" + "\n".join(breakdown) + "\n")
     (out / "env_speed.md").write_text(text)
     print(text)
     return results

@@ -148,8 +148,12 @@ class DetectorScorer:
         return predict(self.fast, np.asarray(images, dtype=np.float32))
 
     def score(self, b: BModeImage) -> float:
-        """``P_c`` of one frame."""
-        return float(self.locate(b.image[None])[0][0])
+        """``P_c`` of one frame: the sigmoid of the heatmap's largest logit, as ``locate`` gives it, without
+        ``predict``'s batching and the sub-cell location that a reward does not need."""
+        import torch  # the analytic scorer's users need no torch
+
+        image = torch.from_numpy(np.asarray(b.image, dtype=np.float32))[None, None]
+        return float(torch.sigmoid(self.fast(image).max()))
 
 
 class DeferredScorer:

@@ -384,6 +384,7 @@ def test_quality_focal_loss_is_finite_and_minimised_at_the_graded_target():
 def test_the_fast_inference_paths_give_the_reference_p_c():
     """The env scores with BatchNorm folded and channels-last convs: P_c within 1e-3 of the reference model,
     frame by frame (batch 1, as the env calls it) and in one batch, on a held-out phantom's frames."""
+    from capo_rl.envs.imaging.bmode import BModeImage
     from capo_rl.envs.imaging.dataset import DatasetConfig, generate
     from capo_rl.envs.imaging.detector import fold_batchnorm, load_detector, predict
     from capo_rl.envs.imaging.scoring import SHIPPED_DETECTOR, DetectorScorer
@@ -399,6 +400,10 @@ def test_the_fast_inference_paths_give_the_reference_p_c():
     for fast, points in (predict(folded, images), scorer.locate(images),
                          (np.concatenate([c for c, _ in one_by_one]), np.concatenate([p for _, p in one_by_one]))):
         assert np.abs(fast - reference).max() < 1e-3 and np.abs(points - ref_points).max() < 0.05
+    # the env's per-frame reward skips predict's batching and the sub-cell location: the same P_c as locate's
+    rewards = np.array([scorer.score(BModeImage(image, None, np.ones(image.shape[1]), 1.0, None)) for image in images])
+    assert np.abs(rewards - reference).max() < 1e-3
+    assert np.array_equal(rewards.astype(np.float32), np.concatenate([c for c, _ in one_by_one]))
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
     assert any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())  # the original is untouched
     assert model.stem[0].weight.is_contiguous()  # ... and keeps its layout
