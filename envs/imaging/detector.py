@@ -67,6 +67,7 @@ __all__ = [
     "heatmap_loss",
     "load_detector",
     "make_detector",
+    "peak",
     "predict",
     "save_checkpoint",
 ]
@@ -367,6 +368,21 @@ def quality_focal_loss(logits: torch.Tensor, targets: torch.Tensor, beta: float 
     return total / frames.clamp(min=1)
 
 
+def peak(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``P_c = sigmoid(max logit)`` ``(N,)`` and the flat index of that cell ``(N,)`` of logits ``(N, 1, h, w)``.
+
+    Examples:
+        >>> import torch
+        >>> logits = torch.full((1, 1, 8, 8), -6.0)
+        >>> logits[0, 0, 2, 5] = 3.0
+        >>> conf, idx = peak(logits)
+        >>> round(float(conf[0]), 4), int(idx[0])  # row 2, column 5 of 8
+        (0.9526, 21)
+    """
+    max_logit, idx = logits.detach().float().reshape(logits.shape[0], -1).max(dim=1)
+    return torch.sigmoid(max_logit), idx
+
+
 def decode(logits: torch.Tensor, stride: int = HEATMAP_STRIDE) -> tuple[torch.Tensor, torch.Tensor]:
     """Confidence ``P_c`` ``(N,)`` and located point ``(N, 2)`` (image ``(row, col)``) of logits ``(N, 1, h, w)``.
 
@@ -389,9 +405,7 @@ def decode(logits: torch.Tensor, stride: int = HEATMAP_STRIDE) -> tuple[torch.Te
     stride = _positive_int("stride", stride)
     logits = logits.detach().float()
     N, _, h, w = logits.shape
-    flat = logits.reshape(N, -1)
-    max_logit, idx = flat.max(dim=1)
-    confidence = torch.sigmoid(max_logit)
+    confidence, idx = peak(logits)
     r, c = idx // w, idx % w
     prob = F.pad(torch.sigmoid(logits[:, 0]), (1, 1, 1, 1))  # zero weight outside the map
     k = torch.arange(3)

@@ -148,12 +148,14 @@ class DetectorScorer:
         return predict(self.fast, np.asarray(images, dtype=np.float32))
 
     def score(self, b: BModeImage) -> float:
-        """``P_c`` of one frame: the sigmoid of the heatmap's largest logit, as ``locate`` gives it, without
-        ``predict``'s batching and the sub-cell location that a reward does not need."""
+        """``P_c`` of one frame (``detector.peak``, as ``locate`` gives it), without ``predict``'s batching and
+        the sub-cell location that a reward does not need."""
         import torch  # the analytic scorer's users need no torch
 
+        from capo_rl.envs.imaging.detector import peak
+
         image = torch.from_numpy(np.asarray(b.image, dtype=np.float32))[None, None]
-        return float(torch.sigmoid(self.fast(image).max()))
+        return float(peak(self.fast(image))[0][0])
 
 
 class DeferredScorer:
