@@ -259,14 +259,16 @@ def plot_fig8(result: dict, path: Path) -> Path:
 
 def inference_speed(sizes=("small", "paper"), repeats: int = 5) -> dict:
     """ms per 128x128 image at batch 1 and 32 (median of ``repeats``), untrained weights (same cost), for the
-    reference model (``{size}_batch{N}_ms_per_image``) and the env's inference path, ``ChannelsLastDetector``
-    (``{size}_fast_batch{N}_ms_per_image``), timed alternately."""
+    reference model (``{size}_batch{N}_ms_per_image``), its torch fast path ``ChannelsLastDetector``
+    (``{size}_fast_batch{N}_...``) and the env's inference path, ``OnnxRuntimeDetector``
+    (``{size}_onnx_batch{N}_...``), timed alternately."""
     from capo_rl.envs.imaging.detector_inference import ChannelsLastDetector
+    from capo_rl.envs.imaging.detector_onnx import OnnxRuntimeDetector
 
     out = {}
     for size in sizes:
         model = make_detector(size).eval()
-        paths = {"": model, "_fast": ChannelsLastDetector(model)}
+        paths = {"": model, "_fast": ChannelsLastDetector(model), "_onnx": OnnxRuntimeDetector(model)}
         for batch in (1, 32):
             x = torch.rand(batch, 1, 128, 128)
             times: dict[str, list[float]] = {name: [] for name in paths}

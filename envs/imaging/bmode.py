@@ -52,6 +52,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from capo_rl.envs.entities.probe import APERTURE_M, CENTER_FREQUENCY_HZ, IMAGING_DEPTH_M, SPEED_OF_SOUND_M_PER_S
+from capo_rl.envs.imaging.bmode_kernels import scan_columns, tissue_field
 from capo_rl.envs.physics.phantom import TABLE_GRID_M
 
 # ----- acoustics ------------------------------------------------------------------------------
@@ -218,21 +219,6 @@ def _gaussian_taps(sigma_px: float, n: int) -> np.ndarray:
     return w / math.sqrt(w[0] ** 2 + 2.0 * float(np.sum(w[1:] ** 2)))
 
 
-def _unit_power_weights(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Weights (1 - f, f) / sqrt((1 - f)^2 + f^2) of two independent nodes: the sum keeps unit power.
-
-    >>> a, b = _unit_power_weights(np.array([0.0, 0.5, 1.0]))
-    >>> (a * a + b * b).round(6).tolist(), a.round(3).tolist()
-    ([1.0, 1.0, 1.0], [1.0, 0.707, 0.0])
-    """
-    a = np.float32(1.0) - f
-    norm = a * a
-    norm += f * f
-    np.sqrt(norm, out=norm)
-    a /= norm
-    return a, f / norm
-
-
 def _positive(name: str, value) -> float:
     v = float(value)
     if not (math.isfinite(v) and v > 0):
@@ -275,11 +261,10 @@ class BModeSimulator:
         self._d = np.linspace(0.0, self.depth, H)
         self._u = np.linspace(-self.aperture / 2, self.aperture / 2, W)
         self._dz = self.depth / (H - 1)
-        self._rows = np.arange(H, dtype=np.int32)[:, None]
         mhz = self.frequency / 1e6
         self._att = float(attenuation_db_per_cm_mhz) * mhz * 100.0 * 2.0  # dB per m of tissue path, round trip
         self._tgc = float(tgc_db_per_cm_mhz) * mhz * 100.0 * 2.0  # dB per m of depth
-        self._row_gain = (10.0 ** ((self._tgc - self._att) * self._d / 20.0)).astype(np.float32)[:, None]
+        self._row_gain = (10.0 ** ((self._tgc - self._att) * self._d / 20.0)).astype(np.float32)
         # complex noise of RMS noise_db (the unit-power LUT below), times the TGC; per (I, Q) pair of a scanline
         noise_gain = _db(noise_db) * 10.0 ** (self._tgc * self._d / 20.0)
         self._noise_gain = np.repeat(noise_gain, 2).astype(np.float32)[None, :]
@@ -299,6 +284,11 @@ class BModeSimulator:
         self._lut = lut.astype(np.float32).view(np.complex64).reshape(-1)  # unit-power complex Gaussians
         self._scatter_lut = self._lut[:1 << _SCATTER_LUT_BITS].copy()
         self._seed_mix = np.uint32(_hash_scalar(int(phantom.seed)))
+        # the compiled kernels' views of the same constants (complex as (re, im) float32 pairs)
+        self._scatter_pairs = self._scatter_lut.view(np.float32).reshape(-1, 2)
+        self._hashes = np.array([self._seed_mix, _HASH_X, _HASH_E, _HASH_Q, _HASH_MIX, 32 - _SCATTER_LUT_BITS], np.uint64)
+        self._thresholds = np.array([SKIN_THICKNESS_M, FASCIA_HALF_THICKNESS_M, 1.0 - MAX_COLUMN_STRAIN,
+                                     1.0 / SCATTERER_AXIAL_M], np.float32)
         self._build_tables()
 
     # ----- tables -----------------------------------------------------------------------------
@@ -385,106 +375,39 @@ class BModeSimulator:
         c1 = np.array([lat[0] / G, lat[1] / G, lat[1] / SCATTERER_ELEVATION_M, lat[2]])
         per_col = (np.multiply.outer(c1, u) + c0[:, None]).astype(np.float32)
         r1 = np.array([b[0] / G, b[1] / G, b[1] / SCATTERER_ELEVATION_M, b[2], 1.0 / max(-b[2], MIN_BEAM_DOWN)])
-        per_row = np.multiply.outer(r1, d).astype(np.float32)[:, :, None]
-        fx_i, fy_i, fe_i, z_i = per_col
-        fx_j, fy_j, fe_j, z_j, v = per_row
-        x_end, y_end = float(per_row[0, -1, 0]), float(per_row[1, -1, 0])
+        per_row = np.multiply.outer(r1, d).astype(np.float32)
+        fx_i, fy_i = per_col[0], per_col[1]
+        x_end, y_end = float(per_row[0, -1]), float(per_row[1, -1])
         lo_x, hi_x = float(min(fx_i[0], fx_i[-1])) + min(0.0, x_end), float(max(fx_i[0], fx_i[-1])) + max(0.0, x_end)
         lo_y, hi_y = float(min(fy_i[0], fy_i[-1])) + min(0.0, y_end), float(max(fy_i[0], fy_i[-1])) + max(0.0, y_end)
         ix0, ix1 = int(min(max(lo_x - 2, 0), nx - 1)), int(min(max(hi_x + 2, 0), nx - 1))
         iy0, iy1 = int(min(max(lo_y - 2, 0), ny - 1)), int(min(max(hi_y + 2, 0), ny - 1))
         self._ensure(ix0, ix1, iy0, iy1)
-        ix = (fx_j + fx_i).astype(np.int32)
-        iy = (fy_j + fy_i).astype(np.int32)
-        if not (lo_x >= 0 and hi_x < nx):  # beyond the table the edge cells repeat
-            np.clip(ix, 0, nx - 1, out=ix)
-        if not (lo_y >= 0 and hi_y < ny):
-            np.clip(iy, 0, ny - 1, out=iy)
-        flat = iy * np.int32(nx)
-        flat += ix
-        skin = self._skin.take(flat)
-        bone = self._bone.take(flat)
-        inv_thick = self._inv_thick.take(flat)
-        # ---- deformation, in the deep-shifted torso's frame: each column compresses uniformly down to its bone
-        zs = z_j + z_i  # sample heights; v: vertical depth below the lens plane
-        a = skin - zs  # depth below the undeformed skin (negative: gel between lens and skin)
-        tissue = a >= 0
-        stretch = a - v  # the column's compression where > 0 ...
-        np.maximum(stretch, np.float32(0.0), out=stretch)
-        stretch *= inv_thick  # ... as a strain, so D / H = 1 - strain
-        np.subtract(np.float32(1.0), stretch, out=stretch)
-        np.maximum(stretch, np.float32(1.0 - MAX_COLUMN_STRAIN), out=stretch)
-        dm = np.minimum(a, v)  # depth below the deformed skin
-        dm /= stretch  # material depth below the undeformed skin: x H / D
-        # ---- bone: the first sample at or below the bone surface ends the scanline (shadow below)
-        g = zs - bone  # height above the bone surface (>> 0 where there is none)
-        inbone = g <= 0
-        hit_any = inbone.any(axis=0)
-        hit = np.where(hit_any, inbone.argmax(axis=0), H)
-        mask = self._rows < hit
-        mask &= tissue
-        entry = d[np.where(tissue.any(axis=0), tissue.argmax(axis=0), H - 1)]
-        # rows at and below the deepest bone hit are shadow on every scanline: no tissue echo to compute there
-        n = int(hit.max())
-        if n < H:
-            dm, iy, ix, mask, fe_j = dm[:n], iy[:n], ix[:n], mask[:n], fe_j[:n]
-        # ---- tissue echo level by layer, at the material depth
-        df = dm - self._fascia.take(iy)
-        sk, fa, ft, mu = self._levels
-        level = np.where(df < 0, ft, mu)
-        np.abs(df, out=df)
-        np.copyto(level, fa, where=df < np.float32(FASCIA_HALF_THICKNESS_M))
-        np.copyto(level, sk, where=dm < np.float32(SKIN_THICKNESS_M))
+        # ---- per scanline (compiled, ``bmode_kernels``): where the beam enters the skin and where it meets bone
+        entry_row, hit, g_before, g_hit, cell_hit = scan_columns(per_col, per_row, self._skin, self._bone, nx, ny)
+        entry = d[entry_row]
         # ---- gains: attenuation along the tissue path (from where the scanline enters the skin) x TGC x coupling
         T2 = T * T
         col_gain = (T2 * np.exp(self._att * _DB_TO_NEPER * entry)).astype(np.float32)
-        gain = self._row_gain[:n] * col_gain
-        gain *= mask
-        level *= gain
-        # ---- scatterers: a hash of the material lattice node -> complex Gaussian (a lookup table). The
-        # lattice is the table cell laterally (nearest node); elevation and material depth interpolate
-        # linearly between nodes, renormalized to unit power (no banding between nodes), so the speckle
-        # moves smoothly with sub-node motion, as the probe slides along the spine or presses
-        fe = fe_j + fe_i
-        ie = fe.astype(np.int32)
-        fe -= ie
-        dm *= np.float32(1.0 / SCATTERER_AXIAL_M)
-        q = dm.astype(np.int32)
-        dm -= q
-        w_e, w_q = _unit_power_weights(fe), _unit_power_weights(dm)
-        level_e = (level * w_e[0], level * w_e[1])
-        hx = ix.view(np.uint32) * np.uint32(_HASH_X)
-        hx ^= self._seed_mix
-        he = ie.view(np.uint32) * np.uint32(_HASH_E)
-        h_xe = (hx ^ he, hx ^ (he + np.uint32(_HASH_E)))  # nodes e, e + 1
-        hq = q.view(np.uint32) * np.uint32(_HASH_Q)
-        h_q = (hq, hq + np.uint32(_HASH_Q))  # nodes q, q + 1
-        field = np.zeros((H, W), np.complex64)
-        tissue_field = field[:n]
-        for a_e in range(2):
-            for a_q in range(2):
-                h = h_xe[a_e] ^ h_q[a_q]
-                h ^= h >> np.uint32(16)
-                h *= np.uint32(_HASH_MIX)
-                h >>= np.uint32(32 - _SCATTER_LUT_BITS)
-                term = self._scatter_lut.take(h)
-                term *= level_e[a_e] * w_q[a_q]
-                tissue_field += term
+        # ---- tissue echo by layer at the material depth (each column compresses uniformly down to its bone) and
+        # the hashed scatterer lattice (compiled, ``bmode_kernels``): the complex field before the PSF
+        field = tissue_field(per_col, per_row, self._skin, self._inv_thick, self._fascia, nx, ny, hit, self._levels,
+                             self._thresholds, self._row_gain, col_gain, self._scatter_pairs, self._hashes)
         # ---- point-spread function, axial part: Gaussian taps, shifted multiply-adds on the (I, Q) pairs,
         # into a buffer with guard rows that take the bone echoes' tails beyond the image
         R = self._guard_rows
-        fv = field.view(np.float32)  # (H, 2W): I and Q interleaved
         buf = np.zeros((H + 2 * R, 2 * W), np.float32)
         img = buf[R:R + H]
-        np.multiply(fv, self._ax[0], out=img)
+        np.multiply(field, self._ax[0], out=img)
         for k in range(1, self._ax.size):
             wk = self._ax[k]
-            img[k:] += wk * fv[:-k]
-            img[:-k] += wk * fv[k:]
+            img[k:] += wk * field[:-k]
+            img[:-k] += wk * field[k:]
         # ---- specular bone echo: its axial envelope sampled at the exact surface depth (no sampling dip)
-        cols = np.flatnonzero(hit_any)
+        cols = np.flatnonzero(hit < H)
         if cols.size:
-            self._add_bone_echo(buf.view(np.complex64), cols, hit[cols], g, flat, entry, T2, b)
+            self._add_bone_echo(buf.view(np.complex64), cols, hit[cols], g_before[cols], g_hit[cols], cell_hit[cols],
+                                entry, T2, b)
         # ---- point-spread function, lateral part, on scanline-major (W, H) data: the shifts are contiguous
         K = self._lat.size - 1
         pad = np.zeros((W + 2 * K, 2 * H), np.float32)
@@ -513,20 +436,18 @@ class BModeSimulator:
                           coupled_fraction=float(np.mean(T2 >= COUPLED_THRESHOLD)), sp_depth=sp_depth,
                           sp_lateral=sp_lateral)
 
-    def _add_bone_echo(self, buf, cols, j1, g, flat, entry, T2, b):
+    def _add_bone_echo(self, buf, cols, j1, g0, g1, cell, entry, T2, b):
         """Add each hit scanline's specular echo into ``buf`` (the image plus guard rows): R x incidence
-        factor x gains, as an axial Gaussian centred on the surface crossing."""
+        factor x gains, as an axial Gaussian centred on the surface crossing. Per hit scanline ``cols``: its
+        first bone row ``j1``, the height above the bone at the row before it (or at row 0) ``g0`` and at
+        ``j1`` ``g1``, and the table cell at ``j1``."""
         W = self.image_shape[1]
-        i1 = j1 * W + cols  # first sample in bone (flat index)
-        i0 = np.maximum(i1 - W, cols)  # the last one above it (itself when the lens touches bone)
-        gf = g.reshape(-1)
-        g0 = gf.take(i0)
-        den = g0 - gf.take(i1)
+        den = g0 - g1
         t = np.divide(g0, den, out=np.zeros_like(den), where=den > 0)  # crossing between the two samples
-        pos = (i0 // W) + t  # fractional row of the surface
+        pos = np.maximum(j1 - 1, 0) + t  # fractional row of the surface
         depth_hit = pos * self._dz
         # bone-surface slope from the tabulated heights (central differences), its normal against the beam
-        around = self._bone.take(flat.reshape(-1).take(i1) + self._stencil, mode="clip")
+        around = self._bone.take(cell + self._stencil, mode="clip")
         grad = (around[:2] - around[2:]) * (0.5 / TABLE_GRID_M)  # (d/dx, d/dy)
         cos_inc = (grad[0] * b[0] + grad[1] * b[1] - b[2]) / np.sqrt(1.0 + grad[0] * grad[0] + grad[1] * grad[1])
         angle = BONE_DIFFUSE_FRACTION + (1.0 - BONE_DIFFUSE_FRACTION) * np.maximum(cos_inc, 0.0) ** SPECULAR_EXPONENT

@@ -128,18 +128,17 @@ class DetectorScorer:
 
     Loads ``checkpoint`` (default: the shipped small detector) with ``torch.load(weights_only=True)``.
     ``score`` reads the image only, never the ground truth. Inference runs on ``fast``, the model's
-    channels-last copy with its BatchNorms folded (``detector_inference.ChannelsLastDetector``: the same
-    ``P_c`` to ~1e-6).
+    folded network on ONNX Runtime (``detector_onnx.OnnxRuntimeDetector``: the same ``P_c`` to ~1e-6).
     """
 
     def __init__(self, checkpoint: str | Path | None = None):
         from capo_rl.envs.imaging.detector import load_detector
-        from capo_rl.envs.imaging.detector_inference import ChannelsLastDetector
+        from capo_rl.envs.imaging.detector_onnx import OnnxRuntimeDetector
 
         self.checkpoint = Path(checkpoint) if checkpoint is not None else SHIPPED_DETECTOR
         self.model, self.meta = load_detector(self.checkpoint)
         self.model.eval()
-        self.fast = ChannelsLastDetector(self.model)
+        self.fast = OnnxRuntimeDetector(self.model)
 
     def locate(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Confidences (N,) and located points (N, 2; image row, col) for images (N, H, W) in [0, 1]."""

@@ -382,11 +382,14 @@ def test_quality_focal_loss_is_finite_and_minimised_at_the_graded_target():
 
 
 def test_the_fast_inference_paths_give_the_reference_p_c():
-    """The env scores with BatchNorm folded and channels-last convs: P_c within 1e-3 of the reference model,
-    frame by frame (batch 1, as the env calls it) and in one batch, on a held-out phantom's frames."""
+    """The env scores on ONNX Runtime (the folded network as an ONNX graph) and the torch fast path folds
+    BatchNorm into channels-last convs: P_c within 1e-3 of the reference model, frame by frame (batch 1, as
+    the env calls it) and in one batch, on a held-out phantom's frames."""
     from capo_rl.envs.imaging.bmode import BModeImage
     from capo_rl.envs.imaging.dataset import DatasetConfig, generate
     from capo_rl.envs.imaging.detector import fold_batchnorm, load_detector, predict
+    from capo_rl.envs.imaging.detector_inference import ChannelsLastDetector
+    from capo_rl.envs.imaging.detector_onnx import OnnxRuntimeDetector
     from capo_rl.envs.imaging.scoring import SHIPPED_DETECTOR, DetectorScorer
     from capo_rl.envs.physics.phantom import HELD_OUT_SEEDS
 
@@ -397,7 +400,8 @@ def test_the_fast_inference_paths_give_the_reference_p_c():
     folded = fold_batchnorm(model)
     scorer = DetectorScorer()
     one_by_one = [scorer.locate(image[None]) for image in images]
-    for fast, points in (predict(folded, images), scorer.locate(images),
+    assert isinstance(scorer.fast, OnnxRuntimeDetector)
+    for fast, points in (predict(folded, images), predict(ChannelsLastDetector(model), images), scorer.locate(images),
                          (np.concatenate([c for c, _ in one_by_one]), np.concatenate([p for _, p in one_by_one]))):
         assert np.abs(fast - reference).max() < 1e-3 and np.abs(points - ref_points).max() < 0.05
     # the env's per-frame reward skips predict's batching and the sub-cell location: the same P_c as locate's
@@ -407,3 +411,24 @@ def test_the_fast_inference_paths_give_the_reference_p_c():
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
     assert any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())  # the original is untouched
     assert model.stem[0].weight.is_contiguous()  # ... and keeps its layout
+
+
+def test_the_onnx_path_pickles_without_its_session_and_checks_its_input():
+    """A copy (as a worker process gets it) builds its own session and gives the same logits; bad input and
+    a bad thread count get one-line errors."""
+    import pickle
+
+    from capo_rl.envs.imaging.detector_onnx import OnnxRuntimeDetector
+
+    net = SpineDetector(width=8).eval()
+    fast = OnnxRuntimeDetector(net, threads=1)
+    x = torch.rand(3, 1, 64, 64)
+    before = fast(x)
+    copy = pickle.loads(pickle.dumps(fast))
+    assert copy._session is None and fast._session is not None
+    assert torch.equal(copy(x), before)
+    assert torch.allclose(before, net(x), atol=1e-5)
+    with pytest.raises(ValueError, match="multiples of 32"):
+        fast(torch.rand(1, 1, 60, 64))
+    with pytest.raises(ValueError, match="threads=0"):
+        OnnxRuntimeDetector(net, threads=0)
