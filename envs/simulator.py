@@ -136,6 +136,7 @@ class UltrasoundSim:
             self.bmode = BModeSimulator(self.phantom, image_shape=self.image_shape)
         self.planner = PathPlanner(y=0.0)
         self.tracker: ProcessTracker | None = None
+        self._exact_contact: tuple[bytes, float, np.ndarray] | None = None  # (pose, depth, normal) of the last exact evaluation
 
     # ----- set-up -----------------------------------------------------------------------------
     def bind(self, physics: mjcf.Physics) -> None:
@@ -268,9 +269,13 @@ class UltrasoundSim:
         d = self.data
         centre = d.site_xpos[self._face] - PHANTOM_ORIGIN
         R = d.site_xmat[self._face].reshape(3, 3)
-        if exact:
-            penetration, normal = contact.footprint_plane(self.phantom, centre, R)
-            return float(penetration.max()), centre, R, normal
+        if exact:  # a frame's observation and the next frame's targets see the same pose: evaluated once
+            key = centre.tobytes() + R.tobytes()
+            if self._exact_contact is None or self._exact_contact[0] != key:
+                penetration, normal = contact.footprint_plane(self.phantom, centre, R)
+                self._exact_contact = (key, float(penetration.max()), normal)
+            _, depth, normal = self._exact_contact
+            return depth, centre, R, normal.copy()
         return float(self._patch.penetration(centre, R).max()), centre, R, self._patch.normal
 
     def _update_task_inertia(self) -> None:

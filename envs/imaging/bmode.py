@@ -52,7 +52,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from capo_rl.envs.entities.probe import APERTURE_M, CENTER_FREQUENCY_HZ, IMAGING_DEPTH_M, SPEED_OF_SOUND_M_PER_S
-from capo_rl.envs.imaging.bmode_kernels import scan_columns, tissue_field
+from capo_rl.envs.imaging.bmode_kernels import noisy_envelope, scan_columns, tissue_field
 from capo_rl.envs.physics.phantom import TABLE_GRID_M
 
 # ----- acoustics ------------------------------------------------------------------------------
@@ -265,9 +265,8 @@ class BModeSimulator:
         self._att = float(attenuation_db_per_cm_mhz) * mhz * 100.0 * 2.0  # dB per m of tissue path, round trip
         self._tgc = float(tgc_db_per_cm_mhz) * mhz * 100.0 * 2.0  # dB per m of depth
         self._row_gain = (10.0 ** ((self._tgc - self._att) * self._d / 20.0)).astype(np.float32)
-        # complex noise of RMS noise_db (the unit-power LUT below), times the TGC; per (I, Q) pair of a scanline
-        noise_gain = _db(noise_db) * 10.0 ** (self._tgc * self._d / 20.0)
-        self._noise_gain = np.repeat(noise_gain, 2).astype(np.float32)[None, :]
+        # complex noise of RMS noise_db (the unit-power LUT below), times the TGC; per row
+        self._noise_gain = (_db(noise_db) * 10.0 ** (self._tgc * self._d / 20.0)).astype(np.float32)
         self._noise_db = float(noise_db)
         self._ax = _gaussian_taps(_positive("axial_sigma", axial_sigma) / self._dz, H).astype(np.float32)
         self._lat = _gaussian_taps(_positive("lateral_sigma", lateral_sigma) / (self.aperture / (W - 1)), W).astype(np.float32)
@@ -286,6 +285,7 @@ class BModeSimulator:
         self._seed_mix = np.uint32(_hash_scalar(int(phantom.seed)))
         # the compiled kernels' views of the same constants (complex as (re, im) float32 pairs)
         self._scatter_pairs = self._scatter_lut.view(np.float32).reshape(-1, 2)
+        self._noise_pairs = self._lut.view(np.float32).reshape(-1, 2)
         self._hashes = np.array([self._seed_mix, _HASH_X, _HASH_E, _HASH_Q, _HASH_MIX, 32 - _SCATTER_LUT_BITS], np.uint64)
         self._thresholds = np.array([SKIN_THICKNESS_M, FASCIA_HALF_THICKNESS_M, 1.0 - MAX_COLUMN_STRAIN,
                                      1.0 / SCATTERER_AXIAL_M], np.float32)
@@ -420,20 +420,14 @@ class BModeSimulator:
             out += tmp
         # ---- receiver noise (complex Gaussian, before TGC: it gets the same gain), envelope, log compression
         raw = rng.bit_generator.random_raw(-(-(H * W) // 4)).view(np.uint16)[:H * W]  # 16 random bits per sample
-        noise = self._lut.take(raw).view(np.float32).reshape(W, 2 * H)
-        noise *= self._noise_gain
-        out += noise
-        out *= out
-        env2 = out[:, 0::2] + out[:, 1::2]
-        env2 += np.float32(1e-30)
-        disp = np.log10(env2)
+        disp = np.log10(noisy_envelope(out, raw, self._noise_pairs, self._noise_gain))
         disp *= self._log_scale
         disp += self._log_offset
         np.clip(disp, 0.0, 1.0, out=disp)
         disp = np.ascontiguousarray(disp.T)
         sp_pixel, sp_depth, sp_lateral = self._tip_pixel(frame, shift, iy0, iy1)
         return BModeImage(image=disp, sp_pixel=sp_pixel, transmission=T2,
-                          coupled_fraction=float(np.mean(T2 >= COUPLED_THRESHOLD)), sp_depth=sp_depth,
+                          coupled_fraction=int(np.count_nonzero(T2 >= COUPLED_THRESHOLD)) / W, sp_depth=sp_depth,
                           sp_lateral=sp_lateral)
 
     def _add_bone_echo(self, buf, cols, j1, g0, g1, cell, entry, T2, b):

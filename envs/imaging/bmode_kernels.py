@@ -10,6 +10,8 @@ module docstring (their images are equal bit for bit: ``tests/envs/test_bmode_ke
    first bone sample (where it ends), with the bone crossing's two heights and its table cell.
 2. ``tissue_field``: the deformed tissue's layered echo level times its gains, and the hashed
    scatterer lattice interpolated in elevation and material depth: the complex echo before the PSF.
+3. ``noisy_envelope``: the receiver noise (the caller draws its bits) added to the PSF-filtered echo,
+   and the envelope power ``I^2 + Q^2``.
 
 Why compiled: in numpy these are some 60 whole-array passes of 5-30 us each, with temporaries; one
 loop keeps each sample in registers. Measured per 128 x 128 frame on this 2-core machine (2026-12-17,
@@ -28,6 +30,10 @@ Examples:
     >>> entry, hit, g_before, g_hit, cell = scan_columns(per_col, per_row, skin, bone, 1, 1)
     >>> entry.tolist(), hit.tolist(), g_before.tolist(), g_hit.tolist()  # skin at row 1, bone at row 2
     ([1], [2], [0.5], [-0.5])
+    >>> echo = np.array([[3.0, 4.0, 0.0, 0.0]], np.float32)  # one scanline, two rows of (I, Q)
+    >>> lut = np.array([[1.0, 0.0]], np.float32)  # every noise sample 1 + 0j
+    >>> noisy_envelope(echo, np.zeros(2, np.uint16), lut, np.array([0.0, 2.0], np.float32)).tolist()  # |3+4j|^2, |2|^2
+    [[25.0, 4.0]]
 """
 
 from __future__ import annotations
@@ -35,7 +41,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["scan_columns", "tissue_field"]
+__all__ = ["noisy_envelope", "scan_columns", "tissue_field"]
 
 _MASK32 = 0xFFFFFFFF
 _ENVELOPE_FLOOR = np.float32(1e-30)
@@ -159,3 +165,19 @@ def tissue_field(per_col, per_row, skin, inv_thick, fascia, nx, ny, hit, levels,
     return field
 
 
+
+
+@numba.njit(cache=True, nogil=True)
+def noisy_envelope(echo, noise_raw, noise_lut, noise_gain):
+    """Envelope power ``(W, H)`` of the scanline-major I/Q echo ``echo`` ((W, 2H) float32) plus receiver
+    noise: ``noise_lut`` ((2^16, 2) unit complex Gaussians) at each sample's 16 random bits ``noise_raw``
+    (``i * H + j``), times the row's gain ``noise_gain`` (H,); plus a 1e-30 floor (the log stays finite)."""
+    W, H = echo.shape[0], echo.shape[1] // 2
+    env2 = np.empty((W, H), np.float32)
+    for i in range(W):
+        for j in range(H):
+            r = noise_raw[i * H + j]
+            re = echo[i, 2 * j] + noise_lut[r, 0] * noise_gain[j]
+            im = echo[i, 2 * j + 1] + noise_lut[r, 1] * noise_gain[j]
+            env2[i, j] = (re * re + im * im) + _ENVELOPE_FLOOR
+    return env2

@@ -20,6 +20,8 @@ Examples:
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from capo_rl.envs.entities.probe import APERTURE_M
@@ -57,6 +59,14 @@ def equilibrium_lens_pose(phantom, x: float, y: float, depth: float, through: np
     return centre, R
 
 
+@functools.lru_cache(maxsize=8)
+def _scanline_offsets(columns: int) -> np.ndarray:
+    """Where each of ``columns`` scanlines leaves the lens, m from its centre along the aperture (read-only)."""
+    offsets = np.linspace(-APERTURE_M / 2, APERTURE_M / 2, columns)
+    offsets.flags.writeable = False
+    return offsets
+
+
 def form_image(bmode: BModeSimulator, centre: np.ndarray, R: np.ndarray, force: float, deep_stiffness: float,
                rng: np.random.Generator, half_coupling_pressure: float = contact.HALF_COUPLING_PRESSURE_PA) -> BModeImage:
     """The B-mode image at lens pose ``(centre, R)`` pressing with elastic ``force`` (N).
@@ -64,8 +74,7 @@ def form_image(bmode: BModeSimulator, centre: np.ndarray, R: np.ndarray, force: 
     The torso sinks by ``force / deep_stiffness``; each scanline's coupling follows its share of
     the contact pressure (``contact.scanline_transmission`` with ``half_coupling_pressure``, Pa).
     """
-    lateral = np.linspace(-APERTURE_M / 2, APERTURE_M / 2, bmode.image_shape[1])
-    pen = contact.lens_penetration(bmode.phantom, centre, R, lateral)[0]
+    pen = contact.lens_penetration(bmode.phantom, centre, R, _scanline_offsets(bmode.image_shape[1]))[0]
     deep_shift = max(float(force), 0.0) / deep_stiffness
     transmission = contact.scanline_transmission(float(force), pen, deep_shift, half_coupling_pressure)
     return bmode.render(ProbeFrame(centre, R[:, 0].copy(), R[:, 2].copy()), transmission, deep_shift, rng)
