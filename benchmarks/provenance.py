@@ -30,7 +30,7 @@ from capo_rl.benchmarks.peer.env_server import package_versions
 
 INVOCATIONS = "invocations.jsonl"
 """One JSON line per invocation that wrote its report into the sweep's directory."""
-VERSIONED_PACKAGES = ("capo-rl", "torch", "torchrl", "tensordict", "mujoco", "gymnasium", "numpy")
+VERSIONED_PACKAGES = ("capo-rl", "torch", "torchrl", "tensordict", "mujoco", "gymnasium", "numpy", "numba", "onnxruntime")
 """The distributions whose versions every ``results.json`` records (with Python's and the source commit)."""
 SOURCE_DIR = Path(__file__).resolve().parents[1]
 """The checkout (or installed tree) capo-rl runs from: its git commit, when it is one."""

@@ -137,6 +137,7 @@ class UltrasoundSim:
         self.planner = PathPlanner(y=0.0)
         self.tracker: ProcessTracker | None = None
         self._exact_contact: tuple[bytes, float, np.ndarray] | None = None  # (pose, depth, normal) of the last exact evaluation
+        self._planned_tip: tuple[float, tuple[float, float]] | None = None  # (y, the true tip's (x, z) there)
 
     # ----- set-up -----------------------------------------------------------------------------
     def bind(self, physics: mjcf.Physics) -> None:
@@ -356,7 +357,9 @@ class UltrasoundSim:
         if self.tracker is not None:
             x, z = self.tracker.target(y)
             return np.array([x, y, z])
-        x, z = (float(v) for v in self.phantom.spinous_process_tip(y))
+        if self._planned_tip is None or self._planned_tip[0] != y:  # holding a key location, y stays put
+            self._planned_tip = (y, tuple(float(v) for v in self.phantom.spinous_process_tip(y)))
+        x, z = self._planned_tip[1]
         return np.array([x, y, z - max(self.pi.filtered, 0.0) / self.deep_stiffness])
 
     def begin_frame(self, setpoint: float) -> None:

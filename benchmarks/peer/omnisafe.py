@@ -87,7 +87,7 @@ SERVER_MODULE = "capo_rl.benchmarks.peer.env_server"
 CLIENT_SCRIPT = Path(__file__).resolve().with_name("omnisafe_client.py")
 RUN_FILES = ("summary.json", "metrics.jsonl", "peer.json", "job.json", "client.json", "client.log", "omnisafe_logs")
 """What a run writes in ``out`` (and ``overwrite`` removes)."""
-ENV_SIDE_PACKAGES = ("capo-rl", "gymnasium", "mujoco", "numpy")
+ENV_SIDE_PACKAGES = ("capo-rl", "gymnasium", "mujoco", "numpy", "numba", "onnxruntime")
 
 
 def find_omnisafe_python(python: str | None = None) -> str:

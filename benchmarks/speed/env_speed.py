@@ -202,6 +202,8 @@ def run(out: Path, frames: int, workers: int, image_shape: tuple[int, int], repe
                    target_detector_steps_per_s=TARGET_DETECTOR_STEPS_PER_S)
     results["target_met"] = results["full_step"]["frames_per_s"] >= TARGET_FULL_STEPS_PER_S
     results["detector_target_met"] = results["full_step_detector_reward"]["frames_per_s"] >= TARGET_DETECTOR_STEPS_PER_S
+    results["gymnasium_detector_target_met"] = (results["gymnasium_step_detector_reward"]["frames_per_s"]
+                                                >= TARGET_DETECTOR_STEPS_PER_S)
     physics = results["physics_only"]["frames_per_s"]
     for name in SINGLE_PROCESS[1:]:
         results[name]["ratio_to_physics_only"] = round(results[name]["frames_per_s"] / physics, 3)
@@ -227,11 +229,13 @@ def run(out: Path, frames: int, workers: int, image_shape: tuple[int, int], repe
                  "| " + " | ".join(f"{parts[c]:.2f}" for c in columns) + " |"]
     verdict = "met" if results["target_met"] else "NOT met"
     detector_verdict = "met" if results["detector_target_met"] else "NOT met"
+    gym_verdict = "met" if results["gymnasium_detector_target_met"] else "NOT met"
     text = (f"# Ultrasound env speed ({image_shape[0]} x {image_shape[1]} images, {LOCATION}, {SETPOINT_N} N)\n\n"
             + "\n".join(rows)
             + f"\n\nTarget >= {TARGET_FULL_STEPS_PER_S:.0f} full steps/s per process: **{verdict}**; with the "
-            f"detector's reward >= {TARGET_DETECTOR_STEPS_PER_S:.0f}: **{detector_verdict}** (the detector step runs at "
-            f"{results['full_step_detector_reward']['ratio_to_full_step']} of the analytic one). "
+            f"detector's reward >= {TARGET_DETECTOR_STEPS_PER_S:.0f}: **{detector_verdict}** in TorchRL (the detector step "
+            f"runs at {results['full_step_detector_reward']['ratio_to_full_step']} of the analytic one), "
+            f"**{gym_verdict}** in Gymnasium. "
             f"One frame = 40 ms of simulated time (10 physics steps of 4 ms). Medians of {repeats} interleaved runs; "
             f"{os.cpu_count()} CPUs, {torch.get_num_threads()} torch threads.\n" + "\n".join(breakdown) + "\n")
     (out / "env_speed.md").write_text(text)

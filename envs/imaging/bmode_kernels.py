@@ -14,10 +14,10 @@ module docstring (their images are equal bit for bit: ``tests/envs/test_bmode_ke
    and the envelope power ``I^2 + Q^2``.
 
 Why compiled: in numpy these are some 60 whole-array passes of 5-30 us each, with temporaries; one
-loop keeps each sample in registers. Measured per 128 x 128 frame on this 2-core machine (2026-12-17,
-``tests/envs/test_bmode_kernels.py``'s reference): see ``docs/perception.md``. Compiled on first use and
-cached on disk (numba's ``cache=True``). The PSF's shifted multiply-adds stay in numpy, which runs
-them faster than a numba loop did here (123 against 178 us for the lateral PSF).
+loop keeps each sample in registers. A whole 128 x 128 render takes 0.66-0.74 ms against 0.95-1.02 ms
+with the numpy passes (one lumbar pose, 300 frames, this 2-core machine, 2026-12-17). Compiled on
+first use and cached on disk (numba's ``cache=True``). The PSF's shifted multiply-adds stay in numpy,
+which ran them faster than a numba loop did here (123 against 178 us for the lateral PSF).
 
 Integers follow numpy's: table indices truncate toward zero (``astype(int32)``), the scatterer hash wraps
 at 32 bits (computed in uint64, every product masked back to 32 bits).

@@ -15,6 +15,13 @@ The logits agree with ``model(x)`` to float rounding (~1e-6; the test bound on `
 CPU and float32 only; ``forward`` takes and returns torch tensors, as ``SpineDetector.forward`` does,
 so ``detector.predict`` and ``detector.peak`` work on it as on the model.
 
+A session does not survive ``fork``: its thread pool's threads stay in the parent, and ONNX Runtime's
+maintainers say to create sessions after a fork and never to run or destroy an inherited one
+(microsoft/onnxruntime PR 31961: destroying one in the child can crash in ``pthread_join``). So in a
+forked child (TorchRL's ``ParallelEnv(..., mp_start_method="fork")``, a ``multiprocessing`` fork) every
+detector drops the session it inherited, which is kept, unused and undestroyed, until the child exits,
+and builds its own on first use.
+
 Examples:
     >>> import torch
     >>> from capo_rl.envs.imaging.detector import SpineDetector
@@ -31,6 +38,9 @@ Examples:
 
 from __future__ import annotations
 
+import os
+import weakref
+
 import numpy as np
 import torch
 from torch import nn
@@ -44,6 +54,21 @@ ONNX_OPSET = 17
 """ONNX operator set of the graph (every node used here has had its current form since opset 11)."""
 ONNX_IR_VERSION = 8
 """ONNX IR version of the model (IR 8 goes with opset 17, ONNX 1.12; any ONNX Runtime >= 1.12 reads it)."""
+_LIVE_DETECTORS: weakref.WeakSet = weakref.WeakSet()
+"""Every ``OnnxRuntimeDetector`` of this process (for the fork handler below)."""
+_INHERITED_SESSIONS: list = []
+"""Sessions a forked child inherited: never run, never destroyed (their threads belong to the parent)."""
+
+
+def _drop_inherited_sessions() -> None:
+    """In a forked child: every detector builds a fresh session; the inherited ones are kept, unused."""
+    for detector in list(_LIVE_DETECTORS):
+        if detector._session is not None:
+            _INHERITED_SESSIONS.append(detector._session)
+            detector._session = None
+
+
+os.register_at_fork(after_in_child=_drop_inherited_sessions)
 
 
 def onnx_graph(fast: ChannelsLastDetector) -> bytes:
@@ -115,10 +140,11 @@ class OnnxRuntimeDetector(nn.Module):
         self.in_channels = self.fast.in_channels
         self.threads = threads
         self._session = None
+        _LIVE_DETECTORS.add(self)
         self.eval()
 
     def session(self):
-        """The ONNX Runtime session (built on first use)."""
+        """The ONNX Runtime session (built on first use, and again in a forked child)."""
         if self._session is None:
             import onnxruntime as ort
 
@@ -134,6 +160,10 @@ class OnnxRuntimeDetector(nn.Module):
         state = self.__dict__.copy()
         state["_session"] = None
         return state
+
+    def __setstate__(self, state: dict) -> None:
+        super().__setstate__(state)
+        _LIVE_DETECTORS.add(self)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         """Heatmap logits ``(N, 1, H / 4, W / 4)`` of float32 CPU images ``(N, in_channels, H, W)``."""

@@ -432,3 +432,34 @@ def test_the_onnx_path_pickles_without_its_session_and_checks_its_input():
         fast(torch.rand(1, 1, 60, 64))
     with pytest.raises(ValueError, match="threads=0"):
         OnnxRuntimeDetector(net, threads=0)
+
+
+def _score_in_child(detector, x, queue):
+    torch.set_num_threads(1)  # as TorchRL's ParallelEnv workers do (libgomp's pool does not survive fork)
+    queue.put(detector(x).numpy())
+
+
+def test_a_forked_child_builds_its_own_session():
+    """A detector whose session ran in the parent scores in a forked child (ONNX Runtime's sessions do not
+    survive fork: the child must drop the inherited one and build its own), with the parent's logits."""
+    import multiprocessing
+
+    from capo_rl.envs.imaging import detector_onnx
+
+    net = SpineDetector(width=8).eval()
+    fast = detector_onnx.OnnxRuntimeDetector(net, threads=2)
+    x = torch.rand(2, 1, 64, 64)
+    before = fast(x).numpy()
+    context = multiprocessing.get_context("fork")
+    queue = context.Queue()
+    child = context.Process(target=_score_in_child, args=(fast, x, queue))
+    child.start()
+    try:
+        got = queue.get(timeout=60)
+    finally:
+        child.join(10)
+        if child.is_alive():
+            child.kill()
+    np.testing.assert_array_equal(got, before)
+    assert child.exitcode == 0
+    assert fast._session is not None and not detector_onnx._INHERITED_SESSIONS  # the parent keeps its own
