@@ -68,7 +68,8 @@ def _drop_inherited_sessions() -> None:
             detector._session = None
 
 
-os.register_at_fork(after_in_child=_drop_inherited_sessions)
+if hasattr(os, "register_at_fork"):  # POSIX only; elsewhere no process forks
+    os.register_at_fork(after_in_child=_drop_inherited_sessions)
 
 
 def onnx_graph(fast: ChannelsLastDetector) -> bytes:
