@@ -33,15 +33,21 @@ from capo_rl.envs.physics.control import (
     MotionGains,
     PathPlanner,
     PIForceController,
-    cross3,
-    operational_space_torques,
     orientation_target,
     rotation_error,
     task_space_inertia,
 )
+from capo_rl.envs.physics.control_cycle import (
+    CycleParams,
+    CycleState,
+    FrameTargets,
+    MujocoViews,
+    control_cycle,
+    tissue_wrench,
+)
 from capo_rl.envs.physics.phantom import KEY_LOCATIONS, Phantom
 from capo_rl.envs.physics.steering import ProcessTracker
-from capo_rl.envs.physics.tissue import DEFAULT_MEAN_STIFFNESS, TISSUE_DAMPING_NS_PER_M, TissueMechanics, calibrate_for_phantom
+from capo_rl.envs.physics.tissue import DEFAULT_MEAN_STIFFNESS, TissueMechanics, calibrate_for_phantom
 
 FRAME_PERIOD_S = 0.04
 """One image every 40 ms: 25 frames/s, a B-mode frame rate of a USB linear probe."""
@@ -124,9 +130,7 @@ class UltrasoundSim:
             raise ValueError(f"frame_period={self.frame_period} s must be a positive multiple of the {self.dt} s timestep")
         self.substeps = int(round(substeps))
         self.deep_stiffness = calibrate_for_phantom(self.phantom, self.mean_stiffness)
-        nv = self.model.nv
-        self._jac = np.zeros((6, nv))
-        self._minv_jt_t = np.zeros((6, nv))
+        self._minv_jt_t = np.zeros((6, self.model.nv))
         self._q_seed = np.array([0.0, 0.3, -1.0, 0.0, 0.7, 0.0])
         self.rng = np.random.default_rng(self.seed)
         self.reading = FTReadingModel(PROBE_MASS_KG, self.rng, payload_com=(0.0, 0.0, -self._probe_com_offset()))
@@ -137,6 +141,8 @@ class UltrasoundSim:
         self.planner = PathPlanner(y=0.0)
         self.tracker: ProcessTracker | None = None
         self._exact_contact: tuple[bytes, float, np.ndarray] | None = None  # (pose, depth, normal) of the last exact evaluation
+        self._noise = np.zeros((0, 6))  # the frame's F/T noise, one row per control cycle (drawn in begin_frame)
+        self._noise_row = 0
         self._planned_tip: tuple[float, tuple[float, float]] | None = None  # (y, the true tip's (x, z) there)
 
     # ----- set-up -----------------------------------------------------------------------------
@@ -154,6 +160,14 @@ class UltrasoundSim:
         sensors = self.scene.sensor
         self._force_adr = int(self.model.sensor_adr[index(mujoco.mjtObj.mjOBJ_SENSOR, sensors.force_sensor)])
         self._torque_adr = int(self.model.sensor_adr[index(mujoco.mjtObj.mjOBJ_SENSOR, sensors.torque_sensor)])
+        d = self.data
+        self._jac = np.zeros((6, self.model.nv))
+        self._mj = MujocoViews(
+            site_pos=d.site_xpos[self._face], site_mat=d.site_xmat[self._face].reshape(3, 3),
+            probe_com=d.xipos[self._probe_body], probe_mat=d.xmat[self._probe_body].reshape(3, 3), jac=self._jac,
+            qvel=d.qvel, qfrc_bias=d.qfrc_bias, sensor_force=d.sensordata[self._force_adr:self._force_adr + 3],
+            sensor_torque=d.sensordata[self._torque_adr:self._torque_adr + 3], ctrl=d.ctrl,
+            probe_wrench=d.xfrc_applied[self._probe_body])
 
     def _probe_com_offset(self) -> float:
         """Distance from the mount site to the probe's centre of mass, along the beam (m)."""
@@ -232,6 +246,17 @@ class UltrasoundSim:
         self.shield.reset(force)
         self._setpoint = force
         self._position_integral = np.zeros(3)
+        self._refresh_frame_targets()
+        force_offset, torque_offset = self.reading.offsets
+        self._params = CycleParams(
+            origin=PHANTOM_ORIGIN, force_offset=force_offset, torque_offset=torque_offset,
+            payload_com=self.reading.payload_com,
+            reading=np.array([self.reading.payload_mass, self.reading.noise_force, self.reading.noise_torque]),
+            shield=np.array([self.shield.hard_limit, self.shield.slew_rate]), pi=self.pi.params,
+            gains=self.gains.vector, integral_limit=float(self.gains.position_integral_limit))
+        self._state = CycleState(shield=self.shield.state, pi=self.pi.state, position_integral=self._position_integral,
+                                 force=np.zeros(3))
+        self._noise, self._noise_row = np.zeros((0, 6)), 0
         self.time = 0.0
         self._frame_count = 0
         self._max_force, self._clamped, self._tripped = 0.0, False, False
@@ -264,20 +289,18 @@ class UltrasoundSim:
     def _probe_rotation(self) -> np.ndarray:
         return self.data.xmat[self._probe_body].reshape(3, 3)
 
-    def _contact_state(self, exact: bool = False) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
-        """Indentation, the lens's phantom position, its rotation, and the skin plane's normal under it
-        (``exact``: a fresh skin evaluation; else the frame's ``SkinPatch``)."""
-        d = self.data
-        centre = d.site_xpos[self._face] - PHANTOM_ORIGIN
-        R = d.site_xmat[self._face].reshape(3, 3)
-        if exact:  # a frame's observation and the next frame's targets see the same pose: evaluated once
-            key = centre.tobytes() + R.tobytes()
-            if self._exact_contact is None or self._exact_contact[0] != key:
-                penetration, normal = contact.footprint_plane(self.phantom, centre, R)
-                self._exact_contact = (key, float(penetration.max()), normal)
-            _, depth, normal = self._exact_contact
-            return depth, centre, R, normal.copy()
-        return float(self._patch.penetration(centre, R).max()), centre, R, self._patch.normal
+    def _contact_state(self) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        """Indentation, the lens's phantom position, its rotation, and the skin plane's normal under it, from a
+        fresh skin evaluation (the physics steps use the frame's ``SkinPatch`` instead)."""
+        centre = self._mj.site_pos - PHANTOM_ORIGIN
+        R = self._mj.site_mat.copy()
+        # a frame's observation and the next frame's targets see the same pose: evaluated once
+        key = centre.tobytes() + R.tobytes()
+        if self._exact_contact is None or self._exact_contact[0] != key:
+            penetration, normal = contact.footprint_plane(self.phantom, centre, R)
+            self._exact_contact = (key, float(penetration.max()), normal)
+        _, depth, normal = self._exact_contact
+        return depth, centre, R, normal.copy()
 
     def _update_task_inertia(self) -> None:
         """The operational-space inertia at the current configuration (refreshed once per frame)."""
@@ -294,61 +317,43 @@ class UltrasoundSim:
 
     def _apply_tissue_force(self) -> float:
         """Set the tissue's force on the probe (xfrc_applied) from the current state; returns its elastic part."""
-        m, d = self.model, self.data
-        delta, centre, _, normal = self._contact_state()
-        mujoco.mj_jacSite(m, d, self._jac[:3], self._jac[3:], self._face)
-        velocity = self._jac[:3] @ d.qvel
-        elastic = float(self._mechanics.force(delta)) if delta > 0 else 0.0
-        wrench = np.zeros(6)
-        if delta > 0:
-            rate = -float(velocity @ normal)
-            normal_force = max(elastic + TISSUE_DAMPING_NS_PER_M * rate, 0.0)
-            tangential = velocity - (velocity @ normal) * normal
-            f = normal_force * normal + contact.friction_force(normal_force, tangential)
-            wrench[:3] = f
-            wrench[3:] = cross3(d.site_xpos[self._face] - d.xipos[self._probe_body], f)
-        d.xfrc_applied[self._probe_body] = wrench
-        self._elastic = elastic
-        self._delta = delta
+        mujoco.mj_jacSite(self.model, self.data, self._jac[:3], self._jac[3:], self._face)
+        elastic, _ = tissue_wrench(self._mj, self._patch.arrays, self._mechanics.law_params, PHANTOM_ORIGIN)
         return elastic
 
     def control(self) -> None:
         """One control cycle at the current state (after ``mj_step1``): tissue force, sensor, shield,
         force and motion control; sets ``ctrl``. dm_control's ``Physics.step`` leaves the state in
-        this condition too, so a composer task calls this from ``before_substep``."""
-        d = self.data
-        self._apply_tissue_force()
-        force, _ = self.reading.read(self._raw_force(), self._raw_torque(), self._probe_rotation())
-        measured = math.sqrt(float(force @ force))
-        tripped = self._tripped or self.shield.tripped(measured)
-        setpoint = self.shield.ramp(0.0 if tripped else self._setpoint, self.dt)
-        axial = 0.0 if tripped else self.pi.update(setpoint, float(force[2]), self.dt)
-        self._last_force = force
-        J = self._jac  # filled by _apply_tissue_force at this state
-        R = d.site_xmat[self._face].reshape(3, 3)
-        position = d.site_xpos[self._face] - PHANTOM_ORIGIN
-        error = self._target_position - position
-        beam = R[:, 2]
-        limit = self.gains.position_integral_limit
-        self._position_integral = np.clip(self._position_integral + (error - float(error @ beam) * beam) * self.dt,
-                                          -limit, limit)
-        d.ctrl[:] = operational_space_torques(J, self._task_inertia, d.qfrc_bias, J @ d.qvel, error,
-                                              rotation_error(R, self._target_R), beam, axial, self.gains,
-                                              self._position_integral)
+        this condition too, so a composer task calls this from ``before_substep``. The cycle itself is
+        compiled (``envs/physics/control_cycle.py``)."""
+        mujoco.mj_jacSite(self.model, self.data, self._jac[:3], self._jac[3:], self._face)
+        if self._noise_row >= len(self._noise):  # a cycle beyond the frame's substeps (or none drawn yet)
+            self._noise, self._noise_row = self.reading.draw_noise(self.substeps), 0
+        noise = self._noise[self._noise_row]
+        self._noise_row += 1
+        measured, self._tripped = control_cycle(self._mj, self._frame_targets, self._params, self._state, noise,
+                                                self._setpoint, self.dt, self._tripped)
+        self._last_force = self._state.force
         self._max_force = max(self._max_force, measured)
-        self._tripped = tripped
         self.time += self.dt
 
     def _update_targets(self) -> None:
         """Path planner and orientation regulator, at the frame rate: the process centred, lens normal
         to the skin under it (the paper's 'closest point on the phantom surface')."""
         y = self.planner.advance(self.frame_period)
-        _, lens, _, normal = self._contact_state(exact=True)
+        _, lens, _, normal = self._contact_state()
         self._sample_skin()
         self._update_task_inertia()
         self._mechanics = self.mechanics_at(lens[1])  # the tissue law changes little within a frame
         self._target_R = orientation_target(normal)
         self._target_position = self._process_target(y)
+        self._refresh_frame_targets()
+
+    def _refresh_frame_targets(self) -> None:
+        """What the frame's control cycles read: the skin patch, the tissue law, the task inertia, the targets."""
+        self._frame_targets = FrameTargets(patch=self._patch.arrays, law=self._mechanics.law_params,
+                                           task_inertia=self._task_inertia, target_position=self._target_position,
+                                           target_rotation=np.ascontiguousarray(self._target_R))
 
     def _process_target(self, y: float) -> np.ndarray:
         """Where the beam is steered at ``y``: the tracker's estimate of the process tip while it steers, else
@@ -368,6 +373,8 @@ class UltrasoundSim:
         self._max_force = 0.0  # a trip latches until the next reset
         self.data.qfrc_applied[:] = 0.0  # the reset's gravity compensation (see _rest_forward): the controller takes over
         self._update_targets()
+        # the F/T noise of the frame's cycles, drawn at once: the same stream as one draw per cycle
+        self._noise, self._noise_row = self.reading.draw_noise(self.substeps), 0
 
     def end_frame(self) -> Frame:
         """Observe at the end of a frame (image included)."""
@@ -386,11 +393,11 @@ class UltrasoundSim:
     # ----- observation --------------------------------------------------------------------------
     def _observe(self, max_force: float, clamped: bool, tripped: bool) -> Frame:
         d = self.data
-        delta, centre, R, normal = self._contact_state(exact=True)
+        delta, centre, R, normal = self._contact_state()
         elastic = float(self._mechanics.force(delta)) if delta > 0 else 0.0
         if self._last_force is None:  # at reset: a fresh reading; else the frame's last control cycle's
             self._last_force, _ = self.reading.read(self._raw_force(), self._raw_torque(), self._probe_rotation())
-        force = self._last_force
+        force = self._last_force.copy()
         self._max_force = max(self._max_force, float(np.linalg.norm(force)))
         max_force = self._max_force
         quat = np.zeros(4)

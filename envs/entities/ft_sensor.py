@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numba
 import numpy as np
 from dm_control import composer
 from dm_control.composer.observation import observable
@@ -101,25 +102,54 @@ class FTReadingModel:
         self._force_offset = np.zeros(3)
         self._torque_offset = np.zeros(3)
 
-    def _payload_load(self, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """What the sensor reads of a static payload when the sensor frame has world rotation ``R``."""
-        weight_sensor = R.T @ np.array([0.0, 0.0, -GRAVITY_M_PER_S2 * self.payload_mass])
-        # the sensor holds the payload up: it reads minus the payload's weight (and its moment)
-        return -weight_sensor, -cross3(self.payload_com, weight_sensor)
-
     def tare(self, raw_force, raw_torque, R: np.ndarray) -> None:
         """Zero the sensor with no contact: remember the offset beyond the payload's gravity."""
-        gravity_force, gravity_torque = self._payload_load(R)
+        gravity_force, gravity_torque = payload_load(R, self.payload_mass, self.payload_com)
         self._force_offset = np.asarray(raw_force, dtype=float) - gravity_force
         self._torque_offset = np.asarray(raw_torque, dtype=float) - gravity_torque
 
+    @property
+    def offsets(self) -> tuple[np.ndarray, np.ndarray]:
+        """The tare's force and torque offsets (what ``compensated_reading`` takes)."""
+        return self._force_offset, self._torque_offset
+
+    def draw_noise(self, n: int) -> np.ndarray:
+        """Standard-normal noise for ``n`` readings, ``(n, 6)``: force axes, then torque axes (zeros when noise
+        is off). Drawn ``n`` at a time, the stream is the same as ``n`` draws of one."""
+        if self.noise_force or self.noise_torque:
+            return self.rng.standard_normal((n, 6))
+        return np.zeros((n, 6))
+
     def read(self, raw_force, raw_torque, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Force and torque the probe applies to the tissue (probe frame), with sensor noise."""
-        gravity_force, gravity_torque = self._payload_load(R)
-        force = raw_force - self._force_offset - gravity_force
-        torque = raw_torque - self._torque_offset - gravity_torque
-        if self.noise_force or self.noise_torque:
-            noise = self.rng.standard_normal(6)
-            force = force + self.noise_force * noise[:3]
-            torque = torque + self.noise_torque * noise[3:]
+        force, torque = np.empty(3), np.empty(3)
+        compensated_reading(np.asarray(raw_force, dtype=float), np.asarray(raw_torque, dtype=float), np.asarray(R),
+                            self._force_offset, self._torque_offset, self.payload_mass, self.payload_com,
+                            self.draw_noise(1)[0], self.noise_force, self.noise_torque, force, torque)
         return force, torque
+
+
+@numba.njit(cache=True, nogil=True)
+def payload_load(R, payload_mass, payload_com):
+    """What the sensor reads of a static payload when the sensor frame has world rotation ``R``: (force, torque).
+
+    >>> f, t = payload_load(np.eye(3), 0.1, np.zeros(3))  # beam up: the sensor holds 0.981 N up
+    >>> f.round(6).tolist(), (t + 0.0).tolist()
+    ([0.0, 0.0, 0.981], [0.0, 0.0, 0.0])
+    """
+    # the payload's weight in the sensor frame, R^T (0, 0, -g m); the sensor holds it up: minus it (and its moment)
+    weight_z = -GRAVITY_M_PER_S2 * payload_mass
+    weight_sensor = np.empty(3)
+    for i in range(3):
+        weight_sensor[i] = R[2, i] * weight_z
+    return -weight_sensor, -cross3(payload_com, weight_sensor)
+
+
+@numba.njit(cache=True, nogil=True)
+def compensated_reading(raw_force, raw_torque, R, force_offset, torque_offset, payload_mass, payload_com, noise,
+                        noise_force, noise_torque, force_out, torque_out):
+    """``FTReadingModel.read`` from its arrays, into ``force_out`` and ``torque_out``; ``noise``: 6 standard normals."""
+    gravity_force, gravity_torque = payload_load(R, payload_mass, payload_com)
+    for i in range(3):
+        force_out[i] = raw_force[i] - force_offset[i] - gravity_force[i] + noise_force * noise[i]
+        torque_out[i] = raw_torque[i] - torque_offset[i] - gravity_torque[i] + noise_torque * noise[3 + i]

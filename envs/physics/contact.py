@@ -28,10 +28,13 @@ Examples:
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
 from capo_rl.envs.entities.probe import APERTURE_M, CENTER_FREQUENCY_HZ, ELEVATION_M
-from capo_rl.envs.physics.control import cross3
+from capo_rl.envs.physics.control import cross3, dot
 
 TISSUE_IMPEDANCE_RAYL = 1.63e6
 """Characteristic acoustic impedance of soft tissue (Duck 1990, 'Physical Properties of Tissue')."""
@@ -131,11 +134,25 @@ class SkinPatch:
         n = self.normal
         self.gradient = np.array([-n[0] / n[2], -n[1] / n[2]])
 
+    @property
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """``(skin0, u, v, centre0, gradient, normal)``: the patch as ``patch_penetration`` and the compiled
+        control cycle take it."""
+        return self.skin0, self._u, self._v, self.centre0, self.gradient, self.normal
+
     def penetration(self, centre: np.ndarray, R: np.ndarray) -> np.ndarray:
         """Penetration at the footprint points for the lens at ``(centre, R)``, first order in the motion."""
-        shift = float(self.gradient[0] * (centre[0] - self.centre0[0]) + self.gradient[1] * (centre[1] - self.centre0[1]))
-        points_z = centre[2] + self._u * R[2, 0] + self._v * R[2, 1]
-        return self.skin0 + shift - points_z
+        return patch_penetration(self.skin0, self._u, self._v, self.centre0, self.gradient, centre, R)
+
+
+@numba.njit(cache=True, nogil=True)
+def patch_penetration(skin0, u, v, centre0, gradient, centre, R):
+    """``SkinPatch.penetration`` from its arrays (what the compiled control cycle calls)."""
+    shift = gradient[0] * (centre[0] - centre0[0]) + gradient[1] * (centre[1] - centre0[1])
+    out = np.empty(skin0.shape[0])
+    for i in range(skin0.shape[0]):
+        out[i] = skin0[i] + shift - (centre[2] + u[i] * R[2, 0] + v[i] * R[2, 1])
+    return out
 
 
 def contact_pressure(force: float, penetration: np.ndarray, deep_shift: float, cell_area: float) -> np.ndarray:
@@ -174,9 +191,16 @@ def scanline_transmission(force: float, penetration: np.ndarray, deep_shift: flo
     return interface_transmission(pressure, touching, half_coupling_pressure)
 
 
-def friction_force(normal_force: float, tangential_velocity: np.ndarray) -> np.ndarray:
-    """Regularized Coulomb friction on the probe (N), opposing its sliding velocity."""
-    speed = float(np.linalg.norm(tangential_velocity))
+@numba.njit(cache=True, nogil=True)
+def friction_force(normal_force, tangential_velocity):
+    """Regularized Coulomb friction on the probe (N), opposing its sliding velocity.
+
+    >>> friction_force(10.0, np.array([0.0, 0.01, 0.0])).tolist()  # sliding: mu N against the motion
+    [-0.0, -1.0, -0.0]
+    >>> friction_force(10.0, np.array([0.0, 0.0005, 0.0])).tolist()  # below 1 mm/s it ramps down
+    [-0.0, -0.5, -0.0]
+    """
+    speed = math.sqrt(dot(tangential_velocity, tangential_velocity))
     if speed <= 0.0 or normal_force <= 0.0:
         return np.zeros(3)
     scale = min(speed / FRICTION_SMOOTHING_M_PER_S, 1.0)

@@ -8,16 +8,26 @@
 - ``orientation_target``: the probe perpendicular to the skin under the lens (the paper's
   orientation regulator: 'perpendicularly points towards the closest point on the surface'),
   using the mean normal over the lens footprint (a plane fit, as a depth camera would give).
-- ``PathPlanner``: lateral target = the spinous process (ground truth until a detector exists),
-  caudo-cranial speed 0.003 m/s (Sec. VI-A) while scanning.
+- ``PathPlanner``: where the probe goes along the back, caudo-cranially at 0.003 m/s (Sec. VI-A) while
+  scanning; the lateral target is the spinous process as the detector-steered tracker estimates it
+  (``steering.ProcessTracker``), or the true tip in the ``planner="truth"`` ablation (``UltrasoundSim``).
 - ``operational_space_torques``: hybrid force/motion operational-space control with gravity and
   Coriolis compensation: motion control in the 5 directions other than the beam axis, the force
   controller's output along it.
+
+The math a physics step runs (the shield's ramp, the PI update, the torques, rotation errors and cross
+products) is compiled with numba (``cache=True``) so that ``envs/physics/control_cycle.py`` can run a whole
+control cycle in one compiled call; the classes keep their state in small float64 arrays that the
+compiled cycle updates in place. The small products are written out as loops in a fixed order, so a
+Python caller and the compiled cycle get the same numbers bit for bit.
 
 Examples:
     >>> shield = ForceShield()
     >>> [shield.sanitize(v)[0] for v in (5.0, 1e6, -5.0, float("nan"))]
     [5.0, 20.0, 0.0, 0.0]
+    >>> shield.reset(0.0)
+    >>> [round(shield.ramp(20.0, dt=0.1), 6) for _ in range(3)]  # 40 N/s: 4 N per 0.1 s
+    [4.0, 8.0, 12.0]
     >>> pi = PIForceController()
     >>> out = pi.update(setpoint=5.0, measured=4.0, dt=0.002)
     >>> out > 5.0  # pushes harder than the set-point while below it
@@ -29,6 +39,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 SCAN_SPEED_M_PER_S = 0.003
@@ -59,7 +70,17 @@ class ForceShield:
                 raise ValueError(f"{name}={value} must be a positive finite number")
         if self.hard_limit <= self.max_setpoint:
             raise ValueError(f"hard_limit={self.hard_limit} N must exceed max_setpoint={self.max_setpoint} N")
-        self.current = 0.0
+        self.state = np.zeros(1)
+        """``[current]``: the active set-point (N), updated in place by the compiled control cycle."""
+
+    @property
+    def current(self) -> float:
+        """The active set-point (N): where the ramp has got to."""
+        return float(self.state[0])
+
+    @current.setter
+    def current(self, value: float) -> None:
+        self.state[0] = value
 
     def reset(self, setpoint: float) -> None:
         """Start from ``setpoint`` (already safe)."""
@@ -75,13 +96,24 @@ class ForceShield:
 
     def ramp(self, target: float, dt: float) -> float:
         """Move the active set-point towards ``target`` at no more than the slew rate."""
-        step = self.slew_rate * dt
-        self.current += min(max(target - self.current, -step), step)
-        return self.current
+        return ramp_toward(self.state, float(target), self.slew_rate * dt)
 
     def tripped(self, measured_force: float) -> bool:
-        """Whether a measured force magnitude passes the hard limit."""
-        return not (measured_force <= self.hard_limit)
+        """Whether a measured force magnitude passes the hard limit (NaN counts as passing)."""
+        return exceeds(float(measured_force), self.hard_limit)
+
+
+@numba.njit(cache=True, nogil=True)
+def ramp_toward(state, target, max_step):
+    """Move ``state[0]`` (the active set-point) towards ``target`` by at most ``max_step``; returns it."""
+    state[0] += min(max(target - state[0], -max_step), max_step)
+    return state[0]
+
+
+@numba.njit(cache=True, nogil=True)
+def exceeds(measured, limit):
+    """Whether ``measured`` passes ``limit``; NaN does."""
+    return not (measured <= limit)
 
 
 @dataclass
@@ -100,21 +132,45 @@ class PIForceController:
     filter_hz: float = FORCE_FILTER_HZ
 
     def __post_init__(self):
+        self.state = np.zeros(2)
+        """``[integral, filtered]`` (N, N), updated in place by the compiled control cycle."""
         self.reset()
+
+    @property
+    def integral(self) -> float:
+        """The integral term (N)."""
+        return float(self.state[0])
+
+    @property
+    def filtered(self) -> float:
+        """The low-pass filtered measured force (N)."""
+        return float(self.state[1])
+
+    @property
+    def params(self) -> np.ndarray:
+        """``[kp, ki, integral_limit, integrate_within, filter_hz]``: what ``pi_update`` takes."""
+        return np.array([self.kp, self.ki, self.integral_limit, self.integrate_within, self.filter_hz])
 
     def reset(self, measured: float = 0.0) -> None:
         """Clear the integrator; start the filter at ``measured``."""
-        self.integral = 0.0
-        self.filtered = float(measured)
+        self.state[:] = (0.0, float(measured))
 
     def update(self, setpoint: float, measured: float, dt: float) -> float:
         """Axial force to exert now (N, >= 0)."""
-        alpha = 1.0 - math.exp(-2.0 * math.pi * self.filter_hz * dt)
-        self.filtered += alpha * (measured - self.filtered)
-        error = setpoint - self.filtered
-        if abs(error) < self.integrate_within:  # conditional integration: no wind-up during transients
-            self.integral = min(max(self.integral + self.ki * error * dt, -self.integral_limit), self.integral_limit)
-        return max(setpoint + self.kp * error + self.integral, 0.0)
+        return pi_update(self.state, self.params, float(setpoint), float(measured), float(dt))
+
+
+@numba.njit(cache=True, nogil=True)
+def pi_update(state, params, setpoint, measured, dt):
+    """One PI step on ``state = [integral, filtered]`` (in place) with ``params`` (``PIForceController.params``);
+    returns the axial force to exert (N, >= 0)."""
+    kp, ki, integral_limit, integrate_within, filter_hz = params[0], params[1], params[2], params[3], params[4]
+    alpha = 1.0 - math.exp(-2.0 * math.pi * filter_hz * dt)
+    state[1] += alpha * (measured - state[1])
+    error = setpoint - state[1]
+    if abs(error) < integrate_within:  # conditional integration: no wind-up during transients
+        state[0] = min(max(state[0] + ki * error * dt, -integral_limit), integral_limit)
+    return max(setpoint + kp * error + state[0], 0.0)
 
 
 def orientation_target(normal: np.ndarray) -> np.ndarray:
@@ -161,20 +217,75 @@ class MotionGains:
     rotation: float = 400.0
     rotation_damping: float = 40.0
 
+    @property
+    def vector(self) -> np.ndarray:
+        """``[position, position_damping, position_integral, rotation, rotation_damping]``: what
+        ``operational_space_torques`` takes."""
+        return np.array([self.position, self.position_damping, self.position_integral, self.rotation,
+                         self.rotation_damping])
+
 
 _SINGULARITY_DAMPING = 1e-6 * np.eye(6)
 """Regularizes the task-space inertia near kinematic singularities."""
 
 
-def cross3(a, b) -> np.ndarray:
-    """Cross product of two 3-vectors (``np.cross`` costs ~40 us per call; this ~2 us).
+@numba.njit(cache=True, nogil=True)
+def cross3(a, b):
+    """Cross product of two float 3-vectors (``np.cross`` costs ~40 us per call; this well under 1 us).
 
-    >>> cross3([1.0, 0.0, 0.0], [0.0, 1.0, 0.0]).tolist()
+    >>> cross3(np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])).tolist()
     [0.0, 0.0, 1.0]
     """
-    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
-    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+    out = np.empty(3)
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def dot(a, b):
+    """``sum_i a[i] b[i]``, summed in index order (a fixed order: the same number from every caller).
+
+    >>> dot(np.array([1.0, 2.0, 3.0]), np.array([4.0, 5.0, 6.0]))
+    32.0
+    """
+    total = 0.0
+    for i in range(a.shape[0]):
+        total += a[i] * b[i]
+    return total
+
+
+@numba.njit(cache=True, nogil=True)
+def matvec(A, x):
+    """``A @ x`` with each row's sum in index order (see ``dot``).
+
+    >>> matvec(np.array([[1.0, 2.0], [3.0, 4.0]]), np.array([1.0, -1.0])).tolist()
+    [-1.0, -1.0]
+    """
+    out = np.empty(A.shape[0])
+    for i in range(A.shape[0]):
+        total = 0.0
+        for j in range(A.shape[1]):
+            total += A[i, j] * x[j]
+        out[i] = total
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def matvec_transposed(A, x):
+    """``A.T @ x``, each output's sum in index order (see ``dot``).
+
+    >>> matvec_transposed(np.array([[1.0, 2.0], [3.0, 4.0]]), np.array([1.0, -1.0])).tolist()
+    [-2.0, -2.0]
+    """
+    out = np.zeros(A.shape[1])
+    for j in range(A.shape[1]):
+        total = 0.0
+        for i in range(A.shape[0]):
+            total += A[i, j] * x[i]
+        out[j] = total
+    return out
 
 
 def axis_angle_matrix(axis, angle: float) -> np.ndarray:
@@ -189,15 +300,25 @@ def axis_angle_matrix(axis, angle: float) -> np.ndarray:
     return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
 
 
-def rotation_error(R: np.ndarray, R_target: np.ndarray) -> np.ndarray:
+@numba.njit(cache=True, nogil=True)
+def rotation_error(R, R_target):
     """Small-angle rotation vector taking ``R`` to ``R_target`` (world frame): 0.5 sum_i r_i x t_i.
 
     >>> rotation_error(np.eye(3), np.eye(3)).tolist()
     [0.0, 0.0, 0.0]
+    >>> [round(float(v), 6) for v in rotation_error(np.eye(3), axis_angle_matrix([0.0, 0.0, 1.0], 0.01))]
+    [0.0, 0.0, 0.01]
     """
-    # sum_i r_i x t_i with r_i, t_i the columns: the axial vector of T R^T - R T^T
-    A = R_target @ R.T
-    return 0.5 * np.array([A[2, 1] - A[1, 2], A[0, 2] - A[2, 0], A[1, 0] - A[0, 1]])
+    # sum_i r_i x t_i with r_i, t_i the columns: the axial vector of A - A^T, A = T R^T
+    out = np.empty(3)
+    for k, (i, j) in enumerate(((2, 1), (0, 2), (1, 0))):
+        a_ij = 0.0
+        a_ji = 0.0
+        for c in range(3):
+            a_ij += R_target[i, c] * R[j, c]
+            a_ji += R_target[j, c] * R[i, c]
+        out[k] = 0.5 * (a_ij - a_ji)
+    return out
 
 
 def task_space_inertia(J: np.ndarray, M_inv_JT: np.ndarray) -> np.ndarray:
@@ -205,9 +326,9 @@ def task_space_inertia(J: np.ndarray, M_inv_JT: np.ndarray) -> np.ndarray:
     return np.linalg.inv(J @ M_inv_JT + _SINGULARITY_DAMPING)
 
 
-def operational_space_torques(J: np.ndarray, task_inertia: np.ndarray, bias: np.ndarray, velocity: np.ndarray,
-                              position_error: np.ndarray, rotation_err: np.ndarray, beam: np.ndarray,
-                              axial_force: float, gains: MotionGains, position_integral=None) -> np.ndarray:
+@numba.njit(cache=True, nogil=True)
+def operational_space_torques(J, task_inertia, bias, velocity, position_error, rotation_err, beam, axial_force,
+                              gains, position_integral):
     """Joint torques: motion control off the beam axis, ``axial_force`` along it, bias compensated.
 
     Args:
@@ -217,13 +338,27 @@ def operational_space_torques(J: np.ndarray, task_inertia: np.ndarray, bias: np.
         bias: ``qfrc_bias`` (gravity, Coriolis), compensated.
         velocity: (6,) site twist ``J qdot``.
         beam: unit beam axis (world); position errors along it are ignored (force controlled).
-        position_integral: integrated off-axis position error (m s), or None.
+        gains: ``MotionGains.vector``.
+        position_integral: integrated off-axis position error (m s); zeros for a pure PD law.
+
+    Examples:
+        >>> J, zero = np.eye(6), np.zeros(3)
+        >>> beam = np.array([0.0, 0.0, 1.0])
+        >>> tau = operational_space_torques(J, np.eye(6), np.zeros(6), np.zeros(6), np.array([0.01, 0.0, 0.5]),
+        ...                                 zero, beam, 3.0, MotionGains().vector, zero)
+        >>> tau.round(6).tolist()  # 400/s^2 x 1 cm laterally; the 0.5 m along the beam is the force loop's: 3 N
+        [4.0, 0.0, 3.0, 0.0, 0.0, 0.0]
     """
-    off_axis_error = position_error - float(position_error @ beam) * beam
-    linear = gains.position * off_axis_error - gains.position_damping * velocity[:3]
-    if position_integral is not None:
-        linear = linear + gains.position_integral * position_integral
-    accel = np.concatenate([linear, gains.rotation * rotation_err - gains.rotation_damping * velocity[3:]])
-    wrench = task_inertia @ accel
-    wrench[:3] += axial_force * beam
-    return J.T @ wrench + bias
+    along = dot(position_error, beam)
+    accel = np.empty(6)
+    for i in range(3):
+        accel[i] = (gains[0] * (position_error[i] - along * beam[i]) - gains[1] * velocity[i]
+                    + gains[2] * position_integral[i])
+        accel[3 + i] = gains[3] * rotation_err[i] - gains[4] * velocity[3 + i]
+    wrench = matvec(task_inertia, accel)
+    for i in range(3):
+        wrench[i] += axial_force * beam[i]
+    torques = matvec_transposed(J, wrench)
+    for i in range(torques.shape[0]):
+        torques[i] += bias[i]
+    return torques

@@ -31,6 +31,7 @@ import math
 from dataclasses import dataclass
 from functools import cached_property
 
+import numba
 import numpy as np
 
 from capo_rl.envs.entities.probe import FOOTPRINT_AREA_M2
@@ -78,16 +79,15 @@ class TissueMechanics:
         Solving ``d = h F / (F_h + F) + F / k`` for F gives ``F^2 + b F - k h F_h ... = 0``:
         ``F^2 + (F_h + k h - k d) F - k d F_h = 0``.
         """
-        k, h, fh = self.deep_stiffness, self.thickness, self.half_force
-        d_cap = self._cap_indentation
-        if np.ndim(indentation) == 0:  # the physics step's scalar path: no numpy overhead
-            d = max(float(indentation), 0.0)
-            dd, beyond = min(d, d_cap), max(d - d_cap, 0.0)
-        else:
-            d = np.maximum(np.asarray(indentation, dtype=float), 0.0)
-            dd, beyond = np.minimum(d, d_cap), np.maximum(d - d_cap, 0.0)
-        b = fh + k * h - k * dd
-        return 0.5 * (-b + (b * b + 4.0 * k * dd * fh) ** 0.5) + beyond * self._cap_stiffness
+        return series_law_force(indentation, self.deep_stiffness, self.thickness, self.half_force,
+                                self._cap_indentation, self._cap_stiffness)
+
+    @cached_property
+    def law_params(self) -> np.ndarray:
+        """``[deep_stiffness, thickness, half_force, cap_indentation, cap_stiffness]``: ``series_law_force``'s
+        parameters after the indentation, for the compiled control cycle."""
+        return np.array([self.deep_stiffness, self.thickness, self.half_force, self._cap_indentation,
+                         self._cap_stiffness])
 
     @cached_property
     def _cap_indentation(self) -> float:
@@ -159,3 +159,16 @@ def calibrate_for_phantom(phantom, mean_stiffness: float = DEFAULT_MEAN_STIFFNES
 
     return calibrate_deep_stiffness([float(phantom.tissue_thickness(phantom.key_location(k)[1])) for k in KEY_LOCATIONS],
                                     mean_stiffness)
+
+
+@numba.vectorize(["float64(float64, float64, float64, float64, float64, float64)"], cache=True)
+def series_law_force(indentation, deep_stiffness, thickness, half_force, cap_indentation, cap_stiffness):
+    """``TissueMechanics.force`` from its parameters: a ufunc, for scalars, arrays and the compiled control cycle.
+
+    Beyond ``cap_indentation`` (the layer at ``MAX_LAYER_STRAIN``) the law goes on linearly at ``cap_stiffness``.
+    """
+    k, h, fh = deep_stiffness, thickness, half_force
+    d = max(indentation, 0.0)
+    dd, beyond = min(d, cap_indentation), max(d - cap_indentation, 0.0)
+    b = fh + k * h - k * dd
+    return 0.5 * (-b + math.sqrt(b * b + 4.0 * k * dd * fh)) + beyond * cap_stiffness
