@@ -140,7 +140,7 @@ class UltrasoundSim:
             self.bmode = BModeSimulator(self.phantom, image_shape=self.image_shape)
         self.planner = PathPlanner(y=0.0)
         self.tracker: ProcessTracker | None = None
-        self._exact_contact: tuple[bytes, float, np.ndarray] | None = None  # (pose, depth, normal) of the last exact evaluation
+        self._exact_contact: tuple[bytes, np.ndarray, np.ndarray] | None = None  # (pose, penetration, normal): _footprint
         self._noise = np.zeros((0, 6))  # the frame's F/T noise, one row per control cycle (drawn in begin_frame)
         self._noise_row = 0
         self._planned_tip: tuple[float, tuple[float, float]] | None = None  # (y, the true tip's (x, z) there)
@@ -289,18 +289,23 @@ class UltrasoundSim:
     def _probe_rotation(self) -> np.ndarray:
         return self.data.xmat[self._probe_body].reshape(3, 3)
 
+    def _footprint(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The lens's phantom position and rotation, and a fresh skin evaluation under it: the footprint's
+        penetration and the fitted plane's normal (``contact.footprint_plane``). A frame's observation, the
+        next frame's targets and its skin patch all see the same pose, so it is evaluated once per pose."""
+        centre = self._mj.site_pos - PHANTOM_ORIGIN
+        R = self._mj.site_mat.copy()
+        key = centre.tobytes() + R.tobytes()
+        if self._exact_contact is None or self._exact_contact[0] != key:
+            self._exact_contact = (key, *contact.footprint_plane(self.phantom, centre, R))
+        _, penetration, normal = self._exact_contact
+        return centre, R, penetration, normal
+
     def _contact_state(self) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         """Indentation, the lens's phantom position, its rotation, and the skin plane's normal under it, from a
         fresh skin evaluation (the physics steps use the frame's ``SkinPatch`` instead)."""
-        centre = self._mj.site_pos - PHANTOM_ORIGIN
-        R = self._mj.site_mat.copy()
-        # a frame's observation and the next frame's targets see the same pose: evaluated once
-        key = centre.tobytes() + R.tobytes()
-        if self._exact_contact is None or self._exact_contact[0] != key:
-            penetration, normal = contact.footprint_plane(self.phantom, centre, R)
-            self._exact_contact = (key, float(penetration.max()), normal)
-        _, depth, normal = self._exact_contact
-        return depth, centre, R, normal.copy()
+        centre, R, penetration, normal = self._footprint()
+        return float(penetration.max()), centre, R, normal.copy()
 
     def _update_task_inertia(self) -> None:
         """The operational-space inertia at the current configuration (refreshed once per frame)."""
@@ -311,9 +316,8 @@ class UltrasoundSim:
 
     def _sample_skin(self) -> None:
         """Sample the skin under the lens for this frame's physics steps (``contact.SkinPatch``)."""
-        d = self.data
-        self._patch = contact.SkinPatch(self.phantom, d.site_xpos[self._face] - PHANTOM_ORIGIN,
-                                        d.site_xmat[self._face].reshape(3, 3))
+        centre, R, penetration, normal = self._footprint()
+        self._patch = contact.SkinPatch(self.phantom, centre, R, plane=(penetration.copy(), normal.copy()))
 
     def _apply_tissue_force(self) -> float:
         """Set the tissue's force on the probe (xfrc_applied) from the current state; returns its elastic part."""
@@ -325,7 +329,8 @@ class UltrasoundSim:
         """One control cycle at the current state (after ``mj_step1``): tissue force, sensor, shield,
         force and motion control; sets ``ctrl``. dm_control's ``Physics.step`` leaves the state in
         this condition too, so a composer task calls this from ``before_substep``. The cycle itself is
-        compiled (``envs/physics/control_cycle.py``)."""
+        compiled (``envs/physics/control_cycle.py``); it reads the gains, the shield's limits and the
+        sensor's tare as :meth:`reset` left them, so a change to them takes effect at the next reset."""
         mujoco.mj_jacSite(self.model, self.data, self._jac[:3], self._jac[3:], self._face)
         if self._noise_row >= len(self._noise):  # a cycle beyond the frame's substeps (or none drawn yet)
             self._noise, self._noise_row = self.reading.draw_noise(self.substeps), 0

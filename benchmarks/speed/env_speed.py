@@ -12,7 +12,8 @@ One run measures, on the same key location and model:
 4. **where a frame's time goes**: milliseconds per frame of the path targets, the physics steps, the
    observation with its image, and the detector's ``P_c`` (``measure_breakdown``).
 
-The single-process ones run ``--repeats`` times, interleaved, and report medians and every run.
+The single-process ones and the breakdown run ``--repeats`` times, interleaved, and report medians and
+every run.
 
 Each is reported in frames/s, physics steps/s, and as a multiple of real time (one frame is
 40 ms of simulated time). Writes ``env_speed.md`` and ``env_speed.json``. Target: >= 300 full
@@ -33,6 +34,7 @@ import os
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from capo_rl.envs.simulator import UltrasoundSim
@@ -186,17 +188,21 @@ def run(out: Path, frames: int, workers: int, image_shape: tuple[int, int], repe
                "full_step_detector_reward": lambda: measure_env(frames // 2, image_shape, scorer="detector"),
                "gymnasium_step_detector_reward": lambda: measure_gym(frames // 2, image_shape, scorer="detector")}
     runs: dict[str, list[dict]] = {name: [] for name in SINGLE_PROCESS}
-    with tqdm(total=repeats * len(SINGLE_PROCESS) + 2, desc="env speed") as bar:
+    breakdowns = []
+    with tqdm(total=repeats * (len(SINGLE_PROCESS) + 1) + 1, desc="env speed") as bar:
         for _ in range(repeats):
             for name in SINGLE_PROCESS:
                 runs[name].append(measure[name]())
                 bar.update()
+            breakdowns.append(measure_breakdown(frames // 4, image_shape))
+            bar.update()
         parallel = f"full_step_parallel_{workers}"
         results = {name: _median_run(r) for name, r in runs.items()}
         results[parallel] = measure_parallel(workers, frames // 2, image_shape)
         bar.update()
-        results["breakdown_ms_per_frame"] = measure_breakdown(frames // 4, image_shape)
-        bar.update()
+    results["breakdown_ms_per_frame"] = {part: float(np.median([b[part] for b in breakdowns]))
+                                         for part in (*STEP_PARTS, "total")}
+    results["breakdown_runs_ms_per_frame"] = breakdowns
     results.update(image_shape=list(image_shape), repeats=repeats, torch_threads=torch.get_num_threads(),
                    cpu_count=os.cpu_count(), target_full_steps_per_s=TARGET_FULL_STEPS_PER_S,
                    target_detector_steps_per_s=TARGET_DETECTOR_STEPS_PER_S)
@@ -224,7 +230,8 @@ def run(out: Path, frames: int, workers: int, image_shape: tuple[int, int], repe
     parts = results["breakdown_ms_per_frame"]
     columns = (*STEP_PARTS, "total")
     breakdown = ["", "Where a frame's time goes (ms per frame, the simulator stepped as the env does, without dm_control's",
-                 "hooks, the observables and a wrapper; measured after the runs above, so compare it with them loosely):",
+                 f"hooks, the observables and a wrapper; measured in each of the {repeats} interleaved repeats, medians",
+                 "per part):",
                  "", "| " + " | ".join(columns) + " |", "|" + "---:|" * len(columns),
                  "| " + " | ".join(f"{parts[c]:.2f}" for c in columns) + " |"]
     verdict = "met" if results["target_met"] else "NOT met"

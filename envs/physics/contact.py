@@ -123,8 +123,9 @@ class SkinPatch:
     evaluation per 4 ms step); the error is second order in the motion (sub-micrometre here).
     """
 
-    def __init__(self, phantom, centre: np.ndarray, R: np.ndarray):
-        self.penetration0, self.normal = footprint_plane(phantom, centre, R)
+    def __init__(self, phantom, centre: np.ndarray, R: np.ndarray, plane: tuple[np.ndarray, np.ndarray] | None = None):
+        """``plane``: ``footprint_plane(phantom, centre, R)`` where the caller has it already."""
+        self.penetration0, self.normal = footprint_plane(phantom, centre, R) if plane is None else plane
         self.penetration0 = self.penetration0.ravel()
         self.centre0 = np.array(centre, dtype=float)
         self._u, self._v = _GRID_U.ravel(), _GRID_V.ravel()
