@@ -281,13 +281,13 @@ class UltrasoundSim:
 
     # ----- the physics step ---------------------------------------------------------------------
     def _raw_force(self) -> np.ndarray:
-        return self.data.sensordata[self._force_adr:self._force_adr + 3].copy()
+        return self._mj.sensor_force.copy()
 
     def _raw_torque(self) -> np.ndarray:
-        return self.data.sensordata[self._torque_adr:self._torque_adr + 3].copy()
+        return self._mj.sensor_torque.copy()
 
     def _probe_rotation(self) -> np.ndarray:
-        return self.data.xmat[self._probe_body].reshape(3, 3)
+        return self._mj.probe_mat
 
     def _footprint(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The lens's phantom position and rotation, and a fresh skin evaluation under it: the footprint's
@@ -319,11 +319,10 @@ class UltrasoundSim:
         centre, R, penetration, normal = self._footprint()
         self._patch = contact.SkinPatch(self.phantom, centre, R, plane=(penetration.copy(), normal.copy()))
 
-    def _apply_tissue_force(self) -> float:
-        """Set the tissue's force on the probe (xfrc_applied) from the current state; returns its elastic part."""
+    def _apply_tissue_force(self) -> None:
+        """Set the tissue's force on the probe (xfrc_applied) from the current state."""
         mujoco.mj_jacSite(self.model, self.data, self._jac[:3], self._jac[3:], self._face)
-        elastic, _ = tissue_wrench(self._mj, self._patch.arrays, self._mechanics.law_params, PHANTOM_ORIGIN)
-        return elastic
+        tissue_wrench(self._mj, self._patch.arrays, self._mechanics.law_params, PHANTOM_ORIGIN)
 
     def control(self) -> None:
         """One control cycle at the current state (after ``mj_step1``): tissue force, sensor, shield,

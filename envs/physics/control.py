@@ -258,33 +258,15 @@ def dot(a, b):
 
 @numba.njit(cache=True, nogil=True)
 def matvec(A, x):
-    """``A @ x`` with each row's sum in index order (see ``dot``).
+    """``A @ x``, each row by ``dot`` (so ``matvec(A.T, x)`` is ``A.T @ x`` in the same fixed order).
 
-    >>> matvec(np.array([[1.0, 2.0], [3.0, 4.0]]), np.array([1.0, -1.0])).tolist()
-    [-1.0, -1.0]
+    >>> A, x = np.array([[1.0, 2.0], [3.0, 4.0]]), np.array([1.0, -1.0])
+    >>> matvec(A, x).tolist(), matvec(A.T, x).tolist()
+    ([-1.0, -1.0], [-2.0, -2.0])
     """
     out = np.empty(A.shape[0])
     for i in range(A.shape[0]):
-        total = 0.0
-        for j in range(A.shape[1]):
-            total += A[i, j] * x[j]
-        out[i] = total
-    return out
-
-
-@numba.njit(cache=True, nogil=True)
-def matvec_transposed(A, x):
-    """``A.T @ x``, each output's sum in index order (see ``dot``).
-
-    >>> matvec_transposed(np.array([[1.0, 2.0], [3.0, 4.0]]), np.array([1.0, -1.0])).tolist()
-    [-2.0, -2.0]
-    """
-    out = np.zeros(A.shape[1])
-    for j in range(A.shape[1]):
-        total = 0.0
-        for i in range(A.shape[0]):
-            total += A[i, j] * x[i]
-        out[j] = total
+        out[i] = dot(A[i], x)
     return out
 
 
@@ -358,7 +340,7 @@ def operational_space_torques(J, task_inertia, bias, velocity, position_error, r
     wrench = matvec(task_inertia, accel)
     for i in range(3):
         wrench[i] += axial_force * beam[i]
-    torques = matvec_transposed(J, wrench)
+    torques = matvec(J.T, wrench)
     for i in range(torques.shape[0]):
         torques[i] += bias[i]
     return torques

@@ -123,7 +123,7 @@ class CycleState(NamedTuple):
 @numba.njit(cache=True, nogil=True)
 def tissue_wrench(mj, patch, law, origin):
     """Set the tissue's wrench on the probe (``mj.probe_wrench``) from the current state: the elastic law at the
-    first-contact indentation, Kelvin-Voigt damping and friction. Returns ``(elastic force, indentation)``."""
+    first-contact indentation, Kelvin-Voigt damping and friction."""
     skin0, u, v, centre0, gradient, normal = patch
     delta = patch_penetration(skin0, u, v, centre0, gradient, mj.site_pos - origin, mj.site_mat).max()
     velocity = matvec(mj.jac[:3], mj.qvel)
@@ -136,7 +136,6 @@ def tissue_wrench(mj, patch, law, origin):
         f = normal_force * normal + friction_force(normal_force, velocity - normal_speed * normal)
         wrench[:3] = f
         wrench[3:] = cross3(mj.site_pos - mj.probe_com, f)
-    return elastic, delta
 
 
 @numba.njit(cache=True, nogil=True)
