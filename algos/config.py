@@ -86,9 +86,15 @@ class TrainConfig:
         steps_per_iteration: when set, every update instead takes this many env steps, collected across
             episode boundaries (OmniSafe's ``steps_per_epoch``): episodes run on from batch to batch, and one
             the batch cuts is bootstrapped by the critics (a critic estimator is required).
-        num_envs: environments stepped side by side (torchrl ``SerialEnv``; ``ParallelEnv`` with
-            ``parallel_envs``); ``steps_per_iteration`` is split evenly among them.
+        num_envs: environments stepped side by side; ``steps_per_iteration`` is split evenly among them. A
+            Gymnasium id with ``vector_envs`` (the default): all in this process, one policy call per batch step
+            (:class:`~capo_rl.algos.vector_collector.VectorCollector`); else torchrl's ``SerialEnv``, or
+            ``ParallelEnv`` with ``parallel_envs``.
         parallel_envs: one process per environment (torchrl ``ParallelEnv``) instead of one process for all.
+        vector_envs: fixed-size batches from a Gymnasium id are collected by
+            :class:`~capo_rl.algos.vector_collector.VectorCollector` (about 8x torchrl's per-step collector on
+            HalfCheetah, see docs/results/speed.md; a resumed run continues its envs' exact states); ``false``:
+            torchrl's ``Collector`` over ``SerialEnv`` as before.
         normalize_observations: running mean / standard deviation normalization of the observation inside the
             policy and critics (:class:`capo_rl.modules.RunningNorm`, exact cumulative statistics, updated after
             each update from the batch's observations); saved with the policy in the checkpoint.
@@ -163,6 +169,7 @@ class TrainConfig:
     steps_per_iteration: int | None = None
     num_envs: int = 1
     parallel_envs: bool = False
+    vector_envs: bool = True
     normalize_observations: bool = False
     clip_actions: bool = True
     max_episode_steps: int | None = None

@@ -104,12 +104,21 @@ def import_callable(env_id: str):
     return fn if callable(fn) else None
 
 
-def make_gym_env(env_id: str, max_episode_steps: int | None = None, env_kwargs: Mapping[str, Any] | None = None,
-                 cost_keys: tuple[str, ...] = (COST_KEY,), clip_actions: bool = False) -> tuple[EnvBase, int]:
-    """A Gymnasium env wrapped for TorchRL with ``("next", key)`` per cost key; returns it and its episode length.
+def prepare_gym_env(env_id: str, max_episode_steps: int | None = None, env_kwargs: Mapping[str, Any] | None = None,
+                    cost_keys: tuple[str, ...] = (COST_KEY,), clip_actions: bool = False,
+                    check_costs: bool = True) -> tuple[gym.Env, int]:
+    """The Gymnasium env ``env_id`` as the trainer steps it, and its episode length: float32 observations,
+    ``info[key]`` checked for each cost key (:class:`CostInfoWrapper`), actions clipped to the ``Box`` with
+    ``clip_actions`` (Gymnasium's ``ClipAction``, cheaper per step than :class:`ClipAction` in TorchRL).
 
-    ``clip_actions``: Gymnasium's ``ClipAction`` inside the wrapper (the env gets the action clipped to its
-    ``Box``; the tensordict keeps the sampled one), cheaper per step than :class:`ClipAction` in TorchRL.
+    :func:`make_gym_env` wraps it for TorchRL; :class:`~capo_rl.algos.vector_collector.VectorCollector` steps
+    several directly. ``check_costs``: step a separate instance once to check that ``info`` holds each cost key
+    (ids outside this package only; :func:`check_reports_costs`).
+
+    >>> env, T = prepare_gym_env("capo_rl/PendulumCost-v0")
+    >>> _ = env.reset(seed=0)
+    >>> T, env.observation_space.dtype, env.step(np.zeros(1, dtype=np.float32))[4]["cost"]
+    (200, dtype('float32'), array([0.], dtype=float32))
     """
     import capo_rl.algos  # noqa: F401  (registers capo_rl/PendulumCost-v0)
 
@@ -125,7 +134,7 @@ def make_gym_env(env_id: str, max_episode_steps: int | None = None, env_kwargs: 
     except gym.error.Error as err:  # NameNotFound, VersionNotFound, ...: the id is not registered
         raise ValueError(f"env {env_id!r} is not a registered Gymnasium id ({err}); give an id such as "
                          "'capo_rl/SafetyHopperVelocity-v1', 'module:Env-v0' or a TorchRL factory 'module:function'") from None
-    if not env_id.startswith(CAPO_RL_NAMESPACE):  # ours report their costs; another env is checked before any run
+    if check_costs and not env_id.startswith(CAPO_RL_NAMESPACE):  # ours report their costs; another is checked first
         check_reports_costs(env_id, kwargs, cost_keys)
     horizon = genv.spec.max_episode_steps if genv.spec is not None else None
     if horizon is None:
@@ -135,10 +144,23 @@ def make_gym_env(env_id: str, max_episode_steps: int | None = None, env_kwargs: 
         bounds = genv.action_space
         genv = gym.wrappers.ClipAction(genv)
         genv.action_space = bounds  # keep the Box in the spec (gymnasium's wrapper widens it to +-inf)
-    env = GymWrapper(CostInfoWrapper(float32_observations(genv), cost_keys), device="cpu")
+    return CostInfoWrapper(float32_observations(genv), cost_keys), horizon
+
+
+def wrap_for_torchrl(genv: gym.Env, cost_keys: tuple[str, ...] = (COST_KEY,)) -> EnvBase:
+    """A :func:`prepare_gym_env` env as a TorchRL ``GymWrapper`` writing ``("next", key)`` for each cost key."""
+    env = GymWrapper(genv, device="cpu")
     env.set_info_dict_reader(default_info_dict_reader(list(cost_keys),
                                                       spec=[Unbounded(shape=(1,), dtype=torch.float32)] * len(cost_keys)))
-    return env, horizon
+    return env
+
+
+def make_gym_env(env_id: str, max_episode_steps: int | None = None, env_kwargs: Mapping[str, Any] | None = None,
+                 cost_keys: tuple[str, ...] = (COST_KEY,), clip_actions: bool = False) -> tuple[EnvBase, int]:
+    """A Gymnasium env wrapped for TorchRL with ``("next", key)`` per cost key; returns it and its episode length
+    (:func:`prepare_gym_env`, then :func:`wrap_for_torchrl`)."""
+    genv, horizon = prepare_gym_env(env_id, max_episode_steps, env_kwargs, cost_keys, clip_actions)
+    return wrap_for_torchrl(genv, cost_keys), horizon
 
 
 def check_reports_costs(env_id: str, kwargs: Mapping[str, Any], cost_keys: tuple[str, ...]) -> None:
@@ -226,6 +248,15 @@ def make_env(env_id: str, max_episode_steps: int | None = None, seed: int | None
         space = getattr(env.full_action_spec[env.action_key], "space", None)
         if clip_actions and space is not None and hasattr(space, "low"):  # a Bounded spec; an unbounded one needs none
             env.append_transform(ClipAction(space.low, space.high, action_key=env.action_key))
+    env = checked_env(env, env_id, cost_keys)
+    if seed is not None:
+        env.set_seed(seed)
+    return env, horizon
+
+
+def checked_env(env: EnvBase, env_id: str, cost_keys: tuple[str, ...] = (COST_KEY,)) -> EnvBase:
+    """``env`` as the trainer reads it: refused (one line) with a discrete action space or without a cost key in
+    its specs; float64 observations and rewards cast to float32 (:func:`float32_everywhere`)."""
     if env.full_action_spec[env.action_key].domain != "continuous":
         raise ValueError(f"env {env_id!r} has a {type(env.action_spec).__name__} (discrete) action space: the "
                          "losses here train Gaussian policies, which need a continuous (Box) one")
@@ -234,9 +265,23 @@ def make_env(env_id: str, max_episode_steps: int | None = None, seed: int | None
     missing = [key for key in cost_keys if key not in spec_keys]
     if missing:
         raise ValueError(f"env {env_id!r} has no {missing[0]!r} entry in its specs: it cannot write ('next', {missing[0]!r})")
-    if seed is not None:
-        env.set_seed(seed)
-    return env, horizon
+    return env
+
+
+def make_vector_envs(env_id: str, num_envs: int, max_episode_steps: int | None = None,
+                     env_kwargs: Mapping[str, Any] | None = None, cost_keys: tuple[str, ...] = (COST_KEY,),
+                     clip_actions: bool = False) -> tuple[list[gym.Env], EnvBase, int]:
+    """``num_envs`` :func:`prepare_gym_env` envs for :class:`~capo_rl.algos.vector_collector.VectorCollector`,
+    a TorchRL view of the first for the specs (it is never stepped), and the episode length.
+
+    >>> envs, spec_env, T = make_vector_envs("capo_rl/PendulumCost-v0", 3)
+    >>> len(envs), tuple(spec_env.observation_spec["observation"].shape), T
+    (3, (3,), 200)
+    """
+    first, horizon = prepare_gym_env(env_id, max_episode_steps, env_kwargs, cost_keys, clip_actions)
+    envs = [first] + [prepare_gym_env(env_id, max_episode_steps, env_kwargs, cost_keys, clip_actions,
+                                      check_costs=False)[0] for _ in range(num_envs - 1)]
+    return envs, checked_env(wrap_for_torchrl(first, cost_keys), env_id, cost_keys), horizon
 
 
 class ClipAction(Transform):

@@ -96,6 +96,23 @@ class EpisodeTracker:
         self.discounted_cost = torch.zeros(self.num_envs, self.num_costs, dtype=torch.float64)
         self.length = torch.zeros(self.num_envs, dtype=torch.long)
 
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """The running sums of the episodes in progress (tensors: a checkpoint loads them with ``weights_only``).
+
+        >>> tracker = EpisodeTracker(2, 1); tracker.length[1] = 7
+        >>> again = EpisodeTracker(2, 1); again.load_state_dict(tracker.state_dict()); again.length.tolist()
+        [0, 7]
+        """
+        return {"reward": self.reward.clone(), "cost": self.cost.clone(), "discounted_cost": self.discounted_cost.clone(),
+                "length": self.length.clone()}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Continue the episodes :meth:`state_dict` saved (one line if the env count differs)."""
+        if tuple(state["length"].shape) != (self.num_envs,):
+            raise ValueError(f"the saved tracker holds {tuple(state['length'].shape)} envs, this one {self.num_envs}")
+        self.reward, self.cost = state["reward"].clone(), state["cost"].clone()
+        self.discounted_cost, self.length = state["discounted_cost"].clone(), state["length"].clone()
+
     def update(self, batch: TensorDictBase) -> EndedEpisodes:
         """Add a ``[T]`` (one env) or ``[num_envs, T]`` batch, in time order; return the episodes that ended in it."""
         rows = batch.unsqueeze(0) if batch.batch_dims == 1 else batch

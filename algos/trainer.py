@@ -72,9 +72,11 @@ from capo_rl.algos.env_factory import (
     default_observation_key,
     import_callable,
     make_training_env,
+    make_vector_envs,
 )
 from capo_rl.algos.episodes import EndedEpisodes, EpisodeTracker, cost_column
 from capo_rl.algos.registry import ALGORITHMS, loss_options
+from capo_rl.algos.vector_collector import VectorCollector
 from capo_rl.modules import GaussianPolicy, RunningNorm, ValueNetwork
 from capo_rl.objectives.base import CRITIC_ESTIMATORS, PolicyGradientLoss
 
@@ -226,17 +228,28 @@ def optimizers_of(loss: Any) -> dict[str, torch.optim.Optimizer]:
     return {name: value for name, value in vars(loss).items() if isinstance(value, torch.optim.Optimizer)}
 
 
-def save_checkpoint(run_dir: Path, cfg: TrainConfig, loss: Any, iteration: int) -> None:
+def save_checkpoint(run_dir: Path, cfg: TrainConfig, loss: Any, iteration: int,
+                    collection: Mapping[str, Any] | None = None) -> None:
     """Write ``checkpoint.pt`` for a completed ``iteration`` (atomically: a kill never leaves half a file).
 
     The loss's state holds the actor, the critics and the observation normalizer's statistics (buffers of both).
+    ``collection``: the envs' and the episode tracker's states of a vectorized run (:func:`collection_state`).
     """
     state = {"iteration": iteration, "config": _resumable_config(cfg), "loss": loss.state_dict(),
              "optimizers": {name: opt.state_dict() for name, opt in optimizers_of(loss).items()},
-             "rng": rng_states()}
+             "rng": rng_states(), "collection": collection}
     tmp = run_dir / (CHECKPOINT + ".tmp")
     torch.save(state, tmp)
     os.replace(tmp, run_dir / CHECKPOINT)
+
+
+def collection_state(collector: Any, tracker: EpisodeTracker | None) -> dict[str, Any] | None:
+    """What a resumed run needs to continue its episodes exactly: a :class:`VectorCollector`'s env snapshots and
+    the tracker's running sums; ``None`` for torchrl's collector or an env whose state cannot be read."""
+    if not isinstance(collector, VectorCollector) or tracker is None:
+        return None
+    envs = collector.state_dict()
+    return None if envs is None else {"envs": envs, "tracker": tracker.state_dict()}
 
 
 def load_checkpoint(run_dir: Path, cfg: TrainConfig) -> dict[str, Any] | None:
@@ -600,10 +613,18 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     seed_everything(cfg.seed)
 
     steps_mode = cfg.steps_per_iteration is not None
-    # a resumed fixed-size-batch run restarts its envs (their simulator state is not saved) on a fresh seed
+    # a resumed fixed-size-batch run whose env states were not saved (torchrl collector, an env VectorCollector cannot
+    # snapshot) restarts its envs on a fresh seed
     env_seed = cfg.seed if done == 0 or not steps_mode else iteration_seed(cfg.seed, done, cfg.num_envs)
-    env, horizon = make_training_env(cfg.env, cfg.num_envs, cfg.parallel_envs, cfg.max_episode_steps, seed=env_seed,
-                                     env_kwargs=cfg.env_kwargs, cost_keys=cfg.cost_keys, clip_actions=cfg.clip_actions)
+    # fixed-size batches from a Gymnasium id: the envs stepped together in this process; else torchrl's collector
+    vectorized = steps_mode and cfg.vector_envs and not cfg.parallel_envs and import_callable(cfg.env) is None
+    if vectorized:
+        vector_envs, env, horizon = make_vector_envs(cfg.env, cfg.num_envs, cfg.max_episode_steps, env_kwargs=cfg.env_kwargs,
+                                                     cost_keys=cfg.cost_keys, clip_actions=cfg.clip_actions)
+    else:
+        env, horizon = make_training_env(cfg.env, cfg.num_envs, cfg.parallel_envs, cfg.max_episode_steps, seed=env_seed,
+                                         env_kwargs=cfg.env_kwargs, cost_keys=cfg.cost_keys,
+                                         clip_actions=cfg.clip_actions)
     cfg = resolve_observation_key(cfg, env)  # config.json and the checkpoint record the key the policy reads
     if state is not None:
         check_resumable(run_dir, state["config"], cfg)
@@ -630,13 +651,21 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     # T is enforced by the env itself: a Gymnasium env's TimeLimit, a factory env's StepCounter (make_env); a second
     # limit in the collector would only add a per-step transform
     remaining = max(cfg.iterations - done, 0)
-    collector = Collector(env, actor, frames_per_batch=frames_per_batch,
-                          total_frames=max(remaining, 1) * frames_per_batch, reset_at_each_iter=not steps_mode,
-                          max_frames_per_traj=0, postproc=batch_reward,
-                          auto_register_policy_transforms=False)  # the actor needs no env transforms
+    if vectorized:
+        collector = VectorCollector(vector_envs, actor, frames_per_batch, cfg.cost_keys, seed=env_seed,
+                                    postproc=batch_reward)
+    else:
+        collector = Collector(env, actor, frames_per_batch=frames_per_batch,
+                              total_frames=max(remaining, 1) * frames_per_batch, reset_at_each_iter=not steps_mode,
+                              max_frames_per_traj=0, postproc=batch_reward,
+                              auto_register_policy_transforms=False)  # the actor needs no env transforms
+    tracker = EpisodeTracker(cfg.num_envs, len(cfg.cost_keys), cfg.gamma) if steps_mode else None
     if state is not None:
         restore_checkpoint(state, loss)  # after building the collector, which draws random numbers
-    tracker = EpisodeTracker(cfg.num_envs, len(cfg.cost_keys), cfg.gamma) if steps_mode else None
+        saved = state.get("collection")
+        if saved is not None and isinstance(collector, VectorCollector):  # the envs' exact states: the run goes on
+            collector.load_state_dict(saved["envs"])
+            tracker.load_state_dict(saved["tracker"])
     writer = MetricWriter(run_dir, cfg, rows)
     stopped: str | None = None  # why training ended early, if it did
     elapsed = rows[-1]["wall_time_s"] if rows else 0.0  # a resumed run's clock continues
@@ -671,7 +700,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                    "wall_time_s": time.perf_counter() - start, "collect_time_s": collect_time,
                    "update_time_s": update_time, **flatten_diagnostics(diagnostics)}
             writer.write(row)
-            save_checkpoint(run_dir, cfg, loss, iteration)  # after the row: a kill in between redoes the iteration
+            # after the row: a kill in between redoes the iteration
+            save_checkpoint(run_dir, cfg, loss, iteration, collection_state(collector, tracker))
             progress.update(1)
             progress.set_postfix(ret=_short(stats["return_mean"]),
                                  cost=",".join(_short(v) for k, v in stats.items() if k.startswith("cost_mean")))

@@ -245,8 +245,8 @@ def test_an_interrupted_run_resumes_to_the_rows_of_an_uninterrupted_one(algo, tm
     whole = train(_cfg(algo, tmp_path / "whole", "iterations=4"))
     real_save = trainer.save_checkpoint
 
-    def save_then_die(run_dir, cfg, loss, iteration):
-        real_save(run_dir, cfg, loss, iteration)
+    def save_then_die(run_dir, cfg, loss, iteration, *collection):
+        real_save(run_dir, cfg, loss, iteration, *collection)
         if iteration == 1:
             raise KeyboardInterrupt
 
