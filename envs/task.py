@@ -402,9 +402,15 @@ def frame_cost(frame: Frame, config: TaskConfig) -> float:
 
 
 def make_composer_env(config: TaskConfig | None = None, scorer=None, random_state: int | None = 0) -> composer.Environment:
-    """A ``composer.Environment`` over :class:`SpineUltrasoundTask` (observations without a buffer dimension)."""
+    """A ``composer.Environment`` over :class:`SpineUltrasoundTask` (observations without a buffer dimension).
+
+    The task never edits its MJCF model between episodes (a reset moves the probe and reseeds the noise in the
+    compiled physics), so composer is told not to recompile it on every reset: 4.9 ms a reset instead of 38 ms,
+    the same frames (measured on this project's 2-core machine, lumbar_2; ``tests/envs/test_task.py`` checks
+    that episodes after a reset are those of a fresh env).
+    """
     return composer.Environment(SpineUltrasoundTask(config, scorer), random_state=random_state,
-                                strip_singleton_obs_buffer_dim=True)
+                                strip_singleton_obs_buffer_dim=True, recompile_mjcf_every_episode=False)
 
 
 class TaskRunner:

@@ -224,3 +224,27 @@ def test_detector_reward_transform_scores_a_parallel_batch_in_one_pass():
     expected, _ = DetectorScorer().locate(images)
     np.testing.assert_allclose(td["next", "reward"].reshape(-1).numpy(), expected, atol=1e-6)
     check_env_specs(TransformedEnv(make(), DetectorReward()), seed=0)
+
+
+def test_a_reset_keeps_the_compiled_model_and_gives_a_fresh_envs_episode():
+    """composer does not recompile the MJCF model on reset (``recompile_mjcf_every_episode=False``): the same
+    physics object serves every episode, and an episode after earlier ones equals a fresh env's, frame for frame."""
+    config = TaskConfig(location="lumbar_2", episode_frames=4, image_shape=SMALL)
+    used = make_composer_env(config)
+    used.task.set_episode_seed(3)
+    used.reset()
+    physics = used.physics
+    for setpoint in (2.0, 6.0, 9.0):
+        used.step(np.array([setpoint]))
+    used.task.set_episode_seed(7)
+    first = used.reset()
+    assert used.physics is physics
+    fresh = make_composer_env(config)
+    fresh.task.set_episode_seed(7)
+    expected = fresh.reset()
+    np.testing.assert_array_equal(first.observation["image"], expected.observation["image"])
+    for setpoint in (4.0, 8.0, 3.0):
+        a, b = used.step(np.array([setpoint])), fresh.step(np.array([setpoint]))
+        assert a.reward == b.reward
+        for key in ("image", "force", "indentation", "probe_pose"):
+            np.testing.assert_array_equal(a.observation[key], b.observation[key], err_msg=key)
