@@ -202,13 +202,12 @@ class VectorCollector:
                     obs[key][:, t] = value
                 traj_ids[:, t] = self._traj_ids
                 root_costs[:, :, t] = self._cost
-                td = self.policy(TensorDict({k: torch.from_numpy(v[:, t]) for k, v in obs.items()}, batch_size=[n]))
+                step_out = self._act({k: torch.from_numpy(v[:, t]) for k, v in obs.items()})
                 if not outputs:
-                    outputs = {k: torch.empty(n, steps, *v.shape[1:], dtype=v.dtype)
-                               for k, v in td.items(include_nested=True, leaves_only=True) if k not in self.obs_shapes}
+                    outputs = {k: torch.empty(n, steps, *v.shape[1:], dtype=v.dtype) for k, v in step_out.items()}
                 for key, buffer in outputs.items():
-                    buffer[:, t] = td.get(key)
-                actions = td.get("action").numpy()
+                    buffer[:, t] = step_out[key]
+                actions = step_out["action"].numpy()
                 for i, env in enumerate(self.envs):
                     o, r, term, trunc, info = env.step(actions[i])
                     parts = self._split(o)
@@ -237,6 +236,19 @@ class VectorCollector:
                             "collector": TensorDict({"traj_ids": traj_ids}, batch_size=[n, steps])},
                            batch_size=[n, steps])
         return batch if self.postproc is None else self.postproc(batch)
+
+    def _act(self, observations: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The policy's outputs for one batch step: through ``sample_on_tensors`` when the policy has it (a
+        :class:`~capo_rl.modules.GaussianPolicy`; the same numbers without the TensorDict round trip), else
+        through a ``[N]`` TensorDict."""
+        keys = getattr(self.policy, "in_keys", ())
+        fast = getattr(self.policy, "sample_on_tensors", None)
+        if fast is not None and len(keys) == 1 and keys[0] in observations:
+            out = fast(observations[keys[0]])
+            if out is not None:
+                return out
+        td = self.policy(TensorDict(observations, batch_size=[self.num_envs]))
+        return {k: v for k, v in td.items(include_nested=True, leaves_only=True) if k not in self.obs_shapes}
 
     def shutdown(self) -> None:
         """Close every env."""
