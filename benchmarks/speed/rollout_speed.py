@@ -40,6 +40,7 @@ from capo_rl.algos.env_factory import prepare_gym_env
 from capo_rl.algos.trainer import read_rows, train
 from capo_rl.benchmarks.plotting import pyplot, save_png
 from capo_rl.benchmarks.provenance import versions, versions_text
+from capo_rl.benchmarks.workers import RUN_THREADS
 
 
 @dataclass(frozen=True)
@@ -193,6 +194,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=None, help="env steps per update (default: the task's)")
     parser.add_argument("--iterations", type=int, default=3, help="updates per row (the first is a warm-up)")
     parser.add_argument("--loop-steps", type=int, default=3000, help="steps of the bare and naive loops")
+    parser.add_argument("--threads", type=int, default=RUN_THREADS,
+                        help=f"torch threads (default {RUN_THREADS}, as every run of a sweep trains)")
     args = parser.parse_args(argv)
     tasks = [t for t in args.tasks.split(",") if t]
     unknown = [t for t in tasks if t not in TASKS]
@@ -202,9 +205,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         envs = [int(n) for n in args.envs.split(",") if n]
     except ValueError:
         parser.error(f"--envs={args.envs!r} must be comma-separated integers >= 1")
-    if not envs or min(envs) < 1 or args.iterations < 2 or (args.steps is not None and args.steps < 1) or args.loop_steps < 1:
+    if (not envs or min(envs) < 1 or args.iterations < 2 or (args.steps is not None and args.steps < 1)
+            or args.loop_steps < 1 or args.threads < 1):
         parser.error(f"--envs={args.envs} must be integers >= 1, --iterations={args.iterations} >= 2, "
-                     f"--steps={args.steps} >= 1, --loop-steps={args.loop_steps} >= 1")
+                     f"--steps={args.steps} >= 1, --loop-steps={args.loop_steps} >= 1, --threads={args.threads} >= 1")
+    torch.set_num_threads(args.threads)
     out = Path(args.out)
     results = measure(out, tasks, envs, args.steps, args.iterations, args.loop_steps)
     out.mkdir(parents=True, exist_ok=True)
