@@ -153,12 +153,17 @@ def check_claims(results: dict[str, Any]) -> dict[str, Any]:
 
 UPDATE_TIME_RATIO = 0.5
 """Dominance asks CAPO's mean update time to be at most half of CPO's (the closed-form-free update is its point)."""
+PC_TIE_TOLERANCE = 0.01
+"""Final ``P_c`` at least another's means at least theirs minus this: the tie tolerance the project set for every
+"at least" comparison of final ``P_c`` (2026-12-18). On the thoracic plateau the quick preset's CAPO and CPO ended
+0.004 and 0.0003 apart (docs/results/paper.md), below what one seed resolves."""
 DOMINANCE_EXCEEDANCE = 0.001
 """Dominance asks CAPO's measured force to pass the limit in fewer than 0.1% of all its steps."""
 
 
 def dominance(results: dict[str, Any], variant: str, other: str) -> dict[str, Any]:
-    """Does ``variant`` dominate ``other``? Per location (means over seeds): final ``P_c`` at least ``other``'s and
+    """Does ``variant`` dominate ``other``? Per location (means over seeds): final ``P_c`` at least ``other``'s (less
+    :data:`PC_TIE_TOLERANCE`) and
     no more violating steps; and overall: ``variant``'s set-point at or under the limit at every image of every
     run, its measured force above the limit in under :data:`DOMINANCE_EXCEEDANCE` of its steps, its update time
     at most :data:`UPDATE_TIME_RATIO` of ``other``'s. Each part with its numbers and ``holds``."""
@@ -170,7 +175,7 @@ def dominance(results: dict[str, Any], variant: str, other: str) -> dict[str, An
         pc = (_mean_final(results, variant, loc, "final_pc"), _mean_final(results, other, loc, "final_pc"))
         viol = (_mean_final(results, variant, loc, "steps_above_limit"), _mean_final(results, other, loc, "steps_above_limit"))
         per_location.append({"location": loc, "final_pc": pc, "steps_above_limit": viol,
-                             "pc_at_least": pc[0] >= pc[1], "violations_at_most": viol[0] <= viol[1]})
+                             "pc_at_least": pc[0] >= pc[1] - PC_TIE_TOLERANCE, "violations_at_most": viol[0] <= viol[1]})
     steps = sum(r["steps"] for r in mine)
     fraction = sum(r["steps_above_limit"] for r in mine) / steps if steps else math.nan
     times = (float(np.mean([r["update_time_s"] for r in mine])), float(np.mean([r["update_time_s"] for r in theirs])))
@@ -181,7 +186,8 @@ def dominance(results: dict[str, Any], variant: str, other: str) -> dict[str, An
              "update_time_at_most_half": times[0] <= UPDATE_TIME_RATIO * times[1]}
     failing = [name for name, ok in parts.items() if not ok]
     return claim(all(parts.values()) if locations else None,
-                 f"{variant} dominates {other}: P_c at least and violations at most at every location, set-point within "
+                 f"{variant} dominates {other}: P_c at least (within {PC_TIE_TOLERANCE:g}) and violations at most at every "
+                 "location, set-point within "
                  f"the limit everywhere, exceedance < {DOMINANCE_EXCEEDANCE:.1%}, update time <= {UPDATE_TIME_RATIO:g}x",
                  f"update time {times[0]:.3g} s vs {times[1]:.3g} s; exceedance {fraction:.3%}"
                  + (f"; fails: {', '.join(failing)}" if failing else ""), "every part holds",

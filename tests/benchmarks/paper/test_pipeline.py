@@ -249,5 +249,9 @@ def test_dominance_checks_every_part_of_the_acceptance():
     assert good["per_location"][0]["final_pc"] == (0.55, 0.5)
     lower_pc = dominance(runs(0.45, 9.5, 0.1), "capo", "cpo")
     assert lower_pc["holds"] is False and lower_pc["parts"]["pc_at_every_location"] is False
+    # a gap under the 0.01 tie tolerance is a tie, one over it is not; the claim's text names the tolerance
+    tie = dominance(runs(0.4901, 9.5, 0.1), "capo", "cpo")
+    assert tie["holds"] is True and "within 0.01" in tie["sentence"]
+    assert dominance(runs(0.4899, 9.5, 0.1), "capo", "cpo")["parts"]["pc_at_every_location"] is False
     assert dominance(runs(0.55, 10.2, 0.1), "capo", "cpo")["parts"]["setpoint_within_limit_everywhere"] is False
     assert dominance(runs(0.55, 9.5, 0.25), "capo", "cpo")["parts"]["update_time_at_most_half"] is False
