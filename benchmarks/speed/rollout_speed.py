@@ -55,6 +55,8 @@ class SpeedTask:
     overrides: tuple[str, ...] = ()
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     observation_key: str = "observation"
+    quick_preset_row: bool = False
+    """Also time the training run ``capo-rl reproduce --preset quick`` makes here (CAPO at lumbar_2)."""
 
 
 TASKS: Mapping[str, SpeedTask] = {
@@ -66,7 +68,7 @@ TASKS: Mapping[str, SpeedTask] = {
     "ultrasound": SpeedTask("capo_rl/SpineKeyLocation-v0", "capo", "standard", 400,
                             ("observation_key=image", "batch_reward=capo_rl.envs.torchrl_env:BatchDetectorReward",
                              "normalize_observations=false"),
-                            {"location": "lumbar_2", "scorer": "deferred"}, "image"),
+                            {"location": "lumbar_2", "scorer": "deferred"}, "image", quick_preset_row=True),
 }
 """The tasks ``--tasks`` chooses from."""
 DEFAULT_ENVS = (1, 2, 4, 8, 16, 32)
@@ -127,6 +129,19 @@ def trainer_rate(task: SpeedTask, out: Path, num_envs: int, steps: int, iteratio
     return {"num_envs": num_envs, "steps_per_iteration": batch, **rates(read_rows(out))}
 
 
+def quick_preset_rate(out: Path, iterations: int) -> dict[str, Any]:
+    """The rates of the main job's own training run: ``capo-rl reproduce --preset quick``'s CAPO at lumbar_2 (whole
+    episodes, ``I = 5`` of 20 frames from a reset, torchrl's collector over the TorchRL env, the batch's detector
+    reward), for ``iterations`` updates."""
+    from capo_rl.benchmarks.paper.pipeline import PRESETS, VARIANTS, run_config
+
+    preset = dataclasses.replace(PRESETS["quick"], iterations=iterations)
+    cfg = dataclasses.replace(run_config(preset, VARIANTS[0], "lumbar_2", 0, out), resume=False, overwrite=True)
+    train(cfg)
+    return {"num_envs": 1, "steps_per_iteration": cfg.trajectories_per_iteration * 20,
+            **rates(read_rows(cfg.out))}
+
+
 def measure(out: Path, task_names: Sequence[str], envs: Sequence[int], steps: int | None, iterations: int,
             loop_steps: int) -> dict[str, Any]:
     """Every row of every task (see the module docstring)."""
@@ -137,6 +152,8 @@ def measure(out: Path, task_names: Sequence[str], envs: Sequence[int], steps: in
         bare = loop_rate(task, loop_steps, with_policy=False)
         naive = loop_rate(task, loop_steps, with_policy=True)
         rows = [{"collector": "torchrl", **trainer_rate(task, out / name / "torchrl_1", 1, n_steps, iterations, False)}]
+        if task.quick_preset_row:
+            rows.insert(0, {"collector": "torchrl, quick preset", **quick_preset_rate(out / name / "quick", iterations)})
         for n in envs:
             rows.append({"collector": "vector", **trainer_rate(task, out / name / f"vector_{n}", n, n_steps, iterations, True)})
         for r in rows:

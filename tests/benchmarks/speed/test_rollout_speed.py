@@ -41,3 +41,10 @@ def test_bad_arguments_fail_with_one_line_naming_the_value(argv, message, tmp_pa
     assert exit_info.value.code == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "never").exists()
+
+
+def test_the_quick_preset_row_times_the_main_jobs_own_training_run(tmp_path):
+    row = rollout_speed.quick_preset_rate(tmp_path, iterations=2)
+    assert row["steps_per_iteration"] == 100  # I = 5 episodes of 20 frames
+    assert 0 < row["iteration_steps_per_s"] < row["collect_steps_per_s"]
+    assert (tmp_path / "runs" / "capo" / "lumbar_2" / "seed0" / "metrics.jsonl").exists()
