@@ -59,6 +59,7 @@ from capo_rl.objectives.base import (
     positive_finite,
 )
 from capo_rl.objectives.functional import assign_flat_params, fisher_vector_product, flat_params, mean_kl
+from capo_rl.objectives.gaussian_fisher import ExactGaussianFisher
 from capo_rl.optim import InteriorPointSolver, QPResult, SolverStatus, conjugate_gradient
 from capo_rl.optim.iterations import FRACTION_TO_BOUNDARY
 
@@ -191,16 +192,21 @@ FISHER_CG_ITERS = 10
 """Conjugate-gradient iterations per ``F^-1 v`` for ``metric="fisher"`` (TRPO's k = 10)."""
 
 
-def fisher_basis(vectors: torch.Tensor, hvp) -> torch.Tensor:
+def fisher_basis(vectors: torch.Tensor, hvp, solve=None) -> torch.Tensor:
     """An ``F``-orthonormal basis ``Q`` (``Q^T F Q = I``) of the span of ``F^-1 v`` for the rows ``v`` of ``vectors``.
 
     Eq. 20 with ``H = F`` has its solution in that span (KKT: ``D = -F^-1 (eta g + P^T lambda)``); in the
     coordinates ``y`` of ``D = Q y`` its quadratic term is ``1/2 ||y||^2`` again, so the same solver, start
-    and schedules apply. ``F^-1 v`` by conjugate gradient (:data:`FISHER_CG_ITERS`), the Gram matrix
-    ``B^T F B`` by one exact Fisher-vector product per row (directions below ``SPAN_RTOL`` dropped).
+    and schedules apply. ``F^-1 v`` by ``solve`` when given (an exact inverse,
+    :class:`~capo_rl.objectives.gaussian_fisher.ExactGaussianFisher`), else by conjugate gradient
+    (:data:`FISHER_CG_ITERS`); the Gram matrix ``B^T F B`` by one Fisher-vector product per row, or, with an
+    exact ``solve``, from ``F B = V`` itself (directions below ``SPAN_RTOL`` dropped).
     """
-    directions = torch.stack([conjugate_gradient(hvp, v, max_iter=FISHER_CG_ITERS).x for v in vectors])
-    images = torch.stack([hvp(d) for d in directions])
+    if solve is not None:
+        directions, images = torch.stack([solve(v) for v in vectors]), vectors  # F (F^-1 v) = v
+    else:
+        directions = torch.stack([conjugate_gradient(hvp, v, max_iter=FISHER_CG_ITERS).x for v in vectors])
+        images = torch.stack([hvp(d) for d in directions])
     return orthonormalize(directions, 0.5 * (directions @ images.T + images @ directions.T))
 
 
@@ -301,8 +307,14 @@ class CAPOLoss(PolicyGradientLoss):
             if not bool(torch.isfinite(g).all() & torch.isfinite(P).all()):
                 gFg = math.nan
             else:
-                basis = fisher_basis(torch.cat([g.unsqueeze(0), P]),
-                                     lambda v: fisher_vector_product(kl_fn, params, v, self.damping))
+                # the exact Fisher and its exact inverse where the policy allows (an MLP Gaussian on a batch of
+                # up to MAX_GRAM_ROWS state-actions: the paper's task), else conjugate gradient on F v products
+                keys = list(getattr(self.actor_network, "in_keys", ()))
+                exact = (ExactGaussianFisher.of(self.actor_network, tensordict.get(keys[0])[mask], params, self.damping)
+                         if len(keys) == 1 else None)
+                hvp = exact.matvec if exact is not None else (
+                    lambda v: fisher_vector_product(kl_fn, params, v, self.damping))
+                basis = fisher_basis(torch.cat([g.unsqueeze(0), P]), hvp, None if exact is None else exact.solve)
                 g_reduced = basis.T @ g
                 gFg = float(g_reduced @ g_reduced)  # g^T F^-1 g: the squared natural-gradient norm
         if not math.isfinite(gFg) or not math.isfinite(float(g.norm())):

@@ -1,0 +1,113 @@
+"""The exact Gaussian Fisher against the dense Hessian of the mean KL (autograd), and its inverse against a dense
+solve (numpy)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from capo_rl.modules import GaussianPolicy, RunningNorm
+from capo_rl.objectives.gaussian_fisher import MAX_GRAM_ROWS, ExactGaussianFisher
+
+
+def _policy(obs_dim, action_dim, normalizer=None, learn_std=True, image=False):
+    torch.manual_seed(3)
+    shape = (1, 3, obs_dim // 3) if image else obs_dim
+    policy = GaussianPolicy(shape, action_dim, hidden=(6, 5), activation="tanh", init_std=0.7, learn_std=learn_std,
+                            mean_init="random", normalizer=normalizer)
+    with torch.no_grad():
+        policy.module[0].module.log_std.add_(torch.linspace(-0.3, 0.2, action_dim))
+    return policy
+
+
+def _dense_fisher(policy, obs):
+    """The Hessian of the mean KL at the current parameters, by autograd on the flat parameter vector (float64)."""
+    net = policy.module[0].module  # obs -> (loc, scale)
+    named = [(name, p) for name, p in net.named_parameters() if p.requires_grad]
+    assert [p for _, p in named] == [p for p in policy.parameters() if p.requires_grad]
+    buffers = {name: b.double() for name, b in net.named_buffers()}
+    flat0 = torch.cat([p.detach().reshape(-1) for _, p in named]).double()
+    obs = obs.double()
+    fixed = {name: p.detach().double() for name, p in net.named_parameters() if not p.requires_grad}
+
+    def params_of(flat):
+        out, i = {}, 0
+        for name, p in named:
+            out[name] = flat[i:i + p.numel()].reshape(p.shape)
+            i += p.numel()
+        return {**out, **fixed, **buffers}
+
+    with torch.no_grad():
+        loc0, scale0 = torch.func.functional_call(net, params_of(flat0), (obs,))
+    old = torch.distributions.Independent(torch.distributions.Normal(loc0, scale0), 1)
+
+    def kl(flat):
+        loc, scale = torch.func.functional_call(net, params_of(flat), (obs,))
+        return torch.distributions.kl_divergence(old, torch.distributions.Independent(
+            torch.distributions.Normal(loc, scale), 1)).mean()
+
+    return torch.autograd.functional.hessian(kl, flat0), [p for _, p in named]
+
+
+@pytest.mark.parametrize("action_dim, learn_std, normalized, image", [(1, True, False, True), (3, True, True, False),
+                                                                      (2, False, False, False)])
+def test_the_operator_is_the_dense_kl_hessian_and_its_solve_the_dense_inverse(action_dim, learn_std, normalized, image):
+    obs_dim, n, damping = 6, 9, 0.1
+    norm = None
+    if normalized:
+        norm = RunningNorm((obs_dim,))
+        norm.update(torch.randn(50, obs_dim) * 3 + 1)
+    policy = _policy(obs_dim, action_dim, norm, learn_std, image)
+    obs = torch.randn(n, 1, 3, obs_dim // 3) if image else torch.randn(n, obs_dim)
+    dense, params = _dense_fisher(policy, obs)
+    fisher = ExactGaussianFisher.of(policy, obs, params, damping)
+    assert fisher is not None and fisher.dim == dense.shape[0]
+    torch.manual_seed(11)
+    for _ in range(3):
+        v = torch.randn(fisher.dim)
+        expected = (dense @ v.double() + damping * v.double()).float()
+        torch.testing.assert_close(fisher.matvec(v), expected, rtol=1e-4, atol=1e-5)
+        solved = np.linalg.solve(dense.numpy() + damping * np.eye(fisher.dim), v.double().numpy())
+        torch.testing.assert_close(fisher.solve(v), torch.from_numpy(solved).float(), rtol=1e-3, atol=1e-4)
+
+
+def test_a_policy_outside_its_reach_is_left_to_conjugate_gradient():
+    policy = _policy(6, 2)
+    params = [p for p in policy.parameters() if p.requires_grad]
+    assert ExactGaussianFisher.of(policy, torch.randn(MAX_GRAM_ROWS // 2 + 1, 6), params, 0.1) is None  # Gram too big
+    assert ExactGaussianFisher.of(policy, torch.randn(4, 6), params, 0.0) is None  # no damping: no exact inverse
+    squashed = GaussianPolicy(6, 2, hidden=(4,), action_bounds=(-1.0, 1.0))
+    assert ExactGaussianFisher.of(squashed, torch.randn(4, 6), list(squashed.parameters()), 0.1) is None
+
+
+def test_capo_in_the_fisher_metric_takes_the_conjugate_gradient_step_with_the_exact_inverse(monkeypatch):
+    """One CAPO update (metric="fisher", a binding cost row) on a two-hidden-layer policy: the exact operator's step
+    equals the one conjugate gradient reaches with many iterations on Fisher-vector products."""
+    import capo_rl.objectives.capo as capo_module
+    from capo_rl.objectives import CAPOLoss
+    from capo_rl.objectives.functional import flat_params
+
+    def one_step(exact: bool, cg_iters: int = 10):
+        policy = _policy(6, 1)
+        gen = torch.Generator().manual_seed(5)
+        obs = torch.randn(24, 5, 6, generator=gen)
+        td = TensorDict({"observation": obs}, batch_size=[24, 5])
+        with torch.no_grad():
+            td = policy(td)
+        td["next"] = TensorDict({"reward": -(td["action"] - obs[..., :1]) ** 2, "cost": td["action"].abs()},
+                                batch_size=[24, 5])
+        if not exact:
+            monkeypatch.setattr(ExactGaussianFisher, "of", classmethod(lambda cls, *a, **k: None))
+            monkeypatch.setattr(capo_module, "FISHER_CG_ITERS", cg_iters)
+        loss = CAPOLoss(policy, cost_limit=0.5, delta=0.02, schedule="converged", metric="fisher")
+        before = flat_params(loss.params_list)
+        info = loss.step(td)
+        monkeypatch.undo()
+        return flat_params(loss.params_list) - before, info
+
+    exact_step, info = one_step(True)
+    cg_step, _ = one_step(False, cg_iters=200)
+    assert info["solver_status"] == "SOLVED" and float(exact_step.norm()) > 0
+    torch.testing.assert_close(exact_step, cg_step, rtol=2e-3, atol=2e-5)
