@@ -260,8 +260,10 @@ class PolicyGradientLoss(LossModule):
         self.value_network, self.cost_value_network = value_network, cost_value_network
         critic_params = [p for net in (value_network, cost_value_network) for p in net.parameters() if p.requires_grad]
         # critics without trainable parameters (fixed baselines) are evaluated, never fitted
-        # fused: one kernel for all the critics' tensors (0.72 s against 0.85 s for 790 minibatch steps, measured)
-        self.value_optimizer = torch.optim.Adam(critic_params, lr=self.value_lr, fused=True) if critic_params else None
+        # PyTorch's default (single-tensor) Adam: the fused kernel was 15% faster here (0.72 s against 0.85 s for 790
+        # minibatch steps) but gave a spawned worker other last digits than the main process, and a sweep's runs
+        # must not depend on --workers (tests/benchmarks/test_suite.py)
+        self.value_optimizer = torch.optim.Adam(critic_params, lr=self.value_lr) if critic_params else None
         self._set_in_keys()
         return self
 
