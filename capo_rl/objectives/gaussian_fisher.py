@@ -20,7 +20,8 @@ products: no ``n x d`` Jacobian and no conjugate-gradient iterations. :class:`Ex
 Fisher-vector products applies).
 
 Examples:
-    >>> torch.manual_seed(0); net = nn.Sequential(nn.Linear(3, 5), nn.Tanh(), nn.Linear(5, 2))
+    >>> _ = torch.manual_seed(0)
+    >>> net = nn.Sequential(nn.Linear(3, 5), nn.Tanh(), nn.Linear(5, 2))
     >>> log_std = nn.Parameter(torch.zeros(2))
     >>> fisher = ExactGaussianFisher(net, log_std, torch.randn(7, 3), [*net.parameters(), log_std], damping=0.1)
     >>> v = torch.randn(fisher.dim)
