@@ -126,6 +126,10 @@ class VectorCollector:
             raise ValueError(f"frames_per_batch={frames_per_batch} must be a positive multiple of num_envs={num_envs}")
         self.envs = list(envs)
         self.num_envs, self.policy, self.postproc = num_envs, policy, postproc
+        keys = list(getattr(policy, "in_keys", ()))
+        fast = getattr(policy, "sample_on_tensors", None)
+        # the TensorDict-free path of a one-input GaussianPolicy, looked up once (it runs on every batch step)
+        self._fast = (fast, keys[0]) if fast is not None and len(keys) == 1 else None
         self.steps_per_env = frames_per_batch // num_envs
         self.cost_keys = tuple(cost_keys)
         space = self.envs[0].observation_space
@@ -241,10 +245,8 @@ class VectorCollector:
         """The policy's outputs for one batch step: through ``sample_on_tensors`` when the policy has it (a
         :class:`~capo_rl.modules.GaussianPolicy`; the same numbers without the TensorDict round trip), else
         through a ``[N]`` TensorDict."""
-        keys = getattr(self.policy, "in_keys", ())
-        fast = getattr(self.policy, "sample_on_tensors", None)
-        if fast is not None and len(keys) == 1 and keys[0] in observations:
-            out = fast(observations[keys[0]])
+        if self._fast is not None and self._fast[1] in observations:
+            out = self._fast[0](observations[self._fast[1]])
             if out is not None:
                 return out
         td = self.policy(TensorDict(observations, batch_size=[self.num_envs]))

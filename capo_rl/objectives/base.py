@@ -215,7 +215,7 @@ class PolicyGradientLoss(LossModule):
 
         Examples:
             >>> import torch
-            >>> from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+            >>> from tensordict.nn import TensorDictModule
             >>> from torchrl.objectives import ValueEstimators
             >>> from capo_rl.modules import GaussianPolicy
             >>> from capo_rl.objectives import CAPOLoss
