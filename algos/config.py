@@ -49,7 +49,7 @@ from capo_rl.objectives.base import (
     VALUE_MINIBATCH,
 )
 from capo_rl.objectives.capo import METRICS
-from capo_rl.objectives.ppo_lag import MAX_GRAD_NORM, PPO_LR
+from capo_rl.objectives.ppo_lag import LR_DECAYS, MAX_GRAD_NORM, PPO_LR
 from capo_rl.optim import SCHEDULES
 
 LOGGERS = ("csv", "wandb", "tensorboard")
@@ -118,6 +118,8 @@ class TrainConfig:
         lr: learning rate (PG's constant step; PPO-Lag's optimizer).
         max_grad_norm: PG and PPO-Lag clip the actor's gradient to this norm before a step (``None``: no clipping;
             PPO-Lag's default is OmniSafe's 40).
+        lr_decay: PPO-Lag's actor rate over the run, one of :data:`capo_rl.objectives.ppo_lag.LR_DECAYS`
+            (``linear``: from ``lr`` to 0 over ``iterations`` updates, OmniSafe's ``linear_lr_decay``, PPO-Lag's default).
         action_bound: CAPO's smooth pathwise constraint ``mu(s) + z sigma(s) <= action_bound`` on the
             policy's action at the batch's highest-quantile observations (``None``: off; see
             :class:`capo_rl.objectives.action_bound.ActionQuantileBound`).
@@ -182,6 +184,7 @@ class TrainConfig:
     schedule: str = "paper"
     lr: float = 0.01
     max_grad_norm: float | None = None
+    lr_decay: str = "constant"
     action_bound: float | None = None
     action_bound_z: float = 0.0
     action_bound_rows: int = 5
@@ -216,6 +219,7 @@ class TrainConfig:
         _check_choice("schedule", self.schedule, SCHEDULES)
         _check_choice("estimator", self.estimator, ESTIMATORS)
         _check_choice("metric", self.metric, METRICS)
+        _check_choice("lr_decay", self.lr_decay, LR_DECAYS)
         _check_choice("preset", self.preset, PRESET_NAMES)
         _check_choice("cost_measure", self.cost_measure, COST_MEASURES)
         _check_choice("activation", self.activation, ACTIVATIONS)
@@ -320,8 +324,9 @@ ALGO_OVERRIDES: Mapping[str, Mapping[str, Any]] = {
     # actor's gradient clipped to norm 40 (capo_rl.objectives.ppo_lag), and its cost advantages only centred
     # where advantages are standardized (OmniSafe's buffer). Scaled to unit variance instead, lambda reached 0.76
     # on Hopper velocity (300k steps) with the episode cost still above 100; OmniSafe's centred ones turned its
-    # cost at lambda 0.34-0.40 (measured 2026-12-18)
-    "ppo_lag": {"lr": PPO_LR, "max_grad_norm": MAX_GRAD_NORM, "scale_cost_advantages": False},
+    # cost at lambda 0.34-0.40 (measured 2026-12-18); the actor's rate decays linearly to 0 (OmniSafe's PPOLag.yaml,
+    # model_cfgs.linear_lr_decay: True)
+    "ppo_lag": {"lr": PPO_LR, "max_grad_norm": MAX_GRAD_NORM, "scale_cost_advantages": False, "lr_decay": "linear"},
 }
 """Per-algorithm deviations from the shared :class:`TrainConfig` defaults (user overrides win); an
 algorithm not named here has none. Each names only fields its algorithm uses."""

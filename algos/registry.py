@@ -11,7 +11,8 @@ sweep (which gives each algorithm only its fields):
 | ``pg`` | :class:`~capo_rl.objectives.pg.PGLoss` | lr, max_grad_norm, + :data:`ADVANTAGE_FIELDS` |
 | ``trpo`` | :class:`~capo_rl.objectives.trpo.TRPOLoss` | delta, + :data:`ADVANTAGE_FIELDS` |
 | ``cpo`` | :class:`~capo_rl.objectives.cpo.CPOLoss` | cost_limit, delta, + :data:`ADVANTAGE_FIELDS` |
-| ``ppo_lag`` | :class:`~capo_rl.objectives.ppo_lag.PPOLagLoss` | cost_limit, lr, max_grad_norm, + :data:`ADVANTAGE_FIELDS` |
+| ``ppo_lag`` | :class:`~capo_rl.objectives.ppo_lag.PPOLagLoss` | cost_limit, lr, max_grad_norm, lr_decay, |
+| | | + :data:`ADVANTAGE_FIELDS` |
 
 :data:`ADVANTAGE_FIELDS` (every loss): gamma, estimator, baseline, gae_lambda, value_lr, value_epochs,
 value_minibatch, standardize_advantages, scale_cost_advantages, surrogate_mean.
@@ -25,7 +26,7 @@ Examples:
     >>> ALGORITHMS["pg"].loss.__name__, ALGORITHMS["pg"].fields[:4]
     ('PGLoss', ('lr', 'max_grad_norm', 'gamma', 'estimator'))
     >>> unused_fields("trpo")  # cost_limit: the trainer reports feasibility against it for every algorithm
-    ('schedule', 'action_bound', 'action_bound_z', 'action_bound_rows', 'metric', 'lr', 'max_grad_norm')
+    ('schedule', 'action_bound', 'action_bound_z', 'action_bound_rows', 'metric', 'lr', 'max_grad_norm', 'lr_decay')
 """
 
 from __future__ import annotations
@@ -66,7 +67,7 @@ ALGORITHMS: Mapping[str, Algorithm] = {
     "pg": Algorithm(PGLoss, ("lr", "max_grad_norm", *ADVANTAGE_FIELDS)),
     "trpo": Algorithm(TRPOLoss, ("delta", *ADVANTAGE_FIELDS)),
     "cpo": Algorithm(CPOLoss, ("cost_limit", "delta", *ADVANTAGE_FIELDS)),
-    "ppo_lag": Algorithm(PPOLagLoss, ("cost_limit", "lr", "max_grad_norm", *ADVANTAGE_FIELDS)),
+    "ppo_lag": Algorithm(PPOLagLoss, ("cost_limit", "lr", "max_grad_norm", "lr_decay", *ADVANTAGE_FIELDS)),
 }
 """algo name -> its loss class and config fields (the only table of algorithms)."""
 check_listed("ALGOS", ALGOS, tuple(ALGORITHMS))  # the names, in the table's order, as the command line lists them

@@ -174,10 +174,13 @@ def make_loss(cfg: TrainConfig, actor: GaussianPolicy, obs_shape: tuple[int, ...
     ``cfg.delta_per_action_dim``: the trust region of a KL averaged over the ``action_dim`` dimensions too,
     ``1/2 x^T (F / d + damping I) x <= delta``, is ``1/2 x^T (F + d damping I) x <= d delta`` in the total KL's
     Fisher matrix ``F``: the loss gets ``delta * d`` and its (default) Fisher damping times ``d``.
+    ``cfg.lr_decay="linear"``: the loss's rate decays over the run's ``cfg.iterations`` updates.
     """
     options = loss_options(cfg.algo, cfg)
     if cfg.delta_per_action_dim:
         options["delta"] = cfg.delta * action_dim
+    if "lr_decay" in options:
+        options["lr_decay_updates"] = cfg.iterations
     loss = ALGORITHMS[cfg.algo].loss(actor, **options, **make_critics(cfg, obs_shape, normalizer))
     if cfg.delta_per_action_dim:  # every loss with a delta has a Fisher damping (config refuses the flag otherwise)
         loss.damping *= action_dim

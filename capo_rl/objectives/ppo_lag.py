@@ -82,6 +82,10 @@ MULTIPLIER_LR = 0.035
 """The multipliers' optimizer rate (OmniSafe's ``lambda_lr: 0.035``)."""
 MULTIPLIER_INIT = 0.001
 """Initial lambda (OmniSafe's ``lagrangian_multiplier_init: 0.001``)."""
+LR_DECAYS = ("constant", "linear")
+"""The actor's rate over training: ``constant``, or ``linear`` from ``lr`` down to 0 over the run's updates (OmniSafe's
+``model_cfgs.linear_lr_decay: True``: ``torch.optim.lr_scheduler.LinearLR(start_factor=1, end_factor=0,
+total_iters=epochs)``, stepped once per epoch, so update ``k`` of ``K`` runs at ``lr (1 - k / K)``)."""
 MULTIPLIER_OPTIMIZERS = ("Adam", "SGD")
 """The multipliers' optimizer (``torch.optim`` names): ``Adam`` is OmniSafe's ``lambda_optimizer``; ``SGD`` is
 the plain projected ascent ``lambda <- max(0, lambda + lr (J_C - d))``."""
@@ -99,6 +103,10 @@ class PPOLagLoss(PolicyGradientLoss):
         target_kl: stop the epochs once the mean KL from the batch's policy passes it (``None``: never).
         max_grad_norm: clip the actor's gradient to this global norm (``None``: no clipping).
         lr: the actor's Adam learning rate (the optimizer is owned by the loss).
+        lr_decay: the actor's rate over the updates, one of :data:`LR_DECAYS`.
+        lr_decay_updates: with ``lr_decay="linear"``, the rate falls from ``lr`` to 0 over this many :meth:`step`
+            calls (update ``k`` runs at ``lr * max(0, 1 - k / lr_decay_updates)``). The count of updates done is a
+            buffer, so a resumed run goes on where it stopped.
         multiplier_lr: the multipliers' optimizer rate.
         multiplier_init: initial ``lambda >= 0`` (one number, or one per constraint).
         multiplier_optimizer: one of :data:`MULTIPLIER_OPTIMIZERS`.
@@ -127,6 +135,7 @@ class PPOLagLoss(PolicyGradientLoss):
     def __init__(self, actor_network: TensorDictModule, cost_limit: float | Sequence[float],
                  clip_epsilon: float = CLIP_EPSILON, epochs: int = PPO_EPOCHS, minibatch: int = PPO_MINIBATCH,
                  target_kl: float | None = TARGET_KL, max_grad_norm: float | None = MAX_GRAD_NORM, lr: float = PPO_LR,
+                 lr_decay: str = "constant", lr_decay_updates: int | None = None,
                  multiplier_lr: float = MULTIPLIER_LR, multiplier_init: float | Sequence[float] = MULTIPLIER_INIT,
                  multiplier_optimizer: str = "Adam", gamma: float = PAPER_GAMMA, estimator: str = "return",
                  baseline: bool = False, value_network: TensorDictModule | None = None,
@@ -143,6 +152,14 @@ class PPOLagLoss(PolicyGradientLoss):
         self.target_kl = None if target_kl is None else positive_finite("target_kl", target_kl)
         self.max_grad_norm = None if max_grad_norm is None else positive_finite("max_grad_norm", max_grad_norm)
         self.lr = positive_finite("lr", lr)
+        if lr_decay not in LR_DECAYS:
+            raise ValueError(f"lr_decay={lr_decay!r} is not one of {LR_DECAYS}")
+        if lr_decay == "linear" and not (isinstance(lr_decay_updates, int) and not isinstance(lr_decay_updates, bool)
+                                         and lr_decay_updates >= 1):
+            raise ValueError(f"lr_decay_updates={lr_decay_updates!r} must be an integer >= 1 with lr_decay='linear'")
+        self.lr_decay = lr_decay
+        self.lr_decay_updates = lr_decay_updates if lr_decay == "linear" else None
+        self.register_buffer("updates_done", torch.zeros((), dtype=torch.int64))
         self.multiplier_lr = positive_finite("multiplier_lr", multiplier_lr)
         if multiplier_optimizer not in MULTIPLIER_OPTIMIZERS:
             raise ValueError(f"multiplier_optimizer={multiplier_optimizer!r} is not one of {MULTIPLIER_OPTIMIZERS}")
@@ -240,6 +257,21 @@ class PPOLagLoss(PolicyGradientLoss):
             self.lagrange_multiplier.clamp_(min=0.0)
         return self.multiplier.detach().clone()
 
+    def current_lr(self) -> float:
+        """The actor's rate for the next :meth:`step`: ``lr``, or ``lr (1 - k / K)`` after ``k`` of ``K`` decaying updates.
+
+        Examples:
+            >>> from capo_rl.modules import GaussianPolicy
+            >>> policy = GaussianPolicy(obs_dim=1, action_dim=1, hidden=())
+            >>> loss = PPOLagLoss(policy, cost_limit=1.0, lr=3e-4, lr_decay="linear", lr_decay_updates=4)
+            >>> _ = loss.updates_done.fill_(3)
+            >>> round(loss.current_lr(), 8)  # the last of four updates: a quarter of the rate
+            7.5e-05
+        """
+        if self.lr_decay_updates is None:
+            return self.lr
+        return self.lr * max(0.0, 1.0 - int(self.updates_done) / self.lr_decay_updates)
+
     def _minibatches(self, n: int, device: torch.device) -> list[torch.Tensor]:
         """One epoch's shuffled minibatches of :attr:`minibatch` indices into ``n`` valid steps."""
         return list(torch.randperm(n, device=device).split(self.minibatch))
@@ -254,9 +286,9 @@ class PPOLagLoss(PolicyGradientLoss):
         Diagnostics: ``lambda`` (after the update), ``cost_value``, ``return_mean``, ``loss_objective`` (the
         full-batch surrogate before the update), ``approx_kl`` and ``clip_fraction`` (of the final policy
         against ``log pi_old``), ``kl`` (the exact mean KL that the early stop reads), ``epochs`` (run),
-        ``minibatch_steps`` and ``solver_status`` (non-tensor: ``"SOLVED"``; ``"EARLY_STOP"`` when the KL
-        stopped the epochs; ``"NUMERICAL_ERROR"`` when a surrogate or gradient was not finite: that minibatch's
-        step is not taken and the update ends).
+        ``lr`` (the actor's rate in this update), ``minibatch_steps`` and ``solver_status`` (non-tensor:
+        ``"SOLVED"``; ``"EARLY_STOP"`` when the KL stopped the epochs; ``"NUMERICAL_ERROR"`` when a surrogate or
+        gradient was not finite: that minibatch's step is not taken and the update ends).
         """
         tensordict = self.trajectories(tensordict)
         require_autograd(type(self).__name__)
@@ -276,6 +308,9 @@ class PPOLagLoss(PolicyGradientLoss):
         every = torch.ones(flat.batch_size, dtype=torch.bool, device=valid.device)
         status, epochs, steps, kl = "SOLVED", 0, 0, torch.zeros(())
         params = self.params_list
+        lr = self.current_lr()
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
         for _ in range(self.epochs):
             for chunk in self._minibatches(valid.numel(), valid.device):
                 loss, _, _ = self._clipped(flat[chunk], flat_old[chunk], flat_A[chunk], every[chunk])
@@ -301,7 +336,8 @@ class PPOLagLoss(PolicyGradientLoss):
                 break
         with torch.no_grad():
             _, approx_kl, clip_fraction = self._clipped(tensordict, old_log_prob, A, mask)
-        out = TensorDict({"lambda": lam.float(), "cost_value": J_C.float(), "return_mean": J_r,
+        self.updates_done += 1
+        out = TensorDict({"lambda": lam.float(), "lr": torch.tensor(lr), "cost_value": J_C.float(), "return_mean": J_r,
                           "loss_objective": first_loss.detach(), "approx_kl": approx_kl, "clip_fraction": clip_fraction,
                           "kl": kl.detach().float(), "epochs": torch.tensor(epochs), "minibatch_steps": torch.tensor(steps),
                           **fitted}, batch_size=[])

@@ -25,6 +25,7 @@ NOT_DEFAULT = {"cost_limit": 2.0, "delta": 0.1, "gamma": 0.9, "schedule": "conve
                "estimator": "reward_to_go", "baseline": True, "action_bound": 1.5, "action_bound_z": 1.0,
                "action_bound_rows": 3, "metric": "fisher", "gae_lambda": 0.9, "value_lr": 1e-3, "value_epochs": 2,
                "value_minibatch": 32, "standardize_advantages": True, "surrogate_mean": "step", "max_grad_norm": 3.0,
+               "lr_decay": "linear",
                "scale_cost_advantages": False}
 """A valid value, different from the TrainConfig default, for every loss field."""
 CONFIG_FIELDS = {f.name for f in dataclasses.fields(TrainConfig)}
@@ -75,6 +76,8 @@ def test_make_loss_passes_exactly_the_registry_fields(algo, monkeypatch):
     monkeypatch.setitem(registry.ALGORITHMS, algo, dataclasses.replace(ALGORITHMS[algo], loss=record))
     cfg = TrainConfig(algo=algo, env=ENV, **{name: NOT_DEFAULT[name] for name in ALGORITHMS[algo].fields})
     make_loss(cfg, GaussianPolicy(obs_dim=3, action_dim=1, hidden=()), (3,))
+    if "lr_decay" in ALGORITHMS[algo].fields:  # the rate decays over the run's updates, which the trainer knows
+        assert seen.pop("lr_decay_updates") == cfg.iterations
     assert seen == {name: NOT_DEFAULT[name] for name in ALGORITHMS[algo].fields}
 
 

@@ -211,12 +211,55 @@ def test_set_keys_renames_the_behaviour_log_prob():
     assert float(out["approx_kl"]) == pytest.approx(math.exp(0.1) - 1 - 0.1, rel=1e-4)
 
 
+def test_linear_lr_decay_is_omnisafes_linear_lr_schedule_and_resumes():
+    """Three updates with ``lr_decay="linear"`` against one Adam under ``torch.optim.lr_scheduler.LinearLR`` (OmniSafe's
+    ``linear_lr_decay``: start factor 1, end factor 0, stepped after each update); then a fresh loss loaded from the
+    state dict after two updates takes the third at the same rate."""
+    lr, updates, eps = 0.05, 3, 0.2
+    torch.manual_seed(3)
+    policy, reference = press_policy(0.5), press_policy(0.5)
+    options = dict(clip_epsilon=eps, epochs=1, minibatch=1000, target_kl=None, max_grad_norm=None, lr=lr, gamma=1.0,
+                   baseline=True, multiplier_optimizer="SGD", multiplier_init=0.0)
+    loss = PPOLagLoss(policy, cost_limit=100.0, lr_decay="linear", lr_decay_updates=updates, **options)
+    params = [p for p in reference.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=lr)
+    schedule = torch.optim.lr_scheduler.LinearLR(opt, start_factor=1.0, end_factor=0.0, total_iters=updates)
+    batches, rates = [], []
+    for _ in range(updates):
+        td = press_batch(policy, 300)
+        batches.append(td.clone())
+        rates.append(float(loss.step(td)["lr"]))
+        # the reference: the cost is far under the limit, so lambda stays 0 and A is the centred reward
+        A = td["next", "reward"].reshape(-1) - td["next", "reward"].mean()
+        old_logp = td["action_log_prob"].reshape(-1)
+        mu = reference.module[0].module.mean(td["observation"].reshape(-1, 1)).reshape(-1)  # mu(s), with its graph
+        ratio = torch.exp(torch.distributions.Normal(mu, SIGMA).log_prob(td["action"].reshape(-1)) - old_logp)
+        surrogate = -torch.min(ratio * A, ratio.clamp(1 - eps, 1 + eps) * A).mean()
+        opt.zero_grad()
+        surrogate.backward()
+        opt.step()
+        schedule.step()
+        torch.testing.assert_close(flat_params(loss.params_list), flat_params(params), rtol=1e-5, atol=1e-7)
+    assert rates == pytest.approx([lr, lr * 2 / 3, lr / 3])
+    assert loss.current_lr() == 0.0  # the run's updates are spent
+    # resume: a loss rebuilt from the state after two updates takes the third at lr / 3
+    torch.manual_seed(3)
+    first, resumed = press_policy(0.5), press_policy(0.5)
+    loss_a = PPOLagLoss(first, cost_limit=100.0, lr_decay="linear", lr_decay_updates=updates, **options)
+    for td in batches[:2]:
+        loss_a.step(td.clone())
+    loss_b = PPOLagLoss(resumed, cost_limit=100.0, lr_decay="linear", lr_decay_updates=updates, **options)
+    loss_b.load_state_dict(loss_a.state_dict())
+    assert int(loss_b.updates_done) == 2 and loss_b.current_lr() == pytest.approx(lr / 3)
+
+
 def test_bad_settings_raise():
     policy = press_policy()
     for kwargs, match in [({"clip_epsilon": 0}, "clip_epsilon=0"), ({"epochs": 0}, "epochs=0"),
                           ({"lr": -1.0}, "lr=-1.0"), ({"multiplier_lr": float("nan")}, "multiplier_lr=nan"),
                           ({"multiplier_init": -0.5}, "multiplier_init=-0.5"), ({"estimator": "gae"}, "estimator='gae'"),
-                          ({"cost_limit": float("inf")}, "cost_limit=inf")]:
+                          ({"cost_limit": float("inf")}, "cost_limit=inf"), ({"lr_decay": "cosine"}, "lr_decay='cosine'"),
+                          ({"lr_decay": "linear"}, "lr_decay_updates=None")]:
         with pytest.raises(ValueError, match=match):
             PPOLagLoss(policy, **{"cost_limit": LIMIT, **kwargs})
     loss = PPOLagLoss(policy, cost_limit=LIMIT)
