@@ -40,6 +40,7 @@ from capo_rl.algos.registry import ALGORITHMS, ALGOS, unused_fields
 from capo_rl.modules import ACTIVATIONS, MEAN_INITS
 from capo_rl.objectives.action_bound import ActionQuantileBound
 from capo_rl.objectives.base import (
+    COST_UNITS,
     CRITIC_ESTIMATORS,
     ESTIMATORS,
     GAE_LAMBDA,
@@ -136,6 +137,9 @@ class TrainConfig:
         scale_cost_advantages: with ``standardize_advantages``, scale the cost advantages too (``False``: only
             centre them, as OmniSafe 0.5 does; PPO-Lag's default).
         surrogate_mean: one of :data:`capo_rl.objectives.base.SURROGATE_MEANS` (``step``: the mean over steps).
+        cost_units: one of :data:`capo_rl.objectives.base.COST_UNITS`: what the cost surrogates' change (CPO's and
+            CAPO's linearized constraint) measures; ``episode``: the mean undiscounted episode cost, ``cost_limit``'s
+            units under ``cost_measure="episode"``.
         init_mean: initial policy mean (with ``mean_init="random"`` or ``"small"``: the output's offset).
         mean_init: the policy mean's output layer at the start, one of :data:`capo_rl.modules.MEAN_INITS`
             (``constant``: zero weights, one action everywhere, the paper's; ``random``: ``nn.Linear``'s
@@ -199,6 +203,7 @@ class TrainConfig:
     standardize_advantages: bool = False
     scale_cost_advantages: bool = True
     surrogate_mean: str = "trajectory"
+    cost_units: str = "surrogate"
     init_mean: float = 0.0
     mean_init: str = "constant"
     init_std: float = 1.0
@@ -225,6 +230,7 @@ class TrainConfig:
         _check_choice("activation", self.activation, ACTIVATIONS)
         _check_choice("mean_init", self.mean_init, MEAN_INITS)
         _check_choice("surrogate_mean", self.surrogate_mean, SURROGATE_MEANS)
+        _check_choice("cost_units", self.cost_units, COST_UNITS)
         if self.action_bound is not None:  # the bound checks its own numbers, before any run directory exists
             ActionQuantileBound(self.action_bound, self.action_bound_z, self.action_bound_rows)
         for name in self.loggers:

@@ -15,7 +15,7 @@ sweep (which gives each algorithm only its fields):
 | | | + :data:`ADVANTAGE_FIELDS` |
 
 :data:`ADVANTAGE_FIELDS` (every loss): gamma, estimator, baseline, gae_lambda, value_lr, value_epochs,
-value_minibatch, standardize_advantages, scale_cost_advantages, surrogate_mean.
+value_minibatch, standardize_advantages, scale_cost_advantages, surrogate_mean, cost_units.
 
 A field listed for no algorithm (``seed``, ``hidden``, ``iterations``, ...) belongs to the trainer and
 is used by every algorithm; :data:`LOSS_FIELDS` are those listed for some algorithm. ``cost_limit`` is
@@ -58,7 +58,7 @@ class Algorithm:
 
 
 ADVANTAGE_FIELDS = ("gamma", "estimator", "baseline", "gae_lambda", "value_lr", "value_epochs", "value_minibatch",
-                    "standardize_advantages", "scale_cost_advantages", "surrogate_mean")
+                    "standardize_advantages", "scale_cost_advantages", "surrogate_mean", "cost_units")
 """The fields every loss takes (:class:`~capo_rl.objectives.base.PolicyGradientLoss`'s options: discount,
 estimator, critics, advantage scaling)."""
 ALGORITHMS: Mapping[str, Algorithm] = {

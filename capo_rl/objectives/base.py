@@ -68,7 +68,21 @@ SURROGATE_MEANS = ("trajectory", "step")
 averaged over trajectories (the gradient of the expected discounted return, paper eq. 4); ``step`` =
 averaged over the batch's valid steps (PPO's and OmniSafe's convention: with standardized advantages a
 gradient whose scale does not grow with the episode length)."""
+COST_UNITS = ("surrogate", "episode")
+"""What a change of the cost surrogates measures, i.e. the units of ``b^T x`` in the constraint ``c + b^T x <= 0``:
 
+- ``surrogate``: the surrogate as :data:`SURROGATE_MEANS` makes it. With ``surrogate_mean="trajectory"`` and the
+  ``return`` estimator on whole episodes this is the discounted episode cost ``J_C`` (the paper's eq. 18), the units
+  of ``c``. With ``surrogate_mean="step"`` it is a *per-step* mean of cost advantages while ``c = J_C - d`` is a
+  per-episode cost, which is how OmniSafe 0.5's CPO sets it up (``loss_cost = (ratio * adv_c).mean()`` against
+  ``Metrics/EpCost - cost_limit``); on 1000-step episodes its ``b^T x`` then predicts about a thousandth of the
+  change the step makes.
+- ``episode``: the change of the mean *episode* cost: the centred per-step cost advantages summed over the batch's
+  valid steps and divided by the episodes that ended in it (by the rows ``I`` when none ended). For a discount near
+  1 the mean cost advantage under the new policy is the change of the per-step cost rate (the performance
+  difference lemma, Kakade & Langford 2002, as ``gamma -> 1``), so this is that rate times the mean episode length:
+  the undiscounted episode cost's change, the units of ``c`` under ``cost_measure="episode"``. The advantages are
+  centred, never scaled (a scale would change the units again)."""
 
 STANDARDIZE_EPS = 1e-8
 """Added to the standard deviation when advantages are standardized (OmniSafe's ``1e-8``)."""
@@ -146,7 +160,7 @@ class PolicyGradientLoss(LossModule):
                  gae_lambda: float = GAE_LAMBDA, value_lr: float = VALUE_LR, value_epochs: int = VALUE_EPOCHS,
                  value_minibatch: int = VALUE_MINIBATCH, standardize_advantages: bool = False,
                  scale_cost_advantages: bool = True,
-                 surrogate_mean: str = "trajectory"):
+                 surrogate_mean: str = "trajectory", cost_units: str = "surrogate"):
         """Args beyond the actor, ``gamma``, ``estimator`` and ``baseline`` (the critic ones: critic estimators only).
 
         Args:
@@ -163,6 +177,8 @@ class PolicyGradientLoss(LossModule):
                 ``adv_c - mean(adv_c)``, ``omnisafe/common/buffer/onpolicy_buffer.py``; the reward's are
                 standardized either way).
             surrogate_mean: one of :data:`SURROGATE_MEANS`; ``step`` needs a per-step estimator.
+            cost_units: one of :data:`COST_UNITS`: the units of the cost surrogates (and of ``b^T x``); ``episode``
+                needs a per-step estimator and cost advantages that are not scaled.
         """
         super().__init__()
         self.baseline = baseline
@@ -182,6 +198,13 @@ class PolicyGradientLoss(LossModule):
         if estimator == "return" and (surrogate_mean == "step" or standardize_advantages):
             raise ValueError("surrogate_mean='step' and standardize_advantages=True need a per-step estimator "
                              f"(reward_to_go or one of {tuple(CRITIC_ESTIMATORS)}), not estimator='return'")
+        if cost_units not in COST_UNITS:
+            raise ValueError(f"cost_units={cost_units!r} is not one of {COST_UNITS}")
+        if cost_units == "episode" and (estimator == "return" or (standardize_advantages and scale_cost_advantages)):
+            raise ValueError("cost_units='episode' needs a per-step estimator and cost advantages that are only centred "
+                             f"(got estimator={estimator!r}, standardize_advantages={standardize_advantages}, "
+                             f"scale_cost_advantages={scale_cost_advantages})")
+        self.cost_units = cost_units
         self.value_epochs, self.value_minibatch = value_epochs, value_minibatch
         self.standardize_advantages = bool(standardize_advantages)
         self.scale_cost_advantages = bool(scale_cost_advantages)
@@ -380,12 +403,22 @@ class PolicyGradientLoss(LossModule):
         """:meth:`_weights`, rescaled so that a trajectory-averaged surrogate averages over steps (``surrogate_mean="step"``).
 
         The surrogates here sum each trajectory's steps and average over the ``I`` trajectories; scaling
-        per-step weights by ``I / (valid steps)`` turns that into the mean over the valid steps.
+        per-step weights by ``I / (valid steps)`` turns that into the mean over the valid steps. A cost's weights
+        under ``cost_units="episode"`` are scaled by ``I / (episodes ended)`` instead: the sum over the valid steps
+        per episode (:data:`COST_UNITS`).
         """
         weights = self._weights(signal, mask, td, which)
+        if which is not None and self.cost_units == "episode":
+            return weights * (mask.shape[0] / self._episodes_ended(td, mask))
         if self.surrogate_mean == "trajectory":
             return weights
         return weights * (mask.shape[0] / mask.sum().clamp_min(1))
+
+    def _episodes_ended(self, td: TensorDictBase | None, mask: torch.Tensor) -> float:
+        """The episodes that end in the batch (``("next", "done")`` at a valid step); the rows ``I`` if none ends."""
+        done = None if td is None else td.get(("next", "done"), None)
+        ended = 0 if done is None else int((done.reshape(mask.shape) & mask).sum())
+        return float(ended if ended > 0 else mask.shape[0])
 
     # ------------------------------------------------------------------ critics (CRITIC_ESTIMATORS)
     def _evaluate_critic(self, source: TensorDictBase, which: int | None) -> torch.Tensor:
