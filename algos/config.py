@@ -109,6 +109,10 @@ class TrainConfig:
         cost_keys: the per-step costs, one constraint each: ``info[key]`` of a Gymnasium env,
             ``("next", key)`` of a TorchRL env (default ``cost``, the Safety-Gymnasium key). With
             several, the metric rows get ``cost_mean/<key>`` and ``cost_discounted_mean/<key>``.
+        cost_margin_se: the losses get ``J_C + cost_margin_se * SE`` as the batch's cost, ``SE`` the standard error of its
+            mean over the batch's ended episodes: a one-sided upper confidence bound, so that the limit holds for the
+            cost that a batch of a few episodes cannot pin down (``0``: the mean itself). The metric rows keep the plain
+            mean (``cost_mean``) beside ``cost_sem``.
         gamma: discount of returns and costs.
         delta: KL / imitation bound (CAPO, TRPO, CPO; paper: 0.05), on the mean KL of the whole action distribution.
         delta_per_action_dim: read ``delta`` per action dimension: the losses get ``delta * action_dim``. This is
@@ -182,6 +186,7 @@ class TrainConfig:
     cost_limit: float | tuple[float, ...] = GENERIC_COST_LIMIT
     cost_measure: str = "discounted"
     cost_keys: tuple[str, ...] = ("cost",)
+    cost_margin_se: float = 0.0
     gamma: float = 0.99
     delta: float = 0.05
     delta_per_action_dim: bool = False
@@ -235,6 +240,9 @@ class TrainConfig:
             ActionQuantileBound(self.action_bound, self.action_bound_z, self.action_bound_rows)
         for name in self.loggers:
             _check_choice("loggers", name, LOGGERS)
+        if not (isinstance(self.cost_margin_se, (int, float)) and math.isfinite(self.cost_margin_se)
+                and self.cost_margin_se >= 0):
+            raise ValueError(f"cost_margin_se={self.cost_margin_se!r} must be a finite number >= 0 (standard errors)")
         for name in ("iterations", "trajectories_per_iteration", "num_envs", "value_epochs", "value_minibatch"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be >= 1")

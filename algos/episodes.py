@@ -25,12 +25,28 @@ Examples:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDictBase
 
 from capo_rl.algos.env_factory import COST_KEY
+
+
+def standard_error(values: list[float]) -> float | None:
+    """The standard error of ``values``' mean, ``s / sqrt(n)`` with the sample standard deviation; ``None`` for n < 2.
+
+    >>> standard_error([1.0, 3.0])  # s = sqrt(2), n = 2
+    1.0
+    >>> standard_error([4.0]) is None
+    True
+    """
+    n = len(values)
+    if n < 2:
+        return None
+    mean = sum(values) / n
+    return math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1) / n)
 
 
 def cost_column(name: str, key: str, cost_keys: tuple[str, ...]) -> str:
@@ -63,7 +79,9 @@ class EndedEpisodes:
 
         >>> stats = EndedEpisodes([1.0, 3.0], [[0.0], [2.0]], [[0.0], [1.5]], [5, 7], [True, False]).stats(("cost",))
         >>> stats
-        {'episodes': 2, 'return_mean': 2.0, 'cost_mean': 1.0, 'cost_discounted_mean': 0.75, 'episode_length_mean': 6.0, ...}
+        {'episodes': 2, 'return_mean': 2.0, 'cost_mean': 1.0, 'cost_discounted_mean': 0.75, 'cost_sem': 1.0, ...}
+
+        ``cost_sem`` and ``cost_discounted_sem``: the standard errors of those two means (:func:`standard_error`).
         """
         n = self.count
         out: dict[str, float | int | None] = {"episodes": n, "return_mean": sum(self.returns) / n if n else None}
@@ -71,6 +89,8 @@ class EndedEpisodes:
             out[cost_column("cost_mean", key, cost_keys)] = sum(c[i] for c in self.costs) / n if n else None
             out[cost_column("cost_discounted_mean", key, cost_keys)] = (sum(c[i] for c in self.discounted_costs) / n
                                                                         if n else None)
+            out[cost_column("cost_sem", key, cost_keys)] = standard_error([c[i] for c in self.costs])
+            out[cost_column("cost_discounted_sem", key, cost_keys)] = standard_error([c[i] for c in self.discounted_costs])
         out["episode_length_mean"] = sum(self.lengths) / n if n else None
         out["terminated_frac"] = sum(self.terminated) / n if n else None
         return out

@@ -74,7 +74,7 @@ from capo_rl.algos.env_factory import (
     make_training_env,
     make_vector_envs,
 )
-from capo_rl.algos.episodes import EndedEpisodes, EpisodeTracker, cost_column
+from capo_rl.algos.episodes import EndedEpisodes, EpisodeTracker, cost_column, standard_error
 from capo_rl.algos.registry import ALGORITHMS, loss_options
 from capo_rl.algos.vector_collector import VectorCollector
 from capo_rl.modules import GaussianPolicy, RunningNorm, ValueNetwork
@@ -420,20 +420,31 @@ def episode_stats(batch: TensorDictBase, gamma: float, cost_keys: tuple[str, ...
     terminated = batch.get(("next", "terminated")).reshape(mask.shape).gather(1, last)
     stats = {"return_mean": reward.sum(1).mean().item()}
     for i, key in enumerate(cost_keys):
-        stats[cost_column("cost_mean", key, cost_keys)] = costs[..., i].sum(1).mean().item()
-        stats[cost_column("cost_discounted_mean", key, cost_keys)] = (costs[..., i] * discount).sum(1).mean().item()
+        episode_costs, discounted = costs[..., i].sum(1), (costs[..., i] * discount).sum(1)
+        stats[cost_column("cost_mean", key, cost_keys)] = episode_costs.mean().item()
+        stats[cost_column("cost_discounted_mean", key, cost_keys)] = discounted.mean().item()
+        stats[cost_column("cost_sem", key, cost_keys)] = standard_error(episode_costs.tolist())
+        stats[cost_column("cost_discounted_sem", key, cost_keys)] = standard_error(discounted.tolist())
     stats.update({"episode_length_mean": length.mean().item(), "terminated_frac": terminated.float().mean().item()})
     return stats
 
 
-def measured_cost(stats: Mapping[str, Any], cfg: TrainConfig) -> list[float] | None:
+def measured_cost(stats: Mapping[str, Any], cfg: TrainConfig, upper: bool = False) -> list[float] | None:
     """What ``cfg.cost_limit`` bounds, per cost key, from a metric row's stats: the mean discounted episode cost
     (``cost_measure="discounted"``) or the mean undiscounted one (``"episode"``); ``None`` when the batch ended
-    no episode."""
-    name = "cost_discounted_mean" if cfg.cost_measure == "discounted" else "cost_mean"
-    keys = [cost_column(name, key, cfg.cost_keys) for key in cfg.cost_keys]
-    values = [stats.get(key) for key in keys]
-    return None if any(v is None for v in values) else [float(v) for v in values]
+    no episode. ``upper``: the losses' pessimistic estimate instead, the mean plus ``cfg.cost_margin_se`` standard
+    errors of it (a batch with one episode has no standard error: its mean as it is)."""
+    discounted = cfg.cost_measure == "discounted"
+    name = "cost_discounted_mean" if discounted else "cost_mean"
+    values = [stats.get(cost_column(name, key, cfg.cost_keys)) for key in cfg.cost_keys]
+    if any(v is None for v in values):
+        return None
+    values = [float(v) for v in values]
+    if upper and cfg.cost_margin_se > 0:
+        sem_name = "cost_discounted_sem" if discounted else "cost_sem"
+        errors = [stats.get(cost_column(sem_name, key, cfg.cost_keys)) for key in cfg.cost_keys]
+        values = [v + cfg.cost_margin_se * (e or 0.0) for v, e in zip(values, errors, strict=True)]
+    return values
 
 
 def is_feasible(stats: dict[str, float], cfg: TrainConfig) -> bool | None:
@@ -689,8 +700,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 break
             stats.update(step_stats(batch, cfg.stat_keys))
             # steps mode: J_C always from whole episodes (the batch's pieces of episodes would each restart the
-            # discount); whole-episode batches: the losses' own discounted estimate equals it
-            measured = measured_cost(stats, cfg) if cfg.cost_measure == "episode" or steps_mode else None
+            # discount); whole-episode batches: the losses' own discounted estimate equals it (plus the margin, if any)
+            given = cfg.cost_measure == "episode" or steps_mode or cfg.cost_margin_se > 0
+            measured = measured_cost(stats, cfg, upper=True) if given else None
 
             update_start = time.perf_counter()
             diagnostics = loss.step(batch, cost_value=measured)

@@ -369,6 +369,21 @@ def test_the_loss_gets_the_measured_episode_cost_as_j_c(algo, measure, tmp_path)
         "the mean undiscounted" if measure == "episode" else "the mean discounted")
 
 
+@pytest.mark.parametrize("measure", ["episode", "discounted"])
+def test_cost_margin_se_gives_the_loss_an_upper_bound_and_the_rows_the_mean(measure, tmp_path):
+    cfg = config_for("cpo", PENDULUM, ["iterations=2", "trajectories_per_iteration=3", "max_episode_steps=20", "hidden=8",
+                                       f"cost_measure={measure}", "cost_limit=5", COSTLY, "cost_margin_se=2",
+                                       f"out={tmp_path / 'r'}"])
+    train(cfg)
+    name, sem = ("cost_mean", "cost_sem") if measure == "episode" else ("cost_discounted_mean", "cost_discounted_sem")
+    for r in _rows(tmp_path / "r"):
+        assert r[sem] > 0  # three episodes from different starts: their costs differ
+        assert r["algo/cost_value"] == pytest.approx(r[name] + 2 * r[sem], rel=1e-6)
+        assert r["feasible"] == (r[name] <= 5.0)  # what is reported stays the plain mean
+    with pytest.raises(ValueError, match="cost_margin_se=-1.0 must be a finite number >= 0"):
+        config_for("cpo", PENDULUM, ["cost_margin_se=-1"])
+
+
 # ---------------------------------------------------------------------------- 7. clip_actions
 HALF_CHEETAH_CTRL_WEIGHT = 0.1
 """Gymnasium's HalfCheetah-v5 ``ctrl_cost_weight`` default (``half_cheetah_v5.py``: ``0.1 * sum(a^2)``)."""
