@@ -35,6 +35,7 @@ from typing import Any, Union
 
 # the choices below each have one source: ALGOS the registry, SCHEDULES the solver, ESTIMATORS the losses, PRESETS
 # a module of plain values (the command line lists their names without importing torch)
+from capo_rl.algos.cost_bias import PREDICTING_ALGOS
 from capo_rl.algos.presets import PRESET_NAMES, PRESETS
 from capo_rl.algos.registry import ALGORITHMS, ALGOS, unused_fields
 from capo_rl.modules import ACTIVATIONS, MEAN_INITS
@@ -113,6 +114,9 @@ class TrainConfig:
             mean over the batch's ended episodes: a one-sided upper confidence bound, so that the limit holds for the
             cost that a batch of a few episodes cannot pin down (``0``: the mean itself). The metric rows keep the plain
             mean (``cost_mean``) beside ``cost_sem``.
+        cost_bias_window: CPO and CAPO get ``J_C`` plus the mean of their last ``cost_bias_window`` prediction errors
+            (the measured cost of a batch minus the linearized cost the update before predicted for it), where that
+            mean is positive (:mod:`capo_rl.algos.cost_bias`); ``0``: off.
         gamma: discount of returns and costs.
         delta: KL / imitation bound (CAPO, TRPO, CPO; paper: 0.05), on the mean KL of the whole action distribution.
         delta_per_action_dim: read ``delta`` per action dimension: the losses get ``delta * action_dim``. This is
@@ -187,6 +191,7 @@ class TrainConfig:
     cost_measure: str = "discounted"
     cost_keys: tuple[str, ...] = ("cost",)
     cost_margin_se: float = 0.0
+    cost_bias_window: int = 0
     gamma: float = 0.99
     delta: float = 0.05
     delta_per_action_dim: bool = False
@@ -243,6 +248,11 @@ class TrainConfig:
         if not (isinstance(self.cost_margin_se, (int, float)) and math.isfinite(self.cost_margin_se)
                 and self.cost_margin_se >= 0):
             raise ValueError(f"cost_margin_se={self.cost_margin_se!r} must be a finite number >= 0 (standard errors)")
+        if not (isinstance(self.cost_bias_window, int) and self.cost_bias_window >= 0):
+            raise ValueError(f"cost_bias_window={self.cost_bias_window!r} must be an integer >= 0")
+        if self.cost_bias_window and self.algo not in PREDICTING_ALGOS:
+            raise ValueError(f"cost_bias_window={self.cost_bias_window} needs a loss that predicts its cost "
+                             f"{PREDICTING_ALGOS}, not algo {self.algo!r}")
         for name in ("iterations", "trajectories_per_iteration", "num_envs", "value_epochs", "value_minibatch"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be >= 1")

@@ -66,6 +66,7 @@ from torchrl.envs import EnvBase
 from tqdm.auto import tqdm
 
 from capo_rl.algos.config import TrainConfig
+from capo_rl.algos.cost_bias import BIAS_COLUMN, CostBiasCorrection
 from capo_rl.algos.env_factory import (
     COST_KEY,
     DEFAULT_OBSERVATION_KEY,
@@ -680,6 +681,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         if saved is not None and isinstance(collector, VectorCollector):  # the envs' exact states: the run goes on
             collector.load_state_dict(saved["envs"])
             tracker.load_state_dict(saved["tracker"])
+    bias = CostBiasCorrection(cfg.cost_bias_window, cfg.cost_keys) if cfg.cost_bias_window else None
+    if bias is not None and rows:
+        bias.load_rows(rows, measured_cost(rows[-1], cfg))
     writer = MetricWriter(run_dir, cfg, rows)
     stopped: str | None = None  # why training ended early, if it did
     elapsed = rows[-1]["wall_time_s"] if rows else 0.0  # a resumed run's clock continues
@@ -703,15 +707,24 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             # discount); whole-episode batches: the losses' own discounted estimate equals it (plus the margin, if any)
             given = cfg.cost_measure == "episode" or steps_mode or cfg.cost_margin_se > 0
             measured = measured_cost(stats, cfg, upper=True) if given else None
+            corrected: dict[str, float] = {}  # the linearization's bias, measured between updates (cost_bias_window)
+            if bias is not None:
+                corrected.update(bias.observe(measured_cost(stats, cfg)))
+                if measured is not None:
+                    shift = bias.correction()
+                    measured = [m + b for m, b in zip(measured, shift, strict=True)]
+                    corrected.update(zip(bias.columns(BIAS_COLUMN), shift, strict=True))
 
             update_start = time.perf_counter()
             diagnostics = loss.step(batch, cost_value=measured)
+            if bias is not None:
+                corrected.update(bias.record_step(diagnostics))
             if normalizer is not None:  # after the update, which scored the batch under the statistics it was sampled with
                 normalizer.update(batch.get(cfg.observation_key)[batch.get(("collector", "mask"))])
             update_time = time.perf_counter() - update_start
 
             row = {"iteration": iteration, "frames": (iteration + 1) * frames_per_batch, **stats,
-                   "cost_limit": cfg.cost_limit, "feasible": is_feasible(stats, cfg),
+                   **corrected, "cost_limit": cfg.cost_limit, "feasible": is_feasible(stats, cfg),
                    "wall_time_s": time.perf_counter() - start, "collect_time_s": collect_time,
                    "update_time_s": update_time, **flatten_diagnostics(diagnostics)}
             writer.write(row)

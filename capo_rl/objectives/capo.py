@@ -278,7 +278,8 @@ class CAPOLoss(PolicyGradientLoss):
         Diagnostics: ``eta``, ``gFg`` (``g^T F g``; ``g^T F^-1 g`` with ``metric="fisher"``), ``lambda``
         and ``phi`` (per cost constraint; with an ``action_bound``, ``bound_quantile_max``, the batch's
         highest action quantile before the step, and ``bound_lambda``, the sum of its rows' multipliers),
-        ``cost_value``, ``step_norm``, ``kl`` (measured after the step: never above ``delta``, see
+        ``cost_value``, ``predicted_cost`` (the linearized ``J_C + p_i^T D`` of the step taken), ``step_norm``,
+        ``kl`` (measured after the step: never above ``delta``, see
         :meth:`_within_kl`), ``kl_backtracks`` (how often the safeguard shrank the step), ``recovery``
         (the start violated a constraint) and ``solver_status`` / ``solver_message`` (non-tensor).
         """
@@ -344,9 +345,11 @@ class CAPOLoss(PolicyGradientLoss):
                 message = f"{message}; step shrunk {backtracks} time(s) by {KL_BACKTRACK} to keep the measured KL <= delta"
         else:
             message = f"{res.message}: no step taken"
+        predicted = J_C.float() + (P[:m].to(step) @ step).float() if usable else J_C.float()  # J_C + p_i^T D
         return self._report(eta=eta, gFg=gFg, phi=phi, m=m, J_C=J_C, status=res.status.name, message=message,
                             step=step if usable else None, old=old, td=tensordict, mask=mask,
-                            lam=res.lam, recovery=recovery, backtracks=backtracks, kl=kl, fitted=fitted)
+                            lam=res.lam, recovery=recovery, backtracks=backtracks, kl=kl, fitted=fitted,
+                            predicted=predicted)
 
     def _within_kl(self, theta_n: torch.Tensor, step: torch.Tensor, old, td: TensorDictBase,
                    mask) -> tuple[torch.Tensor | None, int, torch.Tensor | None]:
@@ -368,7 +371,7 @@ class CAPOLoss(PolicyGradientLoss):
         return None, KL_BACKTRACK_STEPS, None
 
     def _report(self, eta, gFg, phi, m, J_C, status, message, step, old, td, mask, lam=None, recovery=False,
-                backtracks=0, kl=None, fitted=None):
+                backtracks=0, kl=None, fitted=None, predicted=None):
         if kl is None:  # no accepted step measured it: the KL of the parameters as they are
             with torch.no_grad():
                 kl = mean_kl(old, self.actor_network.get_dist(td), mask)
@@ -378,7 +381,8 @@ class CAPOLoss(PolicyGradientLoss):
             extra = {"bound_quantile_max": (phi[m:].max() + self.action_bound.limit).detach().float(),
                      "bound_lambda": lam[m:].sum()}
         out = TensorDict({"eta": torch.tensor(eta), "gFg": torch.tensor(gFg), "phi": phi[:m].detach().float(),
-                          "cost_value": J_C.float(), **extra,
+                          "cost_value": J_C.float(), "predicted_cost": J_C.float() if predicted is None else predicted,
+                          **extra,
                           "lambda": lam[:m],
                           "step_norm": torch.tensor(0.0 if step is None else float(step.norm())),
                           "kl": kl.detach(), "recovery": torch.tensor(recovery),

@@ -217,7 +217,8 @@ class CPOLoss(TrustRegionLoss):
         ``cost_value``: ``J_C`` per constraint measured by the caller (e.g. the mean undiscounted episode
         cost, Safety-Gymnasium's convention); ``None``: the batch's mean discounted trajectory cost.
 
-        Diagnostics: ``lambda``, ``nu``, ``kl`` (measured after the step), ``cost_value``, ``step_norm``,
+        Diagnostics: ``lambda``, ``nu``, ``kl`` (measured after the step), ``cost_value``, ``predicted_cost``
+        (the linearized ``J_C + b^T D`` of the step taken), ``step_norm``,
         ``c``, ``q``, ``r``, ``s``, ``step_fraction``, ``backtracks`` and the non-tensor ``case`` (a
         :class:`CPOCase` name), ``solver_status`` (``ACCEPTED``, ``LINE_SEARCH_FAILED``, ``ZERO_STEP`` or
         ``NUMERICAL_ERROR``) and ``solver_message``.
@@ -250,7 +251,9 @@ class CPOLoss(TrustRegionLoss):
     @staticmethod
     def _report(batch, sol: CPOSubproblemSolution | None, c: float, status: str, message: str, kl: float = 0.0,
                 step: torch.Tensor | None = None, fraction: float = 0.0, backtracks: int = 0) -> TensorDict:
-        out = TensorDict({"lambda": torch.tensor(0.0 if sol is None else sol.lam),
+        # the linear model's J_C after the step taken: J_C + b^T D (J_C itself when no step was taken)
+        predicted = batch.J_C.float() + (0.0 if step is None else float(batch.P[0].to(step) @ step))
+        out = TensorDict({"lambda": torch.tensor(0.0 if sol is None else sol.lam), "predicted_cost": predicted,
                           "nu": torch.tensor(0.0 if sol is None else sol.nu),
                           "kl": torch.tensor(kl), "cost_value": batch.J_C.float(),
                           "step_norm": torch.tensor(0.0 if step is None else float(step.norm())),

@@ -384,6 +384,31 @@ def test_cost_margin_se_gives_the_loss_an_upper_bound_and_the_rows_the_mean(meas
         config_for("cpo", PENDULUM, ["cost_margin_se=-1"])
 
 
+@pytest.mark.parametrize("algo", ["cpo", "capo"])
+def test_cost_bias_window_adds_the_mean_prediction_error_and_resumes(algo, tmp_path):
+    """Each batch's error is its measured cost minus the last update's linear prediction, recomputed here from the
+    rows; the loss gets the measured cost plus the positive mean of the last two errors; a resumed run goes on."""
+    options = ["trajectories_per_iteration=3", "max_episode_steps=20", "hidden=8", "cost_measure=episode",
+               "cost_limit=5", COSTLY, "cost_bias_window=2", f"out={tmp_path / 'r'}", "resume=true"]
+    train(config_for(algo, PENDULUM, ["iterations=2", *options]))
+    train(config_for(algo, PENDULUM, ["iterations=5", *options]))
+    rows = _rows(tmp_path / "r")
+    assert len(rows) == 5
+    errors = []
+    for previous, row in zip(rows, rows[1:], strict=False):
+        predicted = previous["cost_mean"] + previous["cost_predicted_change"]
+        assert previous["cost_predicted_change"] == pytest.approx(previous["algo/predicted_cost"]
+                                                                  - previous["algo/cost_value"], abs=1e-4)
+        assert row["cost_prediction_error"] == pytest.approx(row["cost_mean"] - predicted, abs=1e-4)
+        errors.append(row["cost_prediction_error"])
+        shift = max(0.0, sum(errors[-2:]) / len(errors[-2:]))
+        assert row["cost_bias"] == pytest.approx(shift, abs=1e-4)
+        assert row["algo/cost_value"] == pytest.approx(row["cost_mean"] + shift, abs=1e-4)
+    assert rows[0]["cost_bias"] == 0.0 and "cost_prediction_error" not in rows[0]
+    with pytest.raises(ValueError, match="cost_bias_window=3 needs a loss that predicts its cost"):
+        config_for("ppo_lag", PENDULUM, ["cost_bias_window=3"])
+
+
 # ---------------------------------------------------------------------------- 7. clip_actions
 HALF_CHEETAH_CTRL_WEIGHT = 0.1
 """Gymnasium's HalfCheetah-v5 ``ctrl_cost_weight`` default (``half_cheetah_v5.py``: ``0.1 * sum(a^2)``)."""
