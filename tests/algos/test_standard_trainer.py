@@ -148,8 +148,11 @@ def test_episode_tracker_matches_numpy_sums_over_a_single_env_stream():
     assert stats == {"episodes": 2, "return_mean": np.mean(rets), "cost_mean/a": np.mean([c[0] for c in costs]),
                      "cost_discounted_mean/a": np.mean([c[0] for c in costs]),
                      "cost_mean/b": np.mean([c[1] for c in costs]), "cost_discounted_mean/b": np.mean([c[1] for c in costs]),
+                     **{f"{name}/{key}": pytest.approx(np.std([c[i] for c in costs], ddof=1) / np.sqrt(len(costs)))
+                        for name in ("cost_sem", "cost_discounted_sem") for i, key in enumerate("ab")},
                      "episode_length_mean": np.mean(lengths), "terminated_frac": np.mean(terms)}
     none = dict.fromkeys(["return_mean", "cost_mean/a", "cost_discounted_mean/a", "cost_mean/b", "cost_discounted_mean/b",
+                          "cost_sem/a", "cost_discounted_sem/a", "cost_sem/b", "cost_discounted_sem/b",
                           "episode_length_mean", "terminated_frac"])
     assert got[1][0].stats(("a", "b")) == {"episodes": 0, **none}
 
