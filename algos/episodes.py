@@ -26,6 +26,7 @@ Examples:
 from __future__ import annotations
 
 import math
+import statistics
 from dataclasses import dataclass, field
 
 import torch
@@ -42,11 +43,9 @@ def standard_error(values: list[float]) -> float | None:
     >>> standard_error([4.0]) is None
     True
     """
-    n = len(values)
-    if n < 2:
+    if len(values) < 2:
         return None
-    mean = sum(values) / n
-    return math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1) / n)
+    return statistics.stdev(values) / math.sqrt(len(values))
 
 
 def cost_column(name: str, key: str, cost_keys: tuple[str, ...]) -> str:

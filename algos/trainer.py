@@ -704,8 +704,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 break
             stats.update(step_stats(batch, cfg.stat_keys))
             # steps mode: J_C always from whole episodes (the batch's pieces of episodes would each restart the
-            # discount); whole-episode batches: the losses' own discounted estimate equals it (plus the margin, if any)
-            given = cfg.cost_measure == "episode" or steps_mode or cfg.cost_margin_se > 0
+            # discount); whole-episode batches: the losses' own discounted estimate equals it (plus a margin or bias)
+            given = cfg.cost_measure == "episode" or steps_mode or cfg.cost_margin_se > 0 or bias is not None
             measured = measured_cost(stats, cfg, upper=True) if given else None
             corrected: dict[str, float] = {}  # the linearization's bias, measured between updates (cost_bias_window)
             if bias is not None:
@@ -717,11 +717,11 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
 
             update_start = time.perf_counter()
             diagnostics = loss.step(batch, cost_value=measured)
-            if bias is not None:
-                corrected.update(bias.record_step(diagnostics))
             if normalizer is not None:  # after the update, which scored the batch under the statistics it was sampled with
                 normalizer.update(batch.get(cfg.observation_key)[batch.get(("collector", "mask"))])
             update_time = time.perf_counter() - update_start
+            if bias is not None:
+                corrected.update(bias.record_step(diagnostics))
 
             row = {"iteration": iteration, "frames": (iteration + 1) * frames_per_batch, **stats,
                    **corrected, "cost_limit": cfg.cost_limit, "feasible": is_feasible(stats, cfg),
