@@ -62,7 +62,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.collectors.utils import split_trajectories
-from torchrl.envs import EnvBase
+from torchrl.envs import Compose, EnvBase, StepCounter, TransformedEnv
 from tqdm.auto import tqdm
 
 from capo_rl.algos.config import TrainConfig
@@ -70,6 +70,7 @@ from capo_rl.algos.cost_bias import BIAS_COLUMN, CostBiasCorrection
 from capo_rl.algos.env_factory import (
     COST_KEY,
     DEFAULT_OBSERVATION_KEY,
+    ClipAction,
     default_observation_key,
     import_callable,
     make_training_env,
@@ -599,6 +600,28 @@ def collect(cfg: TrainConfig, env, batches, iteration: int, tracker: EpisodeTrac
     return split_trajectories(raw), ended.stats(cfg.cost_keys)
 
 
+def episode_collector(env: EnvBase, actor: Any, frames_per_batch: int, postproc: Any = None) -> Any | None:
+    """The env's own collector of whole-episode batches (its ``episode_collector`` method, e.g.
+    :class:`~capo_rl.envs.torchrl_env.EpisodeCollector`): the batches torchrl's ``Collector`` with
+    ``reset_at_each_iter`` gives, in a plain loop. Only for one env wrapped as :func:`make_env` wraps a factory
+    env: a ``StepCounter``, then optionally a :class:`~capo_rl.algos.env_factory.ClipAction`; ``None`` otherwise
+    (the caller then builds torchrl's)."""
+    if not isinstance(env, TransformedEnv) or env.batch_size:
+        return None
+    make = getattr(env.base_env, "episode_collector", None)
+    transforms = list(env.transform) if isinstance(env.transform, Compose) else [env.transform]
+    if make is None or not transforms or type(transforms[0]) is not StepCounter:
+        return None
+    counter, rest, bounds = transforms[0], transforms[1:], None
+    if (counter.step_count_key, counter.truncated_key, counter.update_done) != ("step_count", "truncated", True):
+        return None
+    if rest and type(rest[0]) is ClipAction and list(rest[0].in_keys_inv) == [env.action_key] == ["action"]:
+        bounds, rest = (rest[0].low, rest[0].high), rest[1:]
+    if rest:
+        return None
+    return make(actor, frames_per_batch, max_steps=counter.max_steps, action_bounds=bounds, postproc=postproc)
+
+
 def train_recovering(cfg: TrainConfig) -> dict[str, Any]:
     """:func:`train` for a sweep: a run whose files cannot be read back (:class:`CorruptRunError`) is moved aside to
     ``<run_dir>.corrupt-<k>`` (nothing is deleted), a one-line warning names the file, and the run trains again
@@ -669,7 +692,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if vectorized:
         collector = VectorCollector(vector_envs, actor, frames_per_batch, cfg.cost_keys, seed=env_seed,
                                     postproc=batch_reward)
-    else:
+    else:  # whole episodes from an env that collects its own (the ultrasound env): the same batches, faster
+        collector = None if steps_mode else episode_collector(env, actor, frames_per_batch, batch_reward)
+    if collector is None:
         collector = Collector(env, actor, frames_per_batch=frames_per_batch,
                               total_frames=max(remaining, 1) * frames_per_batch, reset_at_each_iter=not steps_mode,
                               max_frames_per_traj=0, postproc=batch_reward,

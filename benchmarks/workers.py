@@ -7,7 +7,9 @@ in a worker, so a run's numbers do not depend on ``--workers``. Workers are *spa
 forked torch or MuJoCo state is unsafe), and their per-run tqdm bars are off: only the bar over the
 jobs shows.
 
-``fn`` must be picklable for ``workers > 1``: a module-level function.
+``fn`` must be picklable for ``workers > 1``: a module-level function. Inside a :func:`worker_pool` block the
+calls share their worker processes (a sweep's runs, then its scans); ``order`` submits the jobs in another order
+than the one they are returned in (longest first keeps every worker busy to the end).
 
 Examples:
     >>> map_jobs(abs, [-2, 3, -5], workers=1, desc="doctest", progress=False)
@@ -16,9 +18,10 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any, TypeVar
 
 import torch
@@ -36,6 +39,8 @@ any initializer runs: set in the parent while the pool starts, the workers inher
 
 Job = TypeVar("Job")
 Result = TypeVar("Result")
+_SHARED: dict[str, Any] = {}
+"""The pool a :func:`worker_pool` block keeps (``workers``, ``executor``: None until the first call spawns it)."""
 
 
 def init_worker() -> None:
@@ -43,8 +48,35 @@ def init_worker() -> None:
     torch.set_num_threads(RUN_THREADS)
 
 
+@contextlib.contextmanager
+def worker_pool(workers: int) -> Iterator[None]:
+    """Keep :func:`map_jobs`' spawned workers alive across its calls with ``workers`` processes inside the block.
+
+    A sweep trains its runs, then scans: with one pool for both, the scans start in the processes that trained,
+    which have imported torch, MuJoCo and dm_control, loaded the compiled kernels and built the detector's ONNX
+    Runtime session already (a fresh spawned worker spends 4-8 s on that before its first job: measured
+    2026-12-24 on this 2-core machine, import 4.0-8.4 s, first scan 25.2 s against 15.2 s for the next). Nested
+    blocks, ``workers == 1`` and Ray change nothing. A worker that dies is replaced as in :func:`map_jobs`.
+
+    >>> with worker_pool(2):
+    ...     map_jobs(abs, [-1, 2], workers=2, progress=False), map_jobs(abs, [-3], workers=2, progress=False)
+    ([1, 2], [3])
+    """
+    if workers <= 1 or _SHARED:
+        yield
+        return
+    _SHARED.update(workers=workers, executor=None)
+    try:
+        yield
+    finally:
+        executor = _SHARED.get("executor")
+        _SHARED.clear()
+        if executor is not None:
+            executor.shutdown()
+
+
 def map_jobs(fn: Callable[[Job], Result], jobs: Sequence[Job], workers: int = 1, desc: str = "runs",
-             progress: bool = True, ray_address: str | None = None) -> list[Result]:
+             progress: bool = True, ray_address: str | None = None, order: Sequence[int] | None = None) -> list[Result]:
     """``[fn(job) for job in jobs]``, in order, in ``workers`` spawned processes when ``workers > 1``.
 
     A tqdm bar counts the finished jobs (``progress=False``: none). An exception in a job is raised
@@ -52,22 +84,29 @@ def map_jobs(fn: Callable[[Job], Result], jobs: Sequence[Job], workers: int = 1,
     memory) takes the pool down: the unfinished jobs run again in fresh workers, up to :data:`MAX_POOL_RESTARTS`
     times (a one-line warning each time), so ``fn`` must be safe to rerun (a training run resumes).
 
+    ``order``: the indices of ``jobs`` in the order workers (or Ray) should take them, e.g. the longest first so
+    that no worker idles at the end while another finishes a long job; the results keep the order of ``jobs``.
+    One process runs the jobs as listed.
+
     ``ray_address``: run each job as a Ray task instead (:func:`_on_ray`; ``workers`` is then ignored, Ray's
     CPUs decide): ``"local"`` starts a Ray instance on this machine, ``"auto"`` joins the running cluster
     (``ray start``, ``RAY_ADDRESS``) or starts a local one when there is none, anything else is a cluster address.
     """
     if workers < 1:
         raise ValueError(f"workers={workers!r} must be >= 1")
+    order = list(range(len(jobs))) if order is None else [int(i) for i in order]
+    if sorted(order) != list(range(len(jobs))):
+        raise ValueError(f"order must list each of the {len(jobs)} job indices once, got {order!r}")
     from tqdm.auto import tqdm
 
     # no disable=False when progress is on: an explicit argument would override the user's TQDM_DISABLE
     bar = tqdm(total=len(jobs), desc=desc, unit="run", **({} if progress else {"disable": True}))
     try:
         if ray_address is not None:
-            return _on_ray(fn, jobs, ray_address, bar)
+            return _on_ray(fn, jobs, ray_address, bar, order)
         if workers == 1:
             return _sequential(fn, jobs, bar)
-        return _in_pool(fn, jobs, workers, bar)
+        return _in_pool(fn, jobs, workers, bar, order)
     finally:
         bar.close()
 
@@ -85,29 +124,44 @@ def _sequential(fn: Callable[[Job], Result], jobs: Sequence[Job], bar: Any) -> l
         torch.set_num_threads(threads)
 
 
-def _in_pool(fn: Callable[[Job], Result], jobs: Sequence[Job], workers: int, bar: Any) -> list[Result]:
+def _pool(workers: int) -> tuple[Any, bool]:
+    """An executor of ``workers`` spawned processes: the :func:`worker_pool` block's (kept open), else a new one
+    (closed by the caller: the flag)."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
+
+    shared = _SHARED.get("workers") == workers
+    if shared and _SHARED["executor"] is not None:
+        return _SHARED["executor"], False
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=init_worker)
+    if shared:
+        _SHARED["executor"] = pool
+    return pool, not shared
+
+
+def _in_pool(fn: Callable[[Job], Result], jobs: Sequence[Job], workers: int, bar: Any, order: list[int]) -> list[Result]:
     from concurrent.futures.process import BrokenProcessPool
 
     previous = os.environ.get(NO_PROGRESS_ENV)
-    os.environ[NO_PROGRESS_ENV] = "1"
+    os.environ[NO_PROGRESS_ENV] = "1"  # the pool spawns its workers on the first submits, below
     results: dict[int, Result] = {}
     pending = list(range(len(jobs)))
     restarts = 0
     try:
         while True:
             futures = {}
+            pool, close = _pool(workers)
             try:
-                with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=init_worker) as pool:
-                    futures = {i: pool.submit(fn, jobs[i]) for i in pending}
-                    for future in futures.values():
-                        future.add_done_callback(_count_success(bar))
-                    for i in pending:  # in order: a job's own exception is raised as the sequential loop would
-                        results[i] = futures[i].result()
+                unfinished = set(pending)
+                futures = {i: pool.submit(fn, jobs[i]) for i in order if i in unfinished}
+                for future in futures.values():
+                    future.add_done_callback(_count_success(bar))
+                for i in pending:  # in order: a job's own exception is raised as the sequential loop would
+                    results[i] = futures[i].result()
                 return [results[i] for i in range(len(jobs))]
             except BrokenProcessPool as err:
+                if not close:  # the shared pool is broken: the next round spawns a fresh one
+                    _SHARED["executor"], close = None, True
                 finished = [i for i, f in futures.items() if f.done() and not f.cancelled() and f.exception() is None]
                 results.update({i: futures[i].result() for i in finished})
                 pending = [i for i in pending if i not in results]
@@ -117,6 +171,9 @@ def _in_pool(fn: Callable[[Job], Result], jobs: Sequence[Job], workers: int, bar
                 restarts += 1
                 print(f"capo-rl: warning: a worker process died ({err}); restarting the workers for the "
                       f"{len(pending)} unfinished job(s), which resume from their last checkpoints", file=sys.stderr)
+            finally:
+                if close:
+                    pool.shutdown()
     finally:
         if previous is None:
             os.environ.pop(NO_PROGRESS_ENV, None)
@@ -161,15 +218,18 @@ def connect_ray(address: str) -> str:
     return f"joined the Ray cluster at {address}"
 
 
-def _on_ray(fn: Callable[[Job], Result], jobs: Sequence[Job], address: str, bar: Any) -> list[Result]:
+def _on_ray(fn: Callable[[Job], Result], jobs: Sequence[Job], address: str, bar: Any,
+            order: list[int] | None = None) -> list[Result]:
     """Each job a Ray task declaring :data:`RAY_TASK_CPUS` CPU(s), retried :data:`RAY_TASK_RETRIES` times on worker
-    loss; results in job order (a job's own exception is raised, as the sequential loop would)."""
+    loss, submitted in ``order``; results in job order (a job's own exception is raised, as the sequential loop
+    would)."""
     import ray
 
     how = connect_ray(address)
     print(f"capo-rl: {how} ({ray.cluster_resources().get('CPU', 0):g} CPUs)", file=sys.stderr)
     task = ray.remote(num_cpus=RAY_TASK_CPUS, max_retries=RAY_TASK_RETRIES, retry_exceptions=False)(_ray_job)
-    refs = [task.remote(fn, job) for job in jobs]
+    submitted = {i: task.remote(fn, jobs[i]) for i in (range(len(jobs)) if order is None else order)}
+    refs = [submitted[i] for i in range(len(jobs))]
     waiting = list(refs)
     while waiting:
         done, waiting = ray.wait(waiting, num_returns=1)

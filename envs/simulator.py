@@ -52,6 +52,22 @@ from capo_rl.envs.physics.tissue import DEFAULT_MEAN_STIFFNESS, TissueMechanics,
 FRAME_PERIOD_S = 0.04
 """One image every 40 ms: 25 frames/s, a B-mode frame rate of a USB linear probe."""
 IK_TOLERANCE_M = 1e-6
+RESET_POSE_CACHE = 64
+"""Reset poses a simulator remembers (:meth:`UltrasoundSim._lens_pose`): two per key location and initial force."""
+
+
+_CALIBRATIONS: dict[tuple, float] = {}
+"""``calibrate_for_phantom`` results of this process, by phantom geometry (its frozen ``PhantomConfig``) and stiffness."""
+
+
+def _calibrated(phantom: Phantom, mean_stiffness: float) -> float:
+    """``calibrate_for_phantom(phantom, mean_stiffness)``, once per phantom geometry and stiffness: a pure function
+    of the two (200 bisection steps, 0.17 s: measured 2026-12-24 on this 2-core machine under load), and a sweep
+    worker builds a simulator per run and scan on the same few phantoms."""
+    key = (phantom.config, float(mean_stiffness))
+    if key not in _CALIBRATIONS:
+        _CALIBRATIONS[key] = calibrate_for_phantom(phantom, mean_stiffness)
+    return _CALIBRATIONS[key]
 
 
 @dataclass
@@ -129,7 +145,7 @@ class UltrasoundSim:
         if not (self.frame_period > 0 and abs(substeps - round(substeps)) < 1e-6):
             raise ValueError(f"frame_period={self.frame_period} s must be a positive multiple of the {self.dt} s timestep")
         self.substeps = int(round(substeps))
-        self.deep_stiffness = calibrate_for_phantom(self.phantom, self.mean_stiffness)
+        self.deep_stiffness = _calibrated(self.phantom, self.mean_stiffness)
         self._minv_jt_t = np.zeros((6, self.model.nv))
         self._q_seed = np.array([0.0, 0.3, -1.0, 0.0, 0.7, 0.0])
         self.rng = np.random.default_rng(self.seed)
@@ -144,6 +160,7 @@ class UltrasoundSim:
         self._noise = np.zeros((0, 6))  # the frame's F/T noise, one row per control cycle (drawn in begin_frame)
         self._noise_row = 0
         self._planned_tip: tuple[float, tuple[float, float]] | None = None  # (y, the true tip's (x, z) there)
+        self._reset_poses: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # _lens_pose's
 
     # ----- set-up -----------------------------------------------------------------------------
     def bind(self, physics: mjcf.Physics) -> None:
@@ -228,7 +245,7 @@ class UltrasoundSim:
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         # tare in air: lens 10 mm above the skin, at rest, gravity compensated
-        centre, R = equilibrium_lens_pose(self.phantom, x, y, -0.01)
+        centre, R = self._lens_pose(x, y, -0.01)
         self._solve_ik(centre + PHANTOM_ORIGIN, R)
         self._rest_forward()
         self.reading.tare(self._raw_force(), self._raw_torque(), self._probe_rotation())
@@ -239,7 +256,7 @@ class UltrasoundSim:
         self._target_position = self._process_target(y)
         if self.steer_on_detections and speed > 0:  # the operator starts the scan on the process
             self.tracker = ProcessTracker(x=float(self._target_position[0]), y=float(y), z=float(self._target_position[2]))
-        centre, R = equilibrium_lens_pose(self.phantom, x, y, depth, through=self._target_position)
+        centre, R = self._lens_pose(x, y, depth, through=self._target_position)
         self._solve_ik(centre + PHANTOM_ORIGIN, R)
         self._rest_forward()
         self._target_R = R
@@ -262,6 +279,18 @@ class UltrasoundSim:
         self._max_force, self._clamped, self._tripped = 0.0, False, False
         self._last_force = None
         return self._observe(max_force=0.0, clamped=False, tripped=False)
+
+    def _lens_pose(self, x: float, y: float, depth: float, through: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``formation.equilibrium_lens_pose`` on this sim's phantom, remembered per argument: a pure function of
+        them, and a key-location episode resets to the same two poses every time (3-5 ms of its 11-16 ms reset:
+        measured 2026-12-24 on this 2-core machine under load, lumbar_2, cProfile of 100 resets)."""
+        key = (float(x), float(y), float(depth), None if through is None else np.asarray(through, dtype=float).tobytes())
+        pose = self._reset_poses.get(key)
+        if pose is None:
+            if len(self._reset_poses) >= RESET_POSE_CACHE:  # scans reset anywhere along the back: keep it bounded
+                self._reset_poses.clear()
+            pose = self._reset_poses[key] = equilibrium_lens_pose(self.phantom, x, y, depth, through=through)
+        return pose[0].copy(), pose[1].copy()
 
     def _rest_forward(self) -> None:
         """Zero velocity, gravity-compensating torques, and a forward pass (sensors at static load).

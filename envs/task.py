@@ -165,6 +165,23 @@ _DRAW_SEED = object()
 """No noise seed was given for the next episode: draw one from composer's ``random_state``."""
 
 
+SHARED_PHANTOMS = 8
+"""Phantoms a process keeps (:func:`shared_phantom`; 11 MB each): a reproduce sweep uses four (the nominal one and
+three Cobb variants)."""
+_PHANTOMS: dict[int | None, Phantom] = {}
+
+
+def shared_phantom(phantom_seed: int | None = None) -> Phantom:
+    """``Phantom(phantom_seed=...)``, built once per process and seed (the :data:`SHARED_PHANTOMS` latest kept): its
+    geometry is fixed at construction and only read after, and a sweep worker builds a task per run and scan (0.16 s
+    each for the bone tables: measured 2026-12-24 on this 2-core machine under load)."""
+    if phantom_seed not in _PHANTOMS:
+        if len(_PHANTOMS) >= SHARED_PHANTOMS:
+            del _PHANTOMS[next(iter(_PHANTOMS))]
+        _PHANTOMS[phantom_seed] = Phantom(phantom_seed=phantom_seed)
+    return _PHANTOMS[phantom_seed]
+
+
 class SpineUltrasoundTask(composer.Task):
     """Key-location or scan episodes (``TaskConfig``) as a composer task; the action is the force set-point (N).
 
@@ -179,7 +196,7 @@ class SpineUltrasoundTask(composer.Task):
         if isinstance(scorer, str):
             config, scorer = replace(config, scorer=scorer), None
         self.config = config
-        self.phantom = Phantom(phantom_seed=config.phantom_seed)
+        self.phantom = shared_phantom(config.phantom_seed)
         shield = ForceShield(max_setpoint=config.max_setpoint, hard_limit=config.hard_limit)
         steer = config.task == "scan" and config.planner == "detector"
         self.sim = UltrasoundSim(self.phantom, mean_stiffness=config.mean_stiffness, image_shape=config.image_shape,
@@ -460,13 +477,19 @@ class TaskRunner:
 
     def step(self, setpoint: float) -> tuple[dict, float, float, bool, bool, dict]:
         """One frame at force ``setpoint`` (N): observation, reward, cost, terminated, truncated, info."""
-        timestep = self.env.step(np.asarray(setpoint, dtype=np.float64).reshape(-1)[:1])
+        reward, terminated, truncated = self.advance(setpoint)
         info = self.task.info()
-        info["score"] = float(timestep.reward)
+        info["score"] = reward
+        return ({k: self.observables[k] for k in OBSERVATION_KEYS}, reward, float(info["cost"]), terminated,
+                truncated, info)
+
+    def advance(self, setpoint: float) -> tuple[float, bool, bool]:
+        """:meth:`step` without building its observation and ``info`` dicts: reward, terminated, truncated; the
+        frame's observables are in :attr:`observables` (what the TorchRL env and its collector read)."""
+        timestep = self.env.step(np.asarray(setpoint, dtype=np.float64).reshape(-1)[:1])
+        self.observables = dict(timestep.observation)
         terminated = timestep.last() and timestep.discount == 0.0
-        truncated = timestep.last() and not terminated
-        return (self._observation(timestep), float(timestep.reward), float(info["cost"]), bool(terminated),
-                bool(truncated), info)
+        return float(timestep.reward), bool(terminated), bool(timestep.last() and not terminated)
 
     def scan_record(self) -> dict[str, np.ndarray]:
         """See :meth:`SpineUltrasoundTask.scan_record`."""

@@ -33,6 +33,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from capo_rl.envs.task import OBSERVATION_KEYS, POSE_SIZE, SAFETY_KEYS, TaskConfig, TaskRunner
 
@@ -82,10 +83,16 @@ class SpineUltrasoundEnv(EnvBase):
         data = {k: torch.as_tensor(observables[k], device=self.device) for k in (*OBSERVATION_KEYS, *SAFETY_KEYS)}
         return TensorDict(data, batch_size=())
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+    def reset_observables(self) -> dict[str, np.ndarray]:
+        """Start the next episode (episode ``k`` after :meth:`set_seed` is seeded ``seed + k``); its observables
+        (:data:`~capo_rl.envs.task.OBSERVATION_KEYS` and :data:`~capo_rl.envs.task.SAFETY_KEYS`, numpy)."""
         seed = None if self._seed is None else self._seed + self._episode
         self._episode += 1
         self.task.reset(seed=seed)
+        return self.task.observables
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        self.reset_observables()
         out = self._tensordict()
         false = torch.zeros(1, dtype=torch.bool, device=self.device)
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
@@ -93,7 +100,7 @@ class SpineUltrasoundEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
-        _, reward, _, terminated, truncated, _ = self.task.step(action)
+        reward, terminated, truncated = self.task.advance(action)
         out = self._tensordict()
         out.update({
             "reward": torch.tensor([reward], dtype=torch.float32, device=self.device),
@@ -102,6 +109,12 @@ class SpineUltrasoundEnv(EnvBase):
             "done": torch.tensor([terminated or truncated], device=self.device),
         })
         return out
+
+    def episode_collector(self, policy, frames_per_batch: int, max_steps: int | None = None,
+                          action_bounds=None, postproc=None) -> EpisodeCollector:
+        """This env's whole-episode batches in a plain loop (:class:`EpisodeCollector`): what torchrl's collector
+        gives, faster; the trainer uses it for the env as ``make_env`` wraps it."""
+        return EpisodeCollector(self, policy, frames_per_batch, max_steps, action_bounds, postproc)
 
     def _set_seed(self, seed: int | None):
         """Seeds the noise of every following episode (episode k uses ``seed + k``)."""
@@ -155,6 +168,121 @@ class BatchDetectorReward:
     def __call__(self, batch: TensorDictBase) -> TensorDictBase:
         score_images(self.scorer, batch.get("next"))
         return batch
+
+
+class EpisodeCollector:
+    """Whole-episode batches of one :class:`SpineUltrasoundEnv`, stepped in a plain loop: what torchrl's
+    ``Collector(env, policy, frames_per_batch, reset_at_each_iter=True)`` yields for the env behind a
+    ``StepCounter(max_steps)`` and an action clip (the trainer's ``make_env``), bit for bit.
+
+    torchrl's collector moves a TensorDict through the env's transforms, spec checks and ``step_mdp`` on every
+    frame, and the policy through its TensorDict wrapper; at one env this costs about as much again as the
+    simulator's frame (measured 2026-12-24 on this project's 2-core machine, lumbar_2, 100 frames per batch,
+    under the same load: torchrl 0.41-0.50 s a batch, the bare ``TaskRunner`` 0.24-0.31 s). This collector steps
+    the composer task directly (:meth:`~capo_rl.envs.task.TaskRunner.advance`), samples the policy on the image
+    tensor (:meth:`~capo_rl.modules.GaussianPolicy.sample_on_tensors` when it has it), writes into preallocated
+    arrays, and builds the batch once. It repeats torchrl's sequence exactly, so the batches are the same
+    (``tests/envs/test_torchrl_env_collector.py`` compares every entry):
+
+    * when built: one reset (torchrl's carrier) and one policy call (its probe of the policy's output keys), so
+      the env's episode counter, the simulator's inverse-kinematics start and torch's random stream advance as
+      they do there;
+    * each batch: a reset, then ``frames_per_batch`` frames; a frame that ends an episode (terminated, truncated
+      by the env or at ``max_steps``) is followed by a reset, the batch's last one too;
+    * entries: the observables before the frame at the root and after it under ``"next"``, the policy's outputs
+      (the sampled, unclipped ``action``), ``reward``, ``done`` / ``terminated`` / ``truncated`` (False at the
+      root: every root follows a reset or a frame that did not end), ``step_count`` (0 after a reset) and
+      ``("collector", "traj_ids")``, torchrl's running count: one new id per reset and per ended episode.
+
+    Args:
+        env: the env (not its ``TransformedEnv``); :meth:`SpineUltrasoundEnv.set_seed` seeds the next batch.
+        policy: a TensorDict module reading one observation key and writing ``action`` (and more).
+        frames_per_batch: frames per batch.
+        max_steps: the ``StepCounter``'s episode cap (``None``: the env's own length only).
+        action_bounds: ``(low, high)`` the env receives each action clipped to (``None``: unclipped).
+        postproc: applied to each batch (``BatchDetectorReward``).
+    """
+
+    def __init__(self, env: SpineUltrasoundEnv, policy, frames_per_batch: int, max_steps: int | None = None,
+                 action_bounds: tuple[torch.Tensor, torch.Tensor] | None = None, postproc=None):
+        if frames_per_batch < 1:
+            raise ValueError(f"frames_per_batch={frames_per_batch} must be >= 1")
+        keys = list(getattr(policy, "in_keys", ()))
+        if len(keys) != 1 or keys[0] not in OBSERVATION_KEYS:
+            raise ValueError(f"the policy must read one observation of {OBSERVATION_KEYS}, it reads {keys}")
+        self.env, self.policy, self.frames_per_batch, self.postproc = env, policy, int(frames_per_batch), postproc
+        self.max_steps = max_steps
+        self._bounds = None if action_bounds is None else tuple(torch.as_tensor(b, dtype=torch.float32)
+                                                                 for b in action_bounds)
+        self._obs_key = keys[0]
+        self._fast = getattr(policy, "sample_on_tensors", None)
+        self._shapes = {key: tuple(env.observation_spec[key].shape) for key in (*OBSERVATION_KEYS, *SAFETY_KEYS)}
+        with torch.no_grad():  # torchrl's collector, when built: its carrier's reset and its probe of the policy
+            self._act(env.reset_observables())
+        self._next_traj_id = 1  # id 0 went to the carrier
+
+    def __iter__(self):
+        while True:
+            yield self.collect()
+
+    def _act(self, observables: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        obs = torch.as_tensor(observables[self._obs_key])
+        out = self._fast(obs) if self._fast is not None else None
+        if out is None:
+            td = self.policy(TensorDict({self._obs_key: obs}, batch_size=()))
+            out = {k: v for k, v in td.items(include_nested=True, leaves_only=True) if k != self._obs_key}
+        return out
+
+    def _traj_id(self) -> int:
+        self._next_traj_id += 1
+        return self._next_traj_id - 1
+
+    @torch.no_grad()
+    def collect(self) -> TensorDictBase:
+        """The next batch, ``[frames_per_batch]`` (``postproc`` applied)."""
+        n, env = self.frames_per_batch, self.env
+        root = {key: np.empty((n, *shape), dtype=np.float32) for key, shape in self._shapes.items()}
+        after = {key: np.empty_like(buffer) for key, buffer in root.items()}
+        reward = np.empty((n, 1), dtype=np.float32)
+        terminated, truncated = np.zeros((n, 1), dtype=bool), np.zeros((n, 1), dtype=bool)
+        step_count, traj_ids = np.empty((n, 1), dtype=np.int64), np.empty(n, dtype=np.int64)
+        outputs: dict[str, torch.Tensor] = {}
+        observables, count, traj = env.reset_observables(), 0, self._traj_id()
+        with set_exploration_type(ExplorationType.RANDOM):
+            for t in range(n):
+                for key, buffer in root.items():
+                    buffer[t] = observables[key]
+                step_count[t], traj_ids[t] = count, traj
+                out = self._act(observables)
+                if not outputs:
+                    outputs = {k: torch.empty(n, *v.shape, dtype=v.dtype) for k, v in out.items()}
+                for key, buffer in outputs.items():
+                    buffer[t] = out[key]
+                action = out["action"]
+                if self._bounds is not None:  # as env_factory.ClipAction: the env gets the clipped action
+                    low, high = self._bounds
+                    action = torch.maximum(torch.minimum(action, high.to(action)), low.to(action))
+                r, ended, cut = env.task.advance(action.detach().cpu().numpy().astype(np.float64))
+                observables, count = env.task.observables, count + 1
+                cut = cut or (self.max_steps is not None and count >= self.max_steps)
+                for key, buffer in after.items():
+                    buffer[t] = observables[key]
+                reward[t], terminated[t], truncated[t] = r, ended, cut
+                if ended or cut:
+                    observables, count, traj = env.reset_observables(), 0, self._traj_id()
+        flags = {"done": terminated | truncated, "terminated": terminated, "truncated": truncated}
+        nxt = TensorDict({**{k: torch.from_numpy(v) for k, v in after.items()}, "reward": torch.from_numpy(reward),
+                          "step_count": torch.from_numpy(step_count + 1),
+                          **{k: torch.from_numpy(v) for k, v in flags.items()}}, batch_size=[n])
+        batch = TensorDict({**{k: torch.from_numpy(v) for k, v in root.items()}, **outputs,
+                            "step_count": torch.from_numpy(step_count),
+                            **{k: torch.zeros(n, 1, dtype=torch.bool) for k in flags},
+                            "next": nxt, "collector": TensorDict({"traj_ids": torch.from_numpy(traj_ids)}, batch_size=[n])},
+                           batch_size=[n])
+        return batch if self.postproc is None else self.postproc(batch)
+
+    def shutdown(self) -> None:
+        """Nothing to release (the env is the caller's); torchrl's collector interface."""
 
 
 def make_key_location_env(location: str = "lumbar_1", **overrides) -> SpineUltrasoundEnv:

@@ -69,7 +69,7 @@ from capo_rl.benchmarks.paper.options import VARIANT_NAMES, add_reproduce_argume
 from capo_rl.benchmarks.paper.results import runs_of
 from capo_rl.benchmarks.paper.scan import scan_and_assess
 from capo_rl.benchmarks.plotting import require_pyplot
-from capo_rl.benchmarks.workers import map_jobs, require_ray
+from capo_rl.benchmarks.workers import map_jobs, require_ray, worker_pool
 from capo_rl.envs.analysis.force_profile import ForceProfile, fit_profile
 from capo_rl.envs.physics.contact import HALF_COUPLING_PRESSURE_PA
 from capo_rl.envs.physics.control import DEFAULT_MAX_SETPOINT_N
@@ -426,6 +426,31 @@ def scan_cached(out: Path, name: str, profile: ForceProfile, preset: Preset, pha
 
 
 # ---------------------------------------------------------------------------- the sweep
+UPDATE_TIME_S = {"capo": 0.127, "capo_setpoint": 0.40, "capo_guard0": 0.127, "capo_converged": 0.07,
+                 "capo_fisher": 0.34, "capo_fisher_setpoint": 3.2, "capo_expected": 0.113, "pg": 0.038,
+                 "trpo": 0.463, "cpo": 0.58, "cpo_guard0": 0.58, "ppo_lag": 0.69}
+"""Seconds per update of each variant on the 1.06M-parameter image policy, for the order in which a sweep's
+workers take its runs: every run collects the same frames, so the variants differ in their updates, and the
+slowest go first (longest-processing-time order: the runs left when the queue empties are the short ones, so
+no worker idles long while the other finishes). Measured: capo, capo_setpoint, capo_expected, pg, trpo, ppo_lag
+at lumbar_2 and cpo at thoracic_1, quick preset, 20 updates each in one process (2026-12-24, this 2-core machine
+under load: the runs took 24-47 s); capo_converged, capo_fisher and capo_fisher_setpoint from
+docs/results/paper.md; the guard-0 variants as their guarded ones."""
+
+
+def run_order(jobs: Sequence[tuple[int, Variant, str]]) -> list[int]:
+    """The indices of ``(seed, variant, location)`` jobs seed by seed (a cut-short sweep keeps whole seeds), within
+    a seed the slowest variants first (:data:`UPDATE_TIME_S`), ties in the listed order.
+
+    >>> v = {x.name: x for x in VARIANTS}
+    >>> run_order([(0, v["pg"], "lumbar_1"), (0, v["cpo"], "lumbar_1"), (1, v["ppo_lag"], "lumbar_1"),
+    ...            (0, v["capo"], "lumbar_1")])
+    [1, 3, 0, 2]
+    """
+    seeds = list(dict.fromkeys(seed for seed, _, _ in jobs))
+    return sorted(range(len(jobs)), key=lambda k: (seeds.index(jobs[k][0]), -UPDATE_TIME_S.get(jobs[k][1].name, 0.0), k))
+
+
 def _train_job(cfg: TrainConfig) -> str | None:
     return train_recovering(cfg).get("stopped")
 
@@ -434,14 +459,15 @@ def train_all(preset: Preset, out: Path, workers: int = 1, ray_address: str | No
     """Every (seed, variant, location) run, seed-major so that a cut-short sweep has whole seeds.
 
     ``workers > 1`` trains that many runs at once in spawned processes (the env steps in
-    single-threaded Python, so two workers use two cores better than one). Every run trains on
-    :data:`~capo_rl.benchmarks.workers.RUN_THREADS` torch threads either way, so the runs equal the
-    sequential ones exactly (:func:`capo_rl.benchmarks.workers.map_jobs`).
+    single-threaded Python, so two workers use two cores better than one), the slowest first
+    (:func:`run_order`). Every run trains on :data:`~capo_rl.benchmarks.workers.RUN_THREADS` torch threads
+    either way, so the runs equal the sequential ones exactly (:func:`capo_rl.benchmarks.workers.map_jobs`).
     """
     variants = [v for v in VARIANTS if v.name in preset.variants]
     jobs = [(seed, v, loc) for seed in preset.seeds for v in variants for loc in preset.locations]
     configs = [run_config(preset, v, loc, seed, out) for seed, v, loc in jobs]
-    stopped = map_jobs(_train_job, configs, workers, desc=f"reproduce {preset.name}: runs", ray_address=ray_address)
+    stopped = map_jobs(_train_job, configs, workers, desc=f"reproduce {preset.name}: runs", ray_address=ray_address,
+                       order=run_order(jobs))
     runs = []
     for (seed, variant, location), cfg, why in zip(jobs, configs, stopped, strict=True):
         if why:
@@ -509,8 +535,9 @@ def reproduce(preset: Preset, out: str | Path, workers: int = 1, command: str = 
     out.mkdir(parents=True, exist_ok=True)
     (out / "preset.json").write_text(json.dumps(dataclasses.asdict(preset), indent=2) + "\n")
     start = time.perf_counter()
-    runs = train_all(preset, out, workers, ray_address)
-    scans = scan_all(preset, runs, out, workers, ray_address)
+    with worker_pool(workers):  # the scans run in the processes that trained (no second start-up)
+        runs = train_all(preset, out, workers, ray_address)
+        scans = scan_all(preset, runs, out, workers, ray_address)
     results = {"preset": dataclasses.asdict(preset),
                "settings": {"chance_level": CHANCE_LEVEL, "guard_n": GUARD_N, "exploration_std_n": EXPLORATION_STD_N,
                             "learn_std": LEARN_STD, "gamma": GAMMA, "policy_hidden": list(POLICY_HIDDEN),

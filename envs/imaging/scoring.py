@@ -135,6 +135,9 @@ class DetectorScorer:
         from capo_rl.envs.imaging.detector import load_detector
         from capo_rl.envs.imaging.detector_onnx import OnnxRuntimeDetector
 
+        # loaded anew for each scorer, never shared through a per-process cache: building the SpineDetector draws
+        # from torch's global random stream (its layers' initialization, then overwritten by the checkpoint), and a
+        # trainer builds its scorer between seeding and building the policy, so a run's numbers depend on that draw
         self.checkpoint = Path(checkpoint) if checkpoint is not None else SHIPPED_DETECTOR
         self.model, self.meta = load_detector(self.checkpoint)
         self.model.eval()

@@ -62,6 +62,31 @@ def test_workers_that_keep_dying_end_in_one_clear_error(monkeypatch):
         workers.map_jobs(_always_die, [0, 1], workers=2, progress=False)
 
 
+def _pid(_: int) -> int:
+    return os.getpid()
+
+
+def test_a_worker_pool_block_keeps_its_processes_and_replaces_a_killed_one(tmp_path, capsys):
+    """The sweep's runs and scans share their workers (``worker_pool``); a worker killed inside the block is
+    replaced as outside it, and the next call runs in the replacement processes."""
+    marker = str(tmp_path / "killed")
+    with workers.worker_pool(2):
+        first = workers.map_jobs(_pid, range(4), workers=2, progress=False)
+        second = workers.map_jobs(_pid, range(4), workers=2, progress=False, order=[3, 2, 1, 0])
+        assert workers.map_jobs(_die_once, [(marker, n) for n in range(4)], workers=2, progress=False) == [0, 1, 4, 9]
+        after = workers.map_jobs(_pid, range(2), workers=2, progress=False)
+    assert len(set(first) | set(second)) <= 2  # no new processes for the second call
+    assert set(after).isdisjoint(first) and os.getpid() not in after
+    assert capsys.readouterr().err.count("capo-rl: warning: a worker process died") == 1
+    assert not workers._SHARED  # the block closed its pool
+
+
+def test_an_order_changes_the_submission_not_the_results():
+    assert workers.map_jobs(abs, [-1, -2, -3], workers=1, progress=False, order=[2, 0, 1]) == [1, 2, 3]
+    with pytest.raises(ValueError, match="order must list each of the 3 job indices once"):
+        workers.map_jobs(abs, [-1, -2, -3], workers=1, progress=False, order=[0, 0, 1])
+
+
 KILL_PRESET = rp.Preset("kill", locations=("lumbar_2",), variants=("capo", "pg"), seeds=(0,), iterations=8,
                         trajectories=1, episode_frames=4, scan_speed=0.05, scan_range=(0.10, 0.16), stages=2,
                         cobb_phantoms=())
