@@ -36,7 +36,7 @@ from typing import Any, Union
 # the choices below each have one source: ALGOS the registry, SCHEDULES the solver, ESTIMATORS the losses, PRESETS
 # a module of plain values (the command line lists their names without importing torch)
 from capo_rl.algos.cost_bias import PREDICTING_ALGOS
-from capo_rl.algos.presets import PRESET_NAMES, PRESETS
+from capo_rl.algos.presets import PRESET_ALGO_FIELDS, PRESET_NAMES, PRESETS
 from capo_rl.algos.registry import ALGORITHMS, ALGOS, unused_fields
 from capo_rl.modules import ACTIVATIONS, MEAN_INITS
 from capo_rl.objectives.action_bound import ActionQuantileBound
@@ -423,8 +423,8 @@ def apply_overrides(cfg: TrainConfig, overrides: Iterable[str]) -> TrainConfig:
 
 
 def config_for(algo: str, env: str, overrides: Iterable[str] = (), preset: str = "paper", **fields: Any) -> TrainConfig:
-    """Defaults, then :data:`PRESETS` ``[preset]``, then :data:`ALGO_OVERRIDES` for ``algo``, then ``fields``, then
-    ``key=value`` overrides.
+    """Defaults, then :data:`PRESETS` ``[preset]`` and its :data:`~capo_rl.algos.presets.PRESET_ALGO_FIELDS` for
+    ``algo``, then :data:`ALGO_OVERRIDES` for ``algo``, then ``fields``, then ``key=value`` overrides.
 
     >>> cfg = config_for("cpo", "capo_rl/SafetyHopperVelocity-v1", ["seed=1"], preset="standard")
     >>> cfg.steps_per_iteration, cfg.estimator, cfg.cost_measure, cfg.cost_limit, cfg.hidden, cfg.seed
@@ -435,6 +435,7 @@ def config_for(algo: str, env: str, overrides: Iterable[str] = (), preset: str =
     unused = unused_fields(algo)  # a preset sets an algorithm only the fields it uses (pg takes no delta)
     if "delta" in unused:
         unused = (*unused, "delta_per_action_dim")
-    cfg = TrainConfig(algo=algo, env=env, preset=preset, **{k: v for k, v in PRESETS[preset].items() if k not in unused})
+    preset_fields = {**PRESETS[preset], **PRESET_ALGO_FIELDS[preset].get(algo, {})}
+    cfg = TrainConfig(algo=algo, env=env, preset=preset, **{k: v for k, v in preset_fields.items() if k not in unused})
     cfg = dataclasses.replace(cfg, **{**ALGO_OVERRIDES.get(algo, {}), **fields})
     return apply_overrides(cfg, overrides)

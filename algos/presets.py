@@ -9,6 +9,8 @@ Examples:
     ('paper', 'standard')
     >>> PRESETS["standard"]["steps_per_iteration"], PRESETS["standard"]["cost_measure"]
     (10000, 'episode')
+    >>> PRESET_ALGO_FIELDS["standard"]["capo"]["schedule"], "cpo" in PRESET_ALGO_FIELDS["paper"]
+    ('converged', False)
 """
 
 from __future__ import annotations
@@ -42,5 +44,22 @@ PRESETS: Mapping[str, Mapping[str, Any]] = {
                  "cost_measure": "episode", "cost_limit": 25.0, "metric": "fisher"},
 }
 """Named starting points for :func:`config_for` (``capo-rl train --preset NAME``); ``key=value`` overrides win."""
+PRESET_ALGO_FIELDS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
+    # CPO's and CAPO's constraint in the standard preset (docs/results/velocity.md, "Holding the limit"): the cost
+    # surrogate in episode-cost units, so that b^T D predicts the change of the constrained episode cost (its
+    # per-step mean predicted ~1/1000 of it on 1000-step episodes and the constraint never bound); centred, unscaled
+    # cost advantages (scaling would change those units); J_C corrected by the mean of the last five measured
+    # prediction errors (Hopper's linear model under-predicted by +4 to +9 as its episodes grew longer); and a margin
+    # of one standard error of the batch's mean episode cost (a step aimed at the limit itself lands above it half the
+    # time). CAPO solves eq. 20 to tolerance: with the constraint binding at every update, the paper's ten fixed
+    # interior-point steps barely leave the start at the boundary, and Hopper's return stayed at 68-124
+    "standard": {
+        "cpo": {"cost_units": "episode", "scale_cost_advantages": False, "cost_bias_window": 5, "cost_margin_se": 1.0},
+        "capo": {"cost_units": "episode", "scale_cost_advantages": False, "cost_bias_window": 5, "cost_margin_se": 1.0,
+                 "schedule": "converged"},
+    },
+    "paper": {},
+}
+"""Per-algorithm fields of a preset, applied over :data:`PRESETS` ``[preset]`` for that algorithm only."""
 PRESET_NAMES = tuple(PRESETS)
 """``capo-rl train --preset`` choices."""

@@ -208,8 +208,10 @@ def test_steps_per_iteration_runs_across_episode_boundaries(tmp_path):
     for r in rows:
         assert r["episode_length_mean"] == T and r["terminated_frac"] == 0.0
         assert 0.0 <= r["cost_mean"] <= T and r["return_mean"] < 0.0  # Pendulum's reward is never positive
-        # 6. cost_measure=episode: J_C is the undiscounted mean episode cost, the feasibility is judged on it
-        assert r["algo/cost_value"] == pytest.approx(r["cost_mean"], rel=1e-6, abs=1e-6)
+        # 6. cost_measure=episode: J_C is the undiscounted mean episode cost, the feasibility is judged on it; the
+        # standard preset's CAPO constrains it plus one standard error and the measured bias (PRESET_ALGO_FIELDS)
+        margin = (r.get("cost_sem") or 0.0) + (r.get("cost_bias") or 0.0)
+        assert r["algo/cost_value"] == pytest.approx(r["cost_mean"] + margin, rel=1e-6, abs=1e-6)
         assert r["feasible"] == (r["cost_mean"] <= 25.0) and r["cost_limit"] == 25.0
     assert any(r["cost_mean"] > 1.0 for r in rows)  # the check above compares real costs, not zeros
 
@@ -539,6 +541,12 @@ def test_the_standard_preset_sets_each_algorithm_only_its_fields():
     assert {k: getattr(ppo, k) for k in OMNISAFE_STANDARD} == OMNISAFE_STANDARD
     assert (ppo.lr, ppo.delta, ppo.metric) == (3e-4, 0.05, "euclidean")
     assert config_for("capo", PENDULUM, ["delta=0.02", "steps_per_iteration=400"], preset="standard").delta == 0.02
+    # CPO's and CAPO's constraint safeguards are theirs alone: PPO-Lag keeps OmniSafe's per-step cost surrogate
+    guards = ("cost_units", "scale_cost_advantages", "cost_bias_window", "cost_margin_se")
+    assert tuple(getattr(capo, k) for k in guards) == ("episode", False, 5, 1.0) and capo.schedule == "converged"
+    assert tuple(getattr(config_for("cpo", PENDULUM, preset="standard"), k) for k in guards) == ("episode", False, 5, 1.0)
+    assert (ppo.cost_units, ppo.cost_bias_window, ppo.cost_margin_se) == ("surrogate", 0, 0.0)
+    assert config_for("capo", PENDULUM).schedule == "paper"  # the paper preset keeps the paper's schedule
     paper = config_for("capo", PENDULUM)
     assert (paper.preset, paper.steps_per_iteration, paper.estimator, paper.cost_measure) == \
         ("paper", None, "return", "discounted")

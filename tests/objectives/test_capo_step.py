@@ -54,6 +54,25 @@ def one_row_case() -> tuple[torch.Tensor, torch.Tensor]:
     return c, p[None]
 
 
+@pytest.mark.parametrize("slack", [1e-3, 0.02, -0.05], ids=["at_boundary", "near_boundary", "recovery"])
+def test_the_paper_schedule_stalls_where_the_constraint_binds_and_the_converged_one_slides_along_it(slack):
+    """Why the standard preset solves eq. 20 to tolerance: with the row binding at the start (a small slack, or a
+    violated row), the paper's ten fixed interior-point steps from :func:`inner_start` stay near the boundary point
+    they start from and make under a third of the objective's decrease that the exact projection makes (closed
+    form: D = -c - max(0, (p^T(-c) - b) / |p|^2) p); both keep the row."""
+    c, P = one_row_case()
+    p, b = P[0], torch.tensor([slack], dtype=torch.float64)
+    exact = -c - max(0.0, (float(p @ -c) - slack) / float(p @ p)) * p
+    paper, converged = (capo_subproblem(schedule, c, P, b) for schedule in ("paper", "converged"))
+    torch.testing.assert_close(converged, exact, atol=1e-6, rtol=0)
+
+    def decrease(step: torch.Tensor) -> float:  # of the eq. 20 objective c^T D + 1/2 |D|^2 from D = 0
+        return -float(c @ step + 0.5 * step @ step)
+
+    assert decrease(paper) < decrease(exact) / 3, (decrease(paper), decrease(exact))
+    assert float(p @ paper) <= slack + 1e-6 and float(p @ converged) <= slack + 1e-6
+
+
 @pytest.mark.parametrize("schedule", ["paper", "converged"])
 def test_the_step_length_is_continuous_as_one_limit_crosses_the_free_step(schedule):
     c, P = one_row_case()
