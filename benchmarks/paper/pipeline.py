@@ -427,15 +427,16 @@ def scan_cached(out: Path, name: str, profile: ForceProfile, preset: Preset, pha
 
 # ---------------------------------------------------------------------------- the sweep
 UPDATE_TIME_S = {"capo": 0.127, "capo_setpoint": 0.40, "capo_guard0": 0.127, "capo_converged": 0.07,
-                 "capo_fisher": 0.34, "capo_fisher_setpoint": 3.2, "capo_expected": 0.113, "pg": 0.038,
+                 "capo_fisher": 0.058, "capo_fisher_setpoint": 0.072, "capo_expected": 0.113, "pg": 0.038,
                  "trpo": 0.463, "cpo": 0.58, "cpo_guard0": 0.58, "ppo_lag": 0.69}
 """Seconds per update of each variant on the 1.06M-parameter image policy, for the order in which a sweep's
 workers take its runs: every run collects the same frames, so the variants differ in their updates, and the
 slowest go first (longest-processing-time order: the runs left when the queue empties are the short ones, so
 no worker idles long while the other finishes). Measured: capo, capo_setpoint, capo_expected, pg, trpo, ppo_lag
 at lumbar_2 and cpo at thoracic_1, quick preset, 20 updates each in one process (2026-12-24, this 2-core machine
-under load: the runs took 24-47 s); capo_converged, capo_fisher and capo_fisher_setpoint from
-docs/results/paper.md; the guard-0 variants as their guarded ones."""
+under load: the runs took 24-47 s); capo_fisher and capo_fisher_setpoint at lumbar_2, quick preset, the median of
+7 updates in each of two runs interleaved with cpo's (2026-12-24, under lighter load: cpo took 0.28 s there);
+capo_converged from docs/results/paper.md; the guard-0 variants as their guarded ones."""
 
 
 def run_order(jobs: Sequence[tuple[int, Variant, str]]) -> list[int]:

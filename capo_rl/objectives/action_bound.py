@@ -86,23 +86,33 @@ class ActionQuantileBound:
             q = transform(q)
         return q[..., self.component]
 
+    def highest(self, quantiles: torch.Tensor) -> torch.Tensor:
+        """The indices of the ``min(rows, len)`` highest of the valid steps' ``quantiles`` (1-D): the bounded ones.
+
+        >>> ActionQuantileBound(limit=1.0, rows=2).highest(torch.tensor([0.3, 0.9, 0.1, 0.5])).tolist()
+        [1, 3]
+        """
+        if quantiles.numel() == 0:
+            raise ValueError("the batch has no valid step to bound the action at")
+        return torch.topk(quantiles, min(self.rows, quantiles.numel())).indices
+
     def constraint_rows(self, actor: TensorDictModule, td: TensorDictBase,
                         mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``phi`` (``q - limit``, shape ``[k]``) and the rows ``P`` (``[k, n]``, ``grad q``) at the ``k`` =
-        ``min(rows, valid steps)`` valid observations of ``td`` with the highest quantile, in float64.
+        ``min(rows, valid steps)`` valid observations of ``td`` with the highest quantile; ``phi`` in float64,
+        ``P`` in the parameters' dtype (a float64 copy of float32 gradients adds no digits: 5 rows of the image
+        policy's 1.06M parameters are 42 MB of it).
 
         The ``k`` observations are chosen without a graph; the policy then runs on those alone and
         one batched backward pass gives all ``k`` gradients (a pass per row through the whole batch's
         graph cost 0.45 s per update on the ultrasound image MLP)."""
         params = [p for p in actor.parameters() if p.requires_grad]
         flat = td.reshape(-1)[mask.reshape(-1).nonzero().squeeze(-1)]
-        if flat.numel() == 0:
-            raise ValueError("the batch has no valid step to bound the action at")
         with torch.no_grad():
-            top = torch.topk(self.quantiles(actor.get_dist(flat)), min(self.rows, flat.numel())).indices
+            top = self.highest(self.quantiles(actor.get_dist(flat)))
         q = self.quantiles(actor.get_dist(flat[top]))
         grads = torch.autograd.grad(q, params, grad_outputs=torch.eye(q.numel(), dtype=q.dtype, device=q.device),
                                     is_grads_batched=True, allow_unused=True)
         rows = torch.cat([(torch.zeros(q.numel(), p.numel(), dtype=q.dtype, device=q.device) if g is None
                            else g.reshape(q.numel(), -1)) for p, g in zip(params, grads, strict=True)], dim=1)
-        return (q.detach() - self.limit).double(), rows.double()
+        return (q.detach() - self.limit).double(), rows

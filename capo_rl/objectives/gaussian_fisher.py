@@ -27,6 +27,13 @@ Examples:
     >>> v = torch.randn(fisher.dim)
     >>> bool(torch.allclose(fisher.matvec(fisher.solve(v)), v, atol=1e-4))
     True
+
+    ``V (F + eps I)^{-1} V^T`` of several vectors at once, without forming ``(F + eps I)^{-1} V^T``:
+
+    >>> V = torch.randn(3, fisher.dim)
+    >>> direct = torch.stack([fisher.solve(v) for v in V]).double() @ V.double().T
+    >>> bool(torch.allclose(fisher.inverse_gram(V), direct, atol=1e-5))
+    True
 """
 
 from __future__ import annotations
@@ -40,6 +47,26 @@ MAX_GRAM_ROWS = 4096
 """The largest ``n k`` (valid states times action dimensions) solved exactly: the Gram matrix is ``(n k)^2``
 numbers (4096: 128 MB in float64) and its Cholesky factorization ``(n k)^3 / 3`` operations. Larger batches
 (the velocity tasks' 10000 states x 6 actions) are left to conjugate gradient, which costs less there."""
+
+GRAM_CHUNK = 8192
+"""Columns per float32 block of :func:`gram64`. Measured (7 random vectors of the image policy's 1.06M entries, one
+thread, 2026-12-24): one float32 product ``V V^T`` took 5.1 ms with a relative error of 3.8e-5 against float64,
+blocks of 8192 summed in float64 5.5 ms and 3.8e-8 (131072: 1.9e-6), a float64 copy of ``V`` and its product 55 ms."""
+
+
+def gram64(vectors: torch.Tensor) -> torch.Tensor:
+    """``V V^T`` (``[k, k]``, float64) of the rows of ``vectors`` (``[k, d]``), from float32 products of
+    :data:`GRAM_CHUNK` columns at a time summed in float64: near float64's accuracy without a float64 copy of ``V``.
+
+    >>> v = torch.tensor([[1.0, 2.0, 2.0], [0.0, 3.0, 4.0]])
+    >>> gram64(v).tolist()
+    [[9.0, 14.0], [14.0, 25.0]]
+    """
+    out = torch.zeros(vectors.shape[0], vectors.shape[0], dtype=torch.float64, device=vectors.device)
+    for start in range(0, vectors.shape[1], GRAM_CHUNK):
+        block = vectors[:, start:start + GRAM_CHUNK]
+        out += (block @ block.T).double()
+    return out
 
 
 class ExactGaussianFisher:
@@ -102,6 +129,7 @@ class ExactGaussianFisher:
             for hook in hooks:
                 hook.remove()
         self.n, self.k = n, k
+        self.sigma = sigma.detach().clone()
         # row r = j * n + i (action dimension j, state i); A_l repeats the n inputs for every j
         self.deltas = {layer: torch.cat(rows[layer]) for layer in self.layers}  # [n k, out_l]
         self.acts = {layer: inputs[layer].reshape(n, -1).repeat(k, 1) for layer in self.layers}  # [n k, in_l]
@@ -169,12 +197,77 @@ class ExactGaussianFisher:
         out = [2.0 * piece if b is None else b for piece, b in zip(pieces, back, strict=True)]
         return torch.cat([o.reshape(-1) for o in out]) + self.damping * v
 
-    def solve(self, v: torch.Tensor) -> torch.Tensor:
-        """``(F + damping I)^{-1} v`` (Woodbury on the mean's block, ``1 / (2 + damping)`` on ``log sigma``)."""
+    def solve(self, v: torch.Tensor, u: torch.Tensor | None = None) -> torch.Tensor:
+        """``(F + damping I)^{-1} v`` (Woodbury on the mean's block, ``1 / (2 + damping)`` on ``log sigma``).
+
+        ``u``: ``U v`` when the caller has it (e.g. ``u_rows(V) @ w`` for ``v = V^T w``), which saves its product."""
         pieces = self._split(v)
-        u = self._u(pieces).double()
+        u = self._u(pieces).double() if u is None else u.double()
         w = torch.cholesky_solve(u.unsqueeze(-1), self._cholesky).squeeze(-1).to(v)
         back = self._ut(w)
         out = [piece / (2.0 + self.damping) if b is None else (piece - b) / self.damping
                for piece, b in zip(pieces, back, strict=True)]
         return torch.cat([o.reshape(-1) for o in out])
+
+    # ------------------------------------------------------------------ many vectors at once
+    def u_rows(self, vectors: torch.Tensor) -> torch.Tensor:
+        """``U V^T`` (``[n k, r]``, float64) for the rows of ``vectors`` (``[r, dim]``): the mean block's ``U v`` of each."""
+        return torch.stack([self._u(self._split(v)) for v in vectors], dim=1).double()
+
+    def inverse_gram(self, vectors: torch.Tensor, uv: torch.Tensor | None = None) -> torch.Tensor:
+        """``V (F + damping I)^{-1} V^T`` (``[r, r]``, float64) for the rows of ``vectors``, from ``U V^T`` alone.
+
+        Woodbury on the mean's block: ``(V_mu V_mu^T - (U V^T)^T (damping I + G)^{-1} U V^T) / damping``; on ``log
+        sigma``: ``V_sigma V_sigma^T / (2 + damping)``. It costs one ``U v`` per row (:meth:`u_rows`, or ``uv`` when
+        given) and :func:`gram64`, where ``F^-1 v`` for each row and their inner products cost twice the products
+        and ``r`` vectors of ``dim`` entries more."""
+        uv = self.u_rows(vectors) if uv is None else uv
+        full = gram64(vectors)
+        sigma = torch.zeros_like(full)
+        offset = 0
+        for size, slot in zip(self.sizes, self.slots, strict=True):
+            if slot is None:  # log_std's columns: a few numbers, in float64
+                block = vectors[:, offset:offset + size].double()
+                sigma += block @ block.T
+            offset += size
+        mean = full - sigma - uv.T @ torch.cholesky_solve(uv, self._cholesky)
+        return mean / self.damping + sigma / (2.0 + self.damping)
+
+    def quantile_rows(self, states: torch.Tensor, component: int, z: float,
+                      out: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The gradients of ``mu_j(s_i) + z sigma_j`` (``j = component``) at the states ``i`` (indices into ``obs``) and
+        their images under ``U``, from the factors already held: no pass through the network.
+
+        The mean's part of a row is a row of the Jacobian ``J = sigma_j sqrt(n) U``: per layer the outer product of
+        ``delta_l`` and ``a_l`` at that state; its ``log sigma_j`` entry is ``z sigma_j``. Its image ``U J_r^T`` is
+        ``sigma_j sqrt(n)`` times the Gram column ``G[:, r] = L L_r^T - damping e_r`` (``L`` its Cholesky factor).
+        These are the rows of :class:`~capo_rl.objectives.action_bound.ActionQuantileBound` on an unsquashed
+        Gaussian, which autograd gave at 37 ms per update on the ultrasound image policy (5 rows, 2026-12-24, one
+        thread). ``out``: a ``[len(states), dim]`` tensor to write the rows into (e.g. rows of a larger matrix).
+
+        Returns:
+            ``rows`` (``[len(states), dim]``, the parameters' dtype) and ``U rows^T`` (``[n k, len(states)]``, float64).
+        """
+        r = component * self.n + states
+        scale = float(self.sigma[component]) * self.n ** 0.5
+        dtype = self.params[0].dtype
+        rows = torch.empty(r.numel(), self.dim, dtype=dtype) if out is None else out
+        offset = 0
+        for size, slot in zip(self.sizes, self.slots, strict=True):
+            block = rows[:, offset:offset + size]
+            if slot is None:  # d sigma_j / d log sigma_j = sigma_j
+                block.zero_()
+                block[:, component] = z * float(self.sigma[component])
+            else:
+                layer, kind = slot
+                d = (self.deltas[layer][r] * scale).to(dtype)
+                if kind == "bias":
+                    block.copy_(d)
+                else:  # each row's block is contiguous: the outer product goes straight into it
+                    a = self.acts[layer][r].to(dtype)
+                    for i in range(r.numel()):
+                        torch.outer(d[i], a[i], out=rows[i, offset:offset + size].view(d.shape[1], a.shape[1]))
+            offset += size
+        gram = self._cholesky @ self._cholesky[r].T
+        gram[r, torch.arange(r.numel())] -= self.damping
+        return rows, gram * scale

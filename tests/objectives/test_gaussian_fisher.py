@@ -111,3 +111,101 @@ def test_capo_in_the_fisher_metric_takes_the_conjugate_gradient_step_with_the_ex
     cg_step, _ = one_step(False, cg_iters=200)
     assert info["solver_status"] == "SOLVED" and float(exact_step.norm()) > 0
     torch.testing.assert_close(exact_step, cg_step, rtol=2e-3, atol=2e-5)
+
+
+def test_inverse_gram_and_quantile_rows_match_the_dense_fisher_and_autograd():
+    """``V F^-1 V^T`` against a dense solve; the set-point rows read off the factors against autograd's gradients of
+    ``mu_j(s) + z sigma_j``, and their ``U`` images against the per-vector product."""
+    from capo_rl.objectives.action_bound import ActionQuantileBound
+
+    n, damping, component, z = 9, 0.1, 1, 0.8
+    policy = _policy(6, 2)
+    obs = torch.randn(n, 6, generator=torch.Generator().manual_seed(4))
+    dense, params = _dense_fisher(policy, obs)
+    fisher = ExactGaussianFisher.of(policy, obs, params, damping)
+    V = torch.randn(4, fisher.dim, generator=torch.Generator().manual_seed(5))
+    inverse = np.linalg.solve(dense.numpy() + damping * np.eye(fisher.dim), V.double().numpy().T)
+    torch.testing.assert_close(fisher.inverse_gram(V), torch.from_numpy(V.double().numpy() @ inverse),
+                               rtol=1e-4, atol=1e-5)
+
+    states = torch.tensor([0, 4, 7])
+    rows, u = fisher.quantile_rows(states, component, z)
+    td = TensorDict({"observation": obs[states]}, batch_size=[3])
+    q = ActionQuantileBound(limit=0.0, z=z, component=component).quantiles(policy.get_dist(td))
+    expected = torch.stack([torch.cat([g.reshape(-1) for g in torch.autograd.grad(q[i], params, retain_graph=True)])
+                            for i in range(3)])
+    torch.testing.assert_close(rows, expected, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(u, fisher.u_rows(rows), rtol=1e-5, atol=1e-6)
+    out = torch.full((3, fisher.dim), float("nan"))
+    fisher.quantile_rows(states, component, z, out=out)  # written in place, every entry
+    torch.testing.assert_close(out, rows, rtol=0, atol=0)
+    v = V[0]
+    torch.testing.assert_close(fisher.solve(v, u=fisher.u_rows(v[None])[:, 0]), fisher.solve(v))
+
+
+@pytest.mark.parametrize("z", [0.0, 0.7])
+def test_capo_fisher_with_set_point_rows_takes_the_dense_oracle_step(monkeypatch, z):
+    """A CAPO update (metric="fisher", schedule="converged") with three binding set-point rows: the step from the
+    small span Gram (FisherSpan, rows from the Fisher's factors) equals eq. 20 solved in R^n with the dense KL
+    Hessian and autograd's rows, and the step of the conjugate-gradient route (autograd rows, fisher_basis)."""
+    import capo_rl.objectives.capo as capo_module
+    from capo_rl.objectives import CAPOLoss
+    from capo_rl.objectives.action_bound import ActionQuantileBound
+    from capo_rl.objectives.functional import flat_params
+    from capo_rl.optim import InteriorPointSolver
+
+    delta = 0.02
+
+    def batch(policy):
+        gen = torch.Generator().manual_seed(5)
+        obs = torch.randn(12, 4, 6, generator=gen)
+        with torch.no_grad():
+            td = policy(TensorDict({"observation": obs}, batch_size=[12, 4]))
+        td["next"] = TensorDict({"reward": -(td["action"] - 10.0) ** 2, "cost": torch.zeros_like(td["action"])},
+                                batch_size=[12, 4])
+        return td
+
+    def make():
+        policy = _policy(6, 1)
+        td = batch(policy)
+        with torch.no_grad():  # just above the batch's highest quantile: the reward pushes the mean into it
+            top = ActionQuantileBound(limit=0.0, z=z).quantiles(policy.get_dist(td)).max()
+        bound = ActionQuantileBound(limit=float(top) + 0.005, z=z, rows=3)
+        loss = CAPOLoss(policy, cost_limit=1.0, delta=delta, schedule="converged", metric="fisher",
+                        action_bound=bound, baseline=True)
+        return policy, loss, td
+
+    def one_step(exact: bool):
+        policy, loss, td = make()
+        if not exact:
+            monkeypatch.setattr(ExactGaussianFisher, "of", classmethod(lambda cls, *a, **k: None))
+            monkeypatch.setattr(capo_module, "FISHER_CG_ITERS", 200)
+        before = flat_params(loss.params_list)
+        info = loss.step(td)
+        monkeypatch.undo()
+        return flat_params(loss.params_list) - before, info
+
+    step, info = one_step(True)
+    cg_step, _ = one_step(False)
+    assert info["solver_status"] == "SOLVED" and int(info["kl_backtracks"]) == 0
+    assert float(info["bound_lambda"]) > 1e-3  # the set-point rows bind (3e-3 to 8e-3 measured)
+
+    policy, loss, td = make()  # the oracle, in float64 on R^n
+    td = loss.trajectories(td)
+    g, P, J_C, _, mask = loss._gradients(td)
+    bound_phi, rows = loss.action_bound.constraint_rows(policy, td, mask)
+    obs = td.get("observation")[mask]
+    dense, _ = _dense_fisher(policy, obs)
+    H = dense + FISHER_DAMPING_TEST * torch.eye(dense.shape[0], dtype=torch.float64)
+    g64 = g.double()
+    A = torch.cat([P.double(), rows.double()])
+    b = -torch.cat([(J_C - 1.0).double(), bound_phi])
+    eta = (2 * delta / float(g64 @ torch.linalg.solve(H, g64))) ** 0.5
+    oracle = InteriorPointSolver(schedule="converged").solve_qp(H, eta * g64, A, b, x0=torch.zeros_like(g64))
+    assert oracle.status.name == "SOLVED"
+    torch.testing.assert_close(step.double(), oracle.x, rtol=1e-3, atol=1e-5)
+    torch.testing.assert_close(step, cg_step, rtol=2e-3, atol=2e-5)
+
+
+FISHER_DAMPING_TEST = 0.1
+"""CAPOLoss's default damping (capo_rl.objectives.capo.FISHER_DAMPING, TRPO's), spelled out for the dense oracle."""
