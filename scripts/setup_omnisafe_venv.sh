@@ -28,7 +28,7 @@ import re
 
 package = pathlib.Path(importlib.util.find_spec("safety_gymnasium").origin).parent  # importing it would fail
 
-pattern = re.compile(r"^(\s+\w+: np\.(?:array|ndarray)) = (.+)$")
+pattern = re.compile(r"^(\s+\w+: np\.(?:array|ndarray)) = (?!field\()(.+)$")  # (?!field: already patched
 patched = 0
 for path in package.rglob("*.py"):
     lines = path.read_text().splitlines(keepends=True)
@@ -40,4 +40,14 @@ for path in package.rglob("*.py"):
         path.write_text("".join(new))
         patched += 1
 print(f"patched {patched} files")
+# MuJoCo 2.3's MjModel.jnt takes an int; Safety-Gymnasium passes sensor(i).objid, a shape-(1,) array, which pybind11
+# converted under numpy 1 and refuses under numpy 2 (every Car agent fails to build): pass its one element.
+objid = re.compile(r"= ((?:self\.engine\.)?(?:self\.)?model\.sensor\((?:sensor_)?id\)\.objid)$")
+for name in ("bases/base_agent.py", "assets/robot.py"):
+    path = package / name
+    lines = path.read_text().splitlines(keepends=True)
+    new = [objid.sub(r"= int(\1[0])", line.rstrip("\n")) + "\n" if objid.search(line.rstrip("\n")) else line for line in lines]
+    if new != lines:
+        path.write_text("".join(new))
+        print(f"patched the joint index in {name}")
 EOF

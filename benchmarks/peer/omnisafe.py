@@ -189,8 +189,16 @@ def _last_line(path: Path) -> str:
 
 def run_omnisafe(algo: str, env_id: str, seed: int, steps: int, steps_per_epoch: int, cost_limit: float,
                  out: str | Path, python: str | None = None, env_kwargs: dict | None = None,
-                 overwrite: bool = False) -> dict[str, Any]:
-    """Train OmniSafe's ``algo`` on our ``env_id`` and write our run layout in ``out``; ``summary.json``'s content."""
+                 overwrite: bool = False, native_env_id: str | None = None) -> dict[str, Any]:
+    """Train OmniSafe's ``algo`` on our ``env_id`` and write our run layout in ``out``; ``summary.json``'s content.
+
+    ``native_env_id``: train on that env of OmniSafe's own venv instead (e.g. Safety-Gymnasium's
+    ``SafetyPointGoal1-v0``, through OmniSafe's own adapter), not on ours; ``env_id`` then only names the task
+    ours it is compared with, and ``peer.json`` records both. ``env_kwargs`` are for our env only.
+    """
+    if native_env_id is not None and env_kwargs:
+        raise ValueError(f"env_kwargs={env_kwargs!r}: a native env ({native_env_id!r}) is made by OmniSafe, "
+                         "which takes no keyword arguments for it here")
     out = Path(out).resolve()
     if (out / "summary.json").exists():
         return json.loads((out / "summary.json").read_text())
@@ -200,7 +208,7 @@ def run_omnisafe(algo: str, env_id: str, seed: int, steps: int, steps_per_epoch:
     _prepare_out(out, overwrite)
     job = {"algo": name, "env_id": env_id, "seed": int(seed), "env_kwargs": dict(env_kwargs or {}),
            "server": [sys.executable, "-m", SERVER_MODULE], "custom_cfgs": custom_cfgs,
-           "result": str(out / "client.json")}
+           "native_env_id": native_env_id, "result": str(out / "client.json")}
     _write_json(out / "job.json", job)
     command = [omni_python, str(CLIENT_SCRIPT), str(out / "job.json")]
     log = out / "client.log"
@@ -208,7 +216,7 @@ def run_omnisafe(algo: str, env_id: str, seed: int, steps: int, steps_per_epoch:
         status = subprocess.run(command, stdin=subprocess.DEVNULL, stdout=stream, stderr=subprocess.STDOUT,
                                 cwd=out, check=False).returncode
     if status != 0 or not (out / "client.json").exists():
-        raise RuntimeError(f"OmniSafe {name} on {env_id} failed (exit {status}): {_last_line(log)} (log: {log})")
+        raise RuntimeError(f"OmniSafe {name} on {native_env_id or env_id} failed (exit {status}): {_last_line(log)} (log: {log})")
     result = json.loads((out / "client.json").read_text())
     progress = Path(result["log_dir"]) / "progress.csv"
     with progress.open(newline="") as lines:
@@ -216,7 +224,8 @@ def run_omnisafe(algo: str, env_id: str, seed: int, steps: int, steps_per_epoch:
     with (out / "metrics.jsonl").open("w") as stream:
         stream.writelines(json.dumps(row) + "\n" for row in rows)
     _write_json(out / "peer.json", {
-        "library": "omnisafe", "algo": algo, "peer_algo": name, "env_id": env_id, "seed": int(seed),
+        "library": "omnisafe", "algo": algo, "peer_algo": name, "env_id": env_id, "native_env_id": native_env_id,
+        "seed": int(seed),
         "env_kwargs": job["env_kwargs"], "versions": result["versions"], "env_side_versions": _env_side_versions(),
         "custom_cfgs": custom_cfgs, "config": result["config"], "progress_csv": str(progress),
         "logger_window_episodes": LOGGER_WINDOW, "learn": result["learn"],
@@ -240,6 +249,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--python", default=None, help=f"OmniSafe venv's python (default: ${OMNISAFE_PYTHON_ENV})")
     parser.add_argument("--env-kwargs", default="{}", help="JSON object of gymnasium.make keyword arguments")
     parser.add_argument("--overwrite", action="store_true", help="restart an unfinished run in --out")
+    parser.add_argument("--native-env", default=None, metavar="ID",
+                        help="train on this env of OmniSafe's venv (e.g. SafetyPointGoal1-v0) instead of ours")
     args = parser.parse_args(argv)
     try:
         env_kwargs = json.loads(args.env_kwargs)
@@ -247,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--env-kwargs={args.env_kwargs!r} is not a JSON object")
         summary = run_omnisafe(args.algo, args.env_id, args.seed, args.steps, args.steps_per_epoch,
                                args.cost_limit, args.out, python=args.python, env_kwargs=env_kwargs,
-                               overwrite=args.overwrite)
+                               overwrite=args.overwrite, native_env_id=args.native_env)
     except (ValueError, RuntimeError) as exc:
         parser.exit(2, f"error: {exc}\n")
     print(json.dumps(summary, indent=2))

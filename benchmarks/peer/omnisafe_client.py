@@ -165,11 +165,13 @@ def main(argv: list[str] | None = None) -> int:
     import omnisafe
     from omnisafe.envs.core import env_register
 
-    env_register(make_bridge_class(job))
+    native = job.get("native_env_id")  # OmniSafe's own env (its Safety-Gymnasium adapter), not ours bridged
+    if not native:
+        env_register(make_bridge_class(job))
     start = time.perf_counter()
-    agent = omnisafe.Agent(job["algo"], BRIDGED_ENV_ID, custom_cfgs=job["custom_cfgs"])
+    agent = omnisafe.Agent(job["algo"], native or BRIDGED_ENV_ID, custom_cfgs=job["custom_cfgs"])
     ep_ret, ep_cost, ep_len = agent.learn()
-    result = {"algo": job["algo"], "env_id": job["env_id"], "omnisafe_env_id": BRIDGED_ENV_ID,
+    result = {"algo": job["algo"], "env_id": job["env_id"], "omnisafe_env_id": native or BRIDGED_ENV_ID,
               "seed": job["seed"], "log_dir": str(agent.agent.logger.log_dir),
               "config": agent.cfgs.todict(), "versions": versions(),
               "learn": {"ep_ret": float(ep_ret), "ep_cost": float(ep_cost), "ep_len": float(ep_len)},

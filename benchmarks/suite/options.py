@@ -6,12 +6,12 @@ checks on import that they match (:func:`capo_rl.algos.choices.check_listed`).
 
 Examples:
     >>> SUITE_NAMES, DEFAULT_ALGOS[0], PEERS
-    (('velocity', 'pendulum'), 'capo', ('omnisafe',))
+    (('velocity', 'pendulum', 'navigation'), 'capo', ('omnisafe',))
 """
 
 from __future__ import annotations
 
-SUITE_NAMES = ("velocity", "pendulum")
+SUITE_NAMES = ("velocity", "pendulum", "navigation")
 """``--suite`` choices: the keys of :data:`capo_rl.benchmarks.suite.suites.SUITES`, in order."""
 DEFAULT_ALGOS = ("capo", "cpo", "ppo_lag", "trpo", "pg")
 """What ``--algos`` runs unless told otherwise: CAPO, the constrained baselines, the unconstrained references."""

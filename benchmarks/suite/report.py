@@ -92,12 +92,18 @@ def build_results(out: str | Path, peer_from: Sequence[str | Path] = ()) -> dict
             "versions": versions()}
 
 
-def _library(row: dict[str, Any], runs: Sequence[dict[str, Any]]) -> str:
-    """The library column: its name, with the version a peer run recorded (``peer.json``), if any."""
-    versions = next(((r.get("peer") or {}).get("versions") for r in runs if r["key"] == row["key"] and r.get("peer")),
-                    None) or {}
+def _library(row: dict[str, Any], runs: Sequence[dict[str, Any]], task: str | None = None) -> str:
+    """The library column: its name, with the version a peer run recorded (``peer.json``), if any, and the
+    original env it trained on when that was not ours (``native_env_id``, with Safety-Gymnasium's version)."""
+    peer = next((r["peer"] for r in runs if r["key"] == row["key"] and r.get("peer")
+                 and task in (None, r["task"])), None) or {}
+    versions = peer.get("versions") or {}
     version = versions.get(row["library"].lower())
-    return f"{row['library']} {version}" if version else row["library"]
+    text = f"{row['library']} {version}" if version else row["library"]
+    if peer.get("native_env_id"):
+        original = versions.get("safety-gymnasium")
+        text += f" on the original `{peer['native_env_id']}`" + (f" (Safety-Gymnasium {original})" if original else "")
+    return text
 
 
 def markdown(results: dict[str, Any]) -> str:
@@ -119,7 +125,7 @@ def markdown(results: dict[str, Any]) -> str:
                   "| algorithm | library | seeds | " + " | ".join(h for _, h in COLUMNS) + " |",
                   "|---|---|---|" + "---|" * len(COLUMNS)]
         for row in info["table"]:
-            cells = [row["label"], _library(row, results["runs"]), str(len(row["seeds"])),
+            cells = [row["label"], _library(row, results["runs"], task), str(len(row["seeds"])),
                      *(fmt(row[name]) for name, _ in COLUMNS)]
             lines.append("| " + " | ".join(cells) + " |")
         lines += ["", f"*Final*: {DEFINITIONS['final']}. *Above limit*: {DEFINITIONS['above_limit_fraction']}. "

@@ -55,7 +55,7 @@ RETURN_CLAIM_ALGOS = ("capo", "cpo")
 """Our algorithms whose final return is checked against OmniSafe CPO's and whose final cost against the limit."""
 SPEED_PAIRS = (("capo", "cpo"), ("cpo", "cpo"), ("ppo_lag", "ppo_lag"))
 """(ours, peer) pairs whose steps/s are compared (CAPO against OmniSafe's CPO, the rest against their own kind)."""
-PEER_INFO_KEYS = ("peer_algo", "versions", "env_side_versions", "logger_window_episodes")
+PEER_INFO_KEYS = ("peer_algo", "versions", "env_side_versions", "logger_window_episodes", "native_env_id")
 """What a peer run's entry keeps of its ``peer.json`` (the rest, OmniSafe's whole config, stays in the run folder)."""
 TABLE_FIELDS = ("final_return", "final_cost", "above_limit_fraction", "steps_per_s", "wall_time_s")
 """Per-run numbers the table summarizes over seeds."""

@@ -90,6 +90,7 @@ class PeerJob:
     cost_limit: float
     out: str
     python: str | None = None
+    native_env_id: str | None = None
 
     @property
     def run_dir(self) -> Path:
@@ -104,7 +105,7 @@ class PeerJob:
 
         try:
             return run_omnisafe(self.algo, self.env_id, self.seed, self.steps, self.steps_per_epoch, self.cost_limit,
-                                self.out, python=self.python).get("stopped")
+                                self.out, python=self.python, native_env_id=self.native_env_id).get("stopped")
         except (ValueError, RuntimeError) as err:
             return f"OmniSafe run not made: {err}"
 
@@ -155,13 +156,15 @@ def peer_plan(suite: Suite, tasks: Sequence[Task], steps: int, seeds: int, out: 
               overrides: Sequence[str] = (), python: str | None = None) -> list[PeerJob]:
     """OmniSafe's runs: each of :data:`PEER_CANDIDATES` in its ``PEER_ALGOS``, every task and seed, seed-major,
     one epoch per our iteration of the same algorithm (:func:`steps_per_iteration`) and as many epochs as we
-    train iterations (OmniSafe trains whole epochs only)."""
+    train iterations (OmniSafe trains whole epochs only); on the original env where the suite names one
+    (``Suite.peer_env_id``), else on ours."""
     from capo_rl.benchmarks.peer.omnisafe import PEER_ALGOS
 
     algos = [a for a in PEER_CANDIDATES if a in PEER_ALGOS]
     epochs = {(a, t): steps_per_iteration(a, t, suite, overrides) for a in algos for t in tasks}
     return [PeerJob(algo, task.env_id, seed, iterations_for(steps, epoch) * epoch, epoch, suite.cost_limit,
-                    str(run_dir(out, peer_key(algo), task.name, seed)), python)
+                    str(run_dir(out, peer_key(algo), task.name, seed)), python,
+                    None if suite.peer_env_id is None else suite.peer_env_id(task.name))
             for seed in range(seeds) for algo in algos for task in tasks
             for epoch in (epochs[algo, task],)]
 

@@ -12,6 +12,9 @@ Examples:
     Task(name='Ant', env_id='capo_rl/SafetyAntVelocity-v1')
     >>> SUITES["velocity"].cost_limit, SUITES["pendulum"].env_id("PendulumCost")
     (25.0, 'capo_rl/PendulumCost-v0')
+    >>> nav = SUITES["navigation"]
+    >>> nav.env_id("PointGoal1"), nav.peer_env_id("PointGoal1"), SUITES["velocity"].peer_env_id is None
+    ('capo_rl/SafetyPointGoal1-v0', 'SafetyPointGoal1-v0', True)
     >>> parse_steps("1e6"), parse_algos("capo, cpo")
     (1000000, ('capo', 'cpo'))
     >>> parse_algos("capo,sac")
@@ -30,12 +33,35 @@ from capo_rl.algos import PENDULUM_COST_ID, PENDULUM_MAX_EPISODE_STEPS
 from capo_rl.algos.choices import check_listed
 from capo_rl.algos.registry import ALGOS
 from capo_rl.benchmarks.suite.options import SUITE_NAMES
+from capo_rl.envs.navigation.levels import AGENTS as NAVIGATION_AGENTS
+from capo_rl.envs.navigation.levels import EPISODE_STEPS as NAVIGATION_EPISODE_STEPS
+from capo_rl.envs.navigation.levels import LEVELS as NAVIGATION_LEVELS
+from capo_rl.envs.navigation.levels import TASKS as NAVIGATION_TASKS
 from capo_rl.envs.safety_velocity import EPISODE_STEPS as VELOCITY_EPISODE_STEPS
 from capo_rl.envs.safety_velocity import VELOCITY_COST_LIMIT, VELOCITY_THRESHOLDS, velocity_task_id
 
 PENDULUM_COST_LIMIT = 20.0
 """Undiscounted episode cost limit on ``capo_rl/PendulumCost-v0``: 10% of its 200-step episode above the
 speed limit (a choice for the small test suite, not a published standard; the velocity suite's 25 is 2.5%)."""
+NAVIGATION_COST_LIMIT = 25.0
+"""Undiscounted 1000-step episode cost limit on the navigation tasks: OmniSafe 0.5.0's on-policy default
+(``omnisafe/configs/on-policy/CPO.yaml``, ``algo_cfgs.cost_limit: 25.0``), which its Safety-Gymnasium
+navigation benchmarks use."""
+NAVIGATION_NAMES = tuple(f"{agent}{task}{level}" for agent in NAVIGATION_AGENTS for task in NAVIGATION_TASKS
+                         for level in NAVIGATION_LEVELS)
+"""The navigation suite's short names, ``<Agent><Task><level>``."""
+
+
+def navigation_task_id(name: str) -> str:
+    """``capo_rl/Safety<name>-v0`` (our port); a one-line error for a name not in :data:`NAVIGATION_NAMES`."""
+    if name not in NAVIGATION_NAMES:
+        raise ValueError(f"no navigation task {name!r}: use one of {NAVIGATION_NAMES}")
+    return f"capo_rl/Safety{name}-v0"
+
+
+def native_navigation_id(name: str) -> str:
+    """``Safety<name>-v0``: Safety-Gymnasium 1.0's own id of the task, which OmniSafe trains on in its venv."""
+    return navigation_task_id(name).removeprefix("capo_rl/")
 
 
 @dataclass(frozen=True)
@@ -57,6 +83,8 @@ class Suite:
         cost_limit: the limit on the undiscounted episode cost (passed as the runs' ``cost_limit``).
         default_tasks: what runs without ``--tasks``.
         episode_steps: the tasks' time limit (what the cost limit is per).
+        peer_env_id: short name -> the id a peer library trains on in its own venv (the original env, e.g.
+            Safety-Gymnasium's); ``None``: the peer trains on our env, served from our python.
     """
 
     name: str
@@ -65,6 +93,7 @@ class Suite:
     cost_limit: float
     default_tasks: tuple[str, ...]
     episode_steps: int
+    peer_env_id: Callable[[str], str] | None = None
 
     def task(self, name_or_id: str) -> Task:
         """The task a short name or a full id names; a one-line error for any other."""
@@ -81,6 +110,9 @@ SUITES: dict[str, Suite] = {suite.name: suite for suite in (
           VELOCITY_EPISODE_STEPS),
     Suite("pendulum", ("PendulumCost",), {"PendulumCost": PENDULUM_COST_ID}.__getitem__, PENDULUM_COST_LIMIT,
           ("PendulumCost",), PENDULUM_MAX_EPISODE_STEPS),
+    # Safety-Gymnasium's navigation tasks (capo_rl.envs.navigation, docs/navigation.md); OmniSafe runs the original
+    Suite("navigation", NAVIGATION_NAMES, navigation_task_id, NAVIGATION_COST_LIMIT, ("PointGoal1", "CarGoal1"),
+          NAVIGATION_EPISODE_STEPS, peer_env_id=native_navigation_id),
 )}
 """suite name -> :class:`Suite`; a suite is one line here."""
 check_listed("capo_rl.benchmarks.suite.options.SUITE_NAMES", SUITE_NAMES, tuple(SUITES))  # capo-rl benchmark --suite

@@ -143,6 +143,23 @@ def test_run_omnisafe_writes_our_layout_and_is_idempotent(tmp_path):
     assert omnisafe.run_omnisafe("cpo", PENDULUM, 0, 4000, 2000, 25, out, python="/nonexistent") == summary
 
 
+def test_a_native_peer_run_trains_on_omnisafes_own_env_and_records_it(tmp_path):
+    """``native_env_id``: the job asks OmniSafe's venv for its own env (no bridge to ours) and ``peer.json`` says so."""
+    progress = "\n".join([PROGRESS_HEADER, progress_line(-5.0, 30.0, 1000.0, 0, 2000, 3.0)]) + "\n"
+    fake = tmp_path / "fake_python"
+    fake.write_text(textwrap.dedent(FAKE_OMNISAFE.format(python=sys.executable, progress=progress)))
+    fake.chmod(0o755)
+    out = tmp_path / "run"
+    omnisafe.run_omnisafe("cpo", "capo_rl/SafetyPointGoal1-v0", 0, 2000, 2000, 25, out, python=str(fake),
+                          native_env_id="SafetyPointGoal1-v0")
+    assert json.loads((out / "job.json").read_text())["native_env_id"] == "SafetyPointGoal1-v0"
+    peer = json.loads((out / "peer.json").read_text())
+    assert (peer["env_id"], peer["native_env_id"]) == ("capo_rl/SafetyPointGoal1-v0", "SafetyPointGoal1-v0")
+    with pytest.raises(ValueError, match="a native env"):
+        omnisafe.run_omnisafe("cpo", "capo_rl/SafetyPointGoal1-v0", 0, 2000, 2000, 25, tmp_path / "other",
+                              python=str(fake), env_kwargs={"x": 1}, native_env_id="SafetyPointGoal1-v0")
+
+
 # ---------------------------------------------------------------------------- one-line errors
 def one_line(excinfo):
     return "\n" not in str(excinfo.value)

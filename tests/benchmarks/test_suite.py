@@ -270,7 +270,9 @@ def test_peer_runs_beside_ours(tmp_path, monkeypatch):
     """``--peer omnisafe``: PEER_ALGOS ∩ {cpo, ppo_lag}, same tasks, steps, seeds, one epoch per our iteration."""
     peer_calls: list = []
 
-    def run_omnisafe(algo, env_id, seed, steps, steps_per_epoch, cost_limit, out, python=None, env_kwargs=None):
+    def run_omnisafe(algo, env_id, seed, steps, steps_per_epoch, cost_limit, out, python=None, env_kwargs=None,
+                     native_env_id=None):
+        assert native_env_id is None  # the pendulum suite's peer trains on our env
         peer_calls.append((algo, env_id, seed, steps, steps_per_epoch, cost_limit, Path(out), python))
         rows = [{"iteration": i, "frames": (i + 1) * steps_per_epoch, "return_mean": 0.0, "cost_mean": 0.0,
                  "cost_limit": cost_limit, "wall_time_s": 2.0 * (i + 1)} for i in range(-(-steps // steps_per_epoch))]
@@ -333,7 +335,8 @@ def test_two_workers_give_the_same_runs(tmp_path):
 def test_an_unfinished_peer_folder_is_left_alone(tmp_path, monkeypatch, capsys):
     """OmniSafe cannot resume (and may be running in the background): its refusal is reported, the rest goes on."""
 
-    def run_omnisafe(algo, env_id, seed, steps, steps_per_epoch, cost_limit, out, python=None, env_kwargs=None):
+    def run_omnisafe(algo, env_id, seed, steps, steps_per_epoch, cost_limit, out, python=None, env_kwargs=None,
+                     native_env_id=None):
         raise ValueError(f"out={out!r} is not empty and has no summary.json (an unfinished run?)")
 
     fake = types.SimpleNamespace(run_omnisafe=run_omnisafe, PEER_ALGOS={"cpo": "CPO"},
@@ -353,3 +356,27 @@ def test_a_run_the_trainer_refuses_is_one_line(tmp_path, monkeypatch, capsys):
     assert main([*BASE, "--algos", "pg", "--steps", "1000", "--out", str(tmp_path), *TINY]) == 2
     lines = capsys.readouterr().err.splitlines()  # the bar over the runs, then the one line
     assert lines[-1].startswith("capo-rl: error: cannot resume") and "Traceback" not in "".join(lines)
+
+
+def test_the_navigation_suite_runs_its_peer_on_the_original_env_and_says_so(tmp_path):
+    """``--suite navigation``: our ``capo_rl/Safety*-v0`` ports, OmniSafe on Safety-Gymnasium's own ids, and the
+    table's library column names the original env the peer trained on."""
+    from capo_rl.benchmarks.suite import report
+    from capo_rl.benchmarks.suite.runs import peer_plan
+    from capo_rl.benchmarks.suite.suites import SUITES, resolve_tasks
+
+    nav = SUITES["navigation"]
+    tasks = resolve_tasks(nav, None)
+    assert [t.env_id for t in tasks] == ["capo_rl/SafetyPointGoal1-v0", "capo_rl/SafetyCarGoal1-v0"]
+    assert (nav.cost_limit, nav.episode_steps, len(nav.tasks)) == (25.0, 1000, 18)
+    jobs = peer_plan(nav, tasks, 20000, 1, tmp_path)
+    assert {(j.algo, j.env_id, j.native_env_id) for j in jobs} == {
+        (a, f"capo_rl/Safety{t}-v0", f"Safety{t}-v0") for a in ("cpo", "ppo_lag") for t in ("PointGoal1", "CarGoal1")}
+    assert all(j.steps == 20000 and j.steps_per_epoch == 10000 for j in jobs)
+    row = {"key": "omnisafe_cpo", "library": "OmniSafe"}
+    runs = [{"key": "omnisafe_cpo", "task": "PointGoal1", "peer": {"native_env_id": "SafetyPointGoal1-v0",
+             "versions": {"omnisafe": "0.5.0", "safety-gymnasium": "1.0.0"}}}]
+    assert report._library(row, runs, "PointGoal1") == (
+        "OmniSafe 0.5.0 on the original `SafetyPointGoal1-v0` (Safety-Gymnasium 1.0.0)")
+    with pytest.raises(ValueError, match="no navigation task 'PointGoal3'"):
+        nav.env_id("PointGoal3")
