@@ -266,7 +266,7 @@ WORLD_CONSTANTS = {"half_coupling_pressure": HALF_COUPLING_PRESSURE_PA, "mean_st
 
 PRESETS = {
     "paper": Preset("paper"),
-    # the same code path, sized for about 16 minutes on 2 cores: one seed, 20 updates, scans 3.3x faster
+    # the same code path, sized for minutes on 2 cores (223 s measured 2026-12-24): one seed, 20 updates, scans 3.3x faster
     "quick": Preset("quick", seeds=(0,), iterations=20, scan_speed=0.01, stages=3),
 }
 # what `capo-rl reproduce --help` shows comes from the light options module: it must be these
