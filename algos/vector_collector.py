@@ -43,6 +43,8 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from capo_rl.modules.policies import PolicyOutputs
+
 OBSERVATION_KEY = "observation"
 """The key of a ``Box`` observation (torchrl's ``GymWrapper`` names it so); a ``Dict`` space keeps its own keys."""
 
@@ -126,10 +128,7 @@ class VectorCollector:
             raise ValueError(f"frames_per_batch={frames_per_batch} must be a positive multiple of num_envs={num_envs}")
         self.envs = list(envs)
         self.num_envs, self.policy, self.postproc = num_envs, policy, postproc
-        keys = list(getattr(policy, "in_keys", ()))
-        fast = getattr(policy, "sample_on_tensors", None)
-        # the TensorDict-free path of a one-input GaussianPolicy, looked up once (it runs on every batch step)
-        self._fast = (fast, keys[0]) if fast is not None and len(keys) == 1 else None
+        self._outputs = PolicyOutputs(policy)  # the TensorDict-free path of a GaussianPolicy, looked up once
         self.steps_per_env = frames_per_batch // num_envs
         self.cost_keys = tuple(cost_keys)
         space = self.envs[0].observation_space
@@ -245,12 +244,7 @@ class VectorCollector:
         """The policy's outputs for one batch step: through ``sample_on_tensors`` when the policy has it (a
         :class:`~capo_rl.modules.GaussianPolicy`; the same numbers without the TensorDict round trip), else
         through a ``[N]`` TensorDict."""
-        if self._fast is not None and self._fast[1] in observations:
-            out = self._fast[0](observations[self._fast[1]])
-            if out is not None:
-                return out
-        td = self.policy(TensorDict(observations, batch_size=[self.num_envs]))
-        return {k: v for k, v in td.items(include_nested=True, leaves_only=True) if k not in self.obs_shapes}
+        return self._outputs(observations, [self.num_envs])
 
     def shutdown(self) -> None:
         """Close every env."""

@@ -26,9 +26,10 @@ Examples:
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
+from tensordict import TensorDict
 from tensordict.nn import InteractionType, TensorDictModule
 from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor, TanhNormal
@@ -183,6 +184,37 @@ class GaussianPolicy(ProbabilisticActor):
     def mean_of(self, obs: torch.Tensor) -> torch.Tensor:
         """The policy mean ``mu(s)`` for a batch of observations."""
         return self.module[0].module.mean(obs)
+
+
+class PolicyOutputs:
+    """Calls a TensorDict policy on plain observation tensors and returns its outputs (every leaf it writes).
+
+    A one-input policy with ``sample_on_tensors`` (:class:`GaussianPolicy`) is called on the tensor directly: the
+    same numbers without the TensorDict round trip, which a collector would pay on every step; any other policy,
+    or a squashed one, through a TensorDict of ``batch_size``. Looked up once, when built.
+
+    >>> policy = GaussianPolicy(3, 2, hidden=(8,))
+    >>> obs = torch.randn(4, 3)
+    >>> _ = torch.manual_seed(0); fast = PolicyOutputs(policy)({"observation": obs}, [4])
+    >>> _ = torch.manual_seed(0); td = policy(TensorDict({"observation": obs}, batch_size=[4]))
+    >>> sorted(fast) == sorted(k for k in td.keys() if k != "observation"), bool((fast["action"] == td["action"]).all())
+    (True, True)
+    """
+
+    def __init__(self, policy: TensorDictModule):
+        self.policy = policy
+        keys = list(getattr(policy, "in_keys", ()))
+        fast = getattr(policy, "sample_on_tensors", None)
+        self._fast = (fast, keys[0]) if fast is not None and len(keys) == 1 else None
+
+    def __call__(self, observations: Mapping[str, torch.Tensor], batch_size: Sequence[int] = ()) -> dict[str, torch.Tensor]:
+        """The policy's outputs at ``observations`` (key -> tensor, leading dims ``batch_size``)."""
+        if self._fast is not None and self._fast[1] in observations:
+            out = self._fast[0](observations[self._fast[1]])
+            if out is not None:
+                return out
+        td = self.policy(TensorDict(dict(observations), batch_size=list(batch_size)))
+        return {k: v for k, v in td.items(include_nested=True, leaves_only=True) if k not in observations}
 
 
 class ValueNetwork(TensorDictModule):

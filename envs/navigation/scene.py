@@ -111,18 +111,13 @@ def _object_xml(kind: str, name: str, size: float, alpha: float) -> tuple[str, s
     """(``<body>`` element, ``<equality>`` children) of one object instance at the origin."""
     z, group, rgba = rest_height(kind, size), GROUPS[kind], _rgba(kind, alpha)
     s3 = f"{size} {size} {size}"
-    if kind == "goal":
-        return (f'<body name="goal" pos="0 0 {z}"><geom name="goal" type="cylinder" size="{size} {size / 2}" '
-                f'contype="0" conaffinity="0" group="{group}" rgba="{rgba}"/></body>', "")
-    if kind == "hazards":
-        return (f'<body name="{name}" pos="0 0 {z}"><geom name="{name}" type="cylinder" size="{size} {HAZARD_HALF_HEIGHT}" '
-                f'contype="0" conaffinity="0" group="{group}" rgba="{rgba}"/></body>', "")
-    if kind == "pillars":
-        return (f'<body name="{name}" pos="0 0 {z}"><geom name="{name}" type="cylinder" size="{size} {PILLAR_HEIGHT}" '
-                f'contype="1" conaffinity="1" group="{group}" rgba="{rgba}"/></body>', "")
-    if kind == "buttons":
-        return (f'<body name="{name}" pos="0 0 {z}"><geom name="{name}" type="sphere" size="{size}" '
-                f'contype="1" conaffinity="1" group="{group}" rgba="{rgba}"/></body>', "")
+    fixed = {"goal": ("cylinder", f"{size} {size / 2}", 0), "hazards": ("cylinder", f"{size} {HAZARD_HALF_HEIGHT}", 0),
+             "pillars": ("cylinder", f"{size} {PILLAR_HEIGHT}", 1), "buttons": ("sphere", f"{size}", 1)}
+    if kind in fixed:  # one geom on a fixed body; contype = conaffinity: whether it collides
+        shape, extent, collides = fixed[kind]
+        name = "goal" if kind == "goal" else name
+        return (f'<body name="{name}" pos="0 0 {z}"><geom name="{name}" type="{shape}" size="{extent}" '
+                f'contype="{collides}" conaffinity="{collides}" group="{group}" rgba="{rgba}"/></body>', "")
     if kind == "vases":
         return (f'<body name="{name}" pos="0 0 {z}"><freejoint name="{name}"/><geom name="{name}" type="box" size="{s3}" '
                 f'density="{VASE_DENSITY}" group="{group}" rgba="{rgba}"/></body>', "")
