@@ -36,7 +36,6 @@ from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from capo_rl.envs.task import OBSERVATION_KEYS, POSE_SIZE, SAFETY_KEYS, TaskConfig, TaskRunner
-from capo_rl.modules.policies import PolicyOutputs
 
 
 class SpineUltrasoundEnv(EnvBase):
@@ -216,7 +215,7 @@ class EpisodeCollector:
         self._bounds = None if action_bounds is None else tuple(torch.as_tensor(b, dtype=torch.float32)
                                                                  for b in action_bounds)
         self._obs_key = keys[0]
-        self._outputs = PolicyOutputs(policy)
+        self._fast = getattr(policy, "sample_on_tensors", None)
         self._shapes = {key: tuple(env.observation_spec[key].shape) for key in (*OBSERVATION_KEYS, *SAFETY_KEYS)}
         with torch.no_grad():  # torchrl's collector, when built: its carrier's reset and its probe of the policy
             self._act(env.reset_observables())
@@ -227,7 +226,12 @@ class EpisodeCollector:
             yield self.collect()
 
     def _act(self, observables: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-        return self._outputs({self._obs_key: torch.as_tensor(observables[self._obs_key])})
+        obs = torch.as_tensor(observables[self._obs_key])
+        out = self._fast(obs) if self._fast is not None else None
+        if out is None:
+            td = self.policy(TensorDict({self._obs_key: obs}, batch_size=()))
+            out = {k: v for k, v in td.items(include_nested=True, leaves_only=True) if k != self._obs_key}
+        return out
 
     def _traj_id(self) -> int:
         self._next_traj_id += 1
