@@ -50,7 +50,7 @@ from capo_rl.objectives.base import (
     VALUE_LR,
     VALUE_MINIBATCH,
 )
-from capo_rl.objectives.capo import METRICS
+from capo_rl.objectives.capo import METRICS, RECOVERY_RULES
 from capo_rl.objectives.ppo_lag import LR_DECAYS, MAX_GRAD_NORM, PPO_LR
 from capo_rl.optim import SCHEDULES
 
@@ -136,6 +136,8 @@ class TrainConfig:
         action_bound_rows: how many of the batch's observations it bounds (one constraint row each).
         metric: CAPO's eq.-20 metric, one of :data:`METRICS` (``euclidean``: the paper's; ``fisher``: the
             natural-gradient direction, ``m + 1`` conjugate-gradient solves per update).
+        recovery: CAPO's step where the batch violates a constraint and eq. 20's step leaves the KL bound, one of
+            :data:`RECOVERY_RULES` (``kl_bound``: the constraints first, CPO's rule; ``scale``: the rule before 2026-12-24).
         hidden: hidden-layer widths of the policy mean (paper: a five-layer ReLU MLP = four hidden layers).
         activation: the policy's and critics' hidden nonlinearity, one of :data:`capo_rl.modules.ACTIVATIONS`.
         critic_hidden: hidden-layer widths of the reward and cost critics (critic estimators only).
@@ -203,6 +205,7 @@ class TrainConfig:
     action_bound_z: float = 0.0
     action_bound_rows: int = 5
     metric: str = "euclidean"
+    recovery: str = "kl_bound"
     hidden: tuple[int, ...] = (64, 64, 64, 64)
     activation: str = "relu"
     critic_hidden: tuple[int, ...] = (64, 64)
@@ -234,6 +237,7 @@ class TrainConfig:
         _check_choice("schedule", self.schedule, SCHEDULES)
         _check_choice("estimator", self.estimator, ESTIMATORS)
         _check_choice("metric", self.metric, METRICS)
+        _check_choice("recovery", self.recovery, RECOVERY_RULES)
         _check_choice("lr_decay", self.lr_decay, LR_DECAYS)
         _check_choice("preset", self.preset, PRESET_NAMES)
         _check_choice("cost_measure", self.cost_measure, COST_MEASURES)

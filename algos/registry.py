@@ -7,7 +7,7 @@ sweep (which gives each algorithm only its fields):
 | algo | loss | fields |
 |---|---|---|
 | ``capo`` | :class:`~capo_rl.objectives.capo.CAPOLoss` | cost_limit, delta, schedule, action_bound, action_bound_z, |
-| | | action_bound_rows, metric, + :data:`ADVANTAGE_FIELDS` |
+| | | action_bound_rows, metric, recovery, + :data:`ADVANTAGE_FIELDS` |
 | ``pg`` | :class:`~capo_rl.objectives.pg.PGLoss` | lr, max_grad_norm, + :data:`ADVANTAGE_FIELDS` |
 | ``trpo`` | :class:`~capo_rl.objectives.trpo.TRPOLoss` | delta, + :data:`ADVANTAGE_FIELDS` |
 | ``cpo`` | :class:`~capo_rl.objectives.cpo.CPOLoss` | cost_limit, delta, + :data:`ADVANTAGE_FIELDS` |
@@ -26,7 +26,7 @@ Examples:
     >>> ALGORITHMS["pg"].loss.__name__, ALGORITHMS["pg"].fields[:4]
     ('PGLoss', ('lr', 'max_grad_norm', 'gamma', 'estimator'))
     >>> unused_fields("trpo")  # cost_limit: the trainer reports feasibility against it for every algorithm
-    ('schedule', 'action_bound', 'action_bound_z', 'action_bound_rows', 'metric', 'lr', 'max_grad_norm', 'lr_decay')
+    ('schedule', 'action_bound', 'action_bound_z', 'action_bound_rows', 'metric', 'recovery', 'lr', 'max_grad_norm', 'lr_decay')
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ ADVANTAGE_FIELDS = ("gamma", "estimator", "baseline", "gae_lambda", "value_lr", 
 estimator, critics, advantage scaling)."""
 ALGORITHMS: Mapping[str, Algorithm] = {
     "capo": Algorithm(CAPOLoss, ("cost_limit", "delta", "schedule", "action_bound", "action_bound_z",
-                                 "action_bound_rows", "metric", *ADVANTAGE_FIELDS)),
+                                 "action_bound_rows", "metric", "recovery", *ADVANTAGE_FIELDS)),
     "pg": Algorithm(PGLoss, ("lr", "max_grad_norm", *ADVANTAGE_FIELDS)),
     "trpo": Algorithm(TRPOLoss, ("delta", *ADVANTAGE_FIELDS)),
     "cpo": Algorithm(CPOLoss, ("cost_limit", "delta", *ADVANTAGE_FIELDS)),

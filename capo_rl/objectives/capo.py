@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
@@ -111,6 +111,74 @@ def inner_start(c: torch.Tensor, P: torch.Tensor, b: torch.Tensor) -> torch.Tens
     return fraction * free
 
 
+@dataclasses.dataclass(frozen=True)
+class ReducedQP:
+    """Eq. 20, ``min c^T D + 1/2 D^T H D s.t. P D <= b``, in the ``r`` coordinates ``y`` of the span its solution lies
+    in: ``D = lift(y)`` and the quadratic term ``1/2 ||y||^2`` (the coordinates are ``H``-orthonormal).
+
+    Attributes:
+        c: ``c`` in the coordinates (``[r]``, float64); for CAPO ``eta g``.
+        rows: ``P`` in the coordinates (``[m, r]``).
+        b: the right-hand sides (``[m]``).
+        lift: ``y -> D`` in ``R^n``.
+
+    Examples:
+        A half-plane that the origin violates: the solution of ``scale = 0`` is the shortest step into it.
+
+        >>> import torch
+        >>> from capo_rl.optim import InteriorPointSolver
+        >>> qp = ReducedQP(torch.tensor([1.0, 0.0], dtype=torch.float64), torch.tensor([[0.0, 1.0]], dtype=torch.float64),
+        ...                torch.tensor([-2.0], dtype=torch.float64), lambda y: y)
+        >>> [round(v, 4) for v in qp.solve(InteriorPointSolver(schedule="converged"), scale=0.0).x.tolist()]
+        [0.0, -2.0]
+    """
+
+    c: torch.Tensor
+    rows: torch.Tensor
+    b: torch.Tensor
+    lift: Callable[[torch.Tensor], torch.Tensor]
+
+    def solve(self, solver: InteriorPointSolver, scale: float = 1.0, x0: torch.Tensor | None = None) -> QPResult:
+        """The solution in the coordinates for ``scale * c`` (CAPO's eta scaled), from ``x0`` (coordinates; default
+        :func:`inner_start`)."""
+        c = scale * self.c
+        return solver.solve_qp(1.0, c, self.rows, self.b, x0=inner_start(c, self.rows, self.b) if x0 is None else x0)
+
+
+def span_qp(c: torch.Tensor, P: torch.Tensor, b: torch.Tensor, basis: torch.Tensor | None = None) -> ReducedQP:
+    """Eq. 20 with ``H = I`` reduced to the span of ``c`` and ``P``'s rows (or to ``basis``'s columns, orthonormal in
+    ``H``): see :func:`solve_in_span`.
+
+    Without ``basis`` the coordinates come from the ``k x k`` Gram matrix ``K`` of ``V = [c; P]`` alone
+    (:func:`span_coordinates`: ``Q = V^T M``, so ``Q^T c`` and ``P Q`` are rows of ``K M``): only the Gram products and
+    the lift ``V^T (M y)`` touch vectors of the parameter count ``n``. Measured on the ultrasound image policy
+    (n = 1.06M, k = 7 with 5 set-point rows, one thread, 2026-12-24): building the ``n x r`` basis ``Q`` and its
+    products took 52 ms of a 120 ms update.
+
+    >>> import torch
+    >>> c, P = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64), torch.tensor([[1.0, 1.0, 0.0]], dtype=torch.float64)
+    >>> qp = span_qp(c, P, torch.tensor([0.5], dtype=torch.float64))
+    >>> qp.c.shape, round(float(qp.c @ qp.c), 6), round(float(qp.rows @ qp.rows.T), 6)  # norms kept
+    (torch.Size([2]), 1.0, 2.0)
+    """
+    b = b.to(torch.float64)
+    if basis is not None:
+        return ReducedQP((basis.T @ c).double(), (P @ basis).double(), b, lambda y: basis @ y.to(basis))
+    gram = torch.empty(1 + P.shape[0], 1 + P.shape[0], dtype=torch.float64, device=c.device)
+    gram[0, 0], gram[1:, 0] = c @ c, P @ c
+    gram[0, 1:], gram[1:, 1:] = gram[1:, 0], P @ P.T
+    coords = span_coordinates(gram)
+    if coords is None:  # c and P all zero: one zero coordinate, the step 0
+        coords = torch.zeros(gram.shape[0], 1, dtype=torch.float64, device=c.device)
+    reduced = gram @ coords
+
+    def lift(y: torch.Tensor) -> torch.Tensor:
+        w = (coords @ y.to(coords)).to(c)
+        return w[0] * c + w[1:] @ P
+
+    return ReducedQP(reduced[0], reduced[1:], b, lift)
+
+
 def solve_in_span(solver: InteriorPointSolver, c: torch.Tensor, P: torch.Tensor, b: torch.Tensor,
                   x0: torch.Tensor | None = None, basis: torch.Tensor | None = None) -> QPResult:
     """Eq. 20 with ``H = I``, ``min c^T D + 1/2 ||D||^2 s.t. P D <= b``, solved in the span of ``c`` and ``P``'s rows.
@@ -120,13 +188,13 @@ def solve_in_span(solver: InteriorPointSolver, c: torch.Tensor, P: torch.Tensor,
     schedule stay in it. With ``Q`` an orthonormal basis of the span (``k <= m + 1`` columns), the
     solver runs on ``c' = Q^T c``, ``P' = P Q`` (same row norms, same inner products) and ``D = Q y``:
     the same iterates, exactly, at ``O(k)`` instead of ``O(n)`` per solver operation on the
-    parameter count ``n``. Measured on the ultrasound image policy (n = 1.06M, 6 rows): 0.93 s of a
+    parameter count ``n`` (:func:`span_qp`). Measured on the ultrasound image policy (n = 1.06M, 6 rows): 0.93 s of a
     1.15 s update went to the solver working in ``R^n``. The reported ``dual_residual`` is the
-    max-norm in the basis ``Q``.
+    max-norm in the coordinates.
 
     ``basis``: another ``Q`` whose coordinates make the quadratic term ``1/2 ||y||^2``
-    (:func:`fisher_basis`); default :func:`span_basis` of ``c`` and ``P``. ``x0``: the start in
-    ``R^n``; default :func:`inner_start` in the basis' coordinates.
+    (:func:`fisher_basis`); default the span of ``c`` and ``P``. ``x0``: the start in
+    ``R^n`` (a point of the span); default :func:`inner_start` in the coordinates.
 
     Examples:
         >>> import torch
@@ -139,12 +207,78 @@ def solve_in_span(solver: InteriorPointSolver, c: torch.Tensor, P: torch.Tensor,
         >>> bool(torch.allclose(full.x, reduced.x, atol=1e-7)), reduced.x.shape
         (True, torch.Size([50]))
     """
-    if basis is None:
-        basis = span_basis(torch.cat([c.unsqueeze(0), P]))
-    c_reduced, rows = basis.T @ c, P @ basis
-    start = inner_start(c_reduced, rows, b) if x0 is None else basis.T @ x0
-    res = solver.solve_qp(1.0, c_reduced, rows, b, x0=start)
-    return dataclasses.replace(res, x=basis @ res.x)
+    qp = span_qp(c, P, b, basis)
+    start = None
+    if x0 is not None:  # the coordinates of a point of the span: least squares on the lifted unit vectors
+        units = torch.stack([qp.lift(e) for e in torch.eye(qp.c.numel(), dtype=torch.float64, device=c.device)])
+        start = torch.linalg.lstsq(units.T.double(), x0.double().unsqueeze(1)).solution.squeeze(1)
+    res = qp.solve(solver, x0=start)
+    return dataclasses.replace(res, x=qp.lift(res.x))
+
+
+RECOVERY_RULES = ("kl_bound", "scale")
+"""What CAPO does when ``theta_n`` violates a linearized constraint (``phi_i >= 0``) and eq. 20's step leaves the KL
+bound. ``kl_bound`` (:func:`kl_bounded_step`): the largest ``eta`` whose eq. 20 step stays in the bound, and, where
+even ``eta = 0`` does not, the shortest step that meets every constraint scaled into the bound (CPO's recovery
+rule, Achiam et al. 2017, Sec. 6.3, for ``m`` constraints). ``scale``: eq. 20's step itself scaled into the bound,
+which shrinks the constraint's part with the reward's (the rule before 2026-12-24: on PointGoal1 CAPO's cost stayed
+at twice the limit while CPO held it, docs/results/navigation.md)."""
+RECOVERY_BISECTIONS = 30
+"""Bisection steps on ``eta`` in :func:`kl_bounded_step` (each one small QP in ``k <= m + 1`` coordinates)."""
+RECOVERY_KL_RTOL = 1e-3
+""":func:`kl_bounded_step` stops once the step's KL model is within this fraction under ``delta``."""
+
+
+def kl_bounded_step(qp: ReducedQP, solver: InteriorPointSolver, delta: float,
+                    kl_model: Callable[[torch.Tensor], float], first: QPResult | None = None) -> tuple[QPResult, float, str]:
+    """The recovery step of ``recovery="kl_bound"`` (:data:`RECOVERY_RULES`), in ``qp``'s coordinates.
+
+    ``first``: ``qp``'s solution at ``scale = 1`` (eq. 17's eta), solved here if ``None``. If its KL model
+    ``kl_model(y)`` is at most ``delta`` it is the step. Else, if the shortest step into the constraints
+    (``scale = 0``) is inside the bound, bisection finds the largest ``scale`` in ``[0, 1]`` whose step is: every
+    linearized constraint met, the rest of the bound spent on the objective. For one constraint this is CPO's step
+    (its KKT conditions, ``D = -(g + nu p) / lambda``, are eq. 20's at ``eta = 1 / lambda``). Else the shortest step
+    is scaled into the bound: the constraints get all of it. Returns the result in the coordinates, the ``scale``
+    taken and a note for the solver message (``""`` when ``first`` stands).
+
+    Examples:
+        One constraint, ``y_1 <= -1``, the objective along ``y_0``, ``delta = 1`` (a KL model ``1/2 ||y||^2``): the step
+        meets the constraint and spends the rest of the bound on ``y_0`` (``1 + y_0^2 = 2``).
+
+        >>> import torch
+        >>> from capo_rl.optim import InteriorPointSolver
+        >>> f64 = torch.float64
+        >>> qp = ReducedQP(torch.tensor([-2.0, 0.0], dtype=f64), torch.tensor([[0.0, 1.0]], dtype=f64),
+        ...                torch.tensor([-1.0], dtype=f64), lambda y: y)
+        >>> res, scale, note = kl_bounded_step(qp, InteriorPointSolver(schedule="converged"), 1.0, lambda y: 0.5 * float(y @ y))
+        >>> [round(v, 2) for v in res.x.tolist()], round(scale, 2)
+        ([1.0, -1.0], 0.5)
+    """
+    first = qp.solve(solver) if first is None else first
+    if kl_model(first.x) <= delta:
+        return first, 1.0, ""
+    shortest = qp.solve(solver, scale=0.0)
+    if not _usable(shortest):
+        return shortest, 0.0, "no step meets the linearized constraints"
+    floor = kl_model(shortest.x)
+    if floor >= delta:
+        return (dataclasses.replace(shortest, x=shortest.x * math.sqrt(delta / floor)), 0.0,
+                f"recovery: the shortest step into the linearized constraints (KL model {floor:.3g}) scaled into delta")
+    low, high, best = 0.0, 1.0, shortest
+    for _ in range(RECOVERY_BISECTIONS):
+        mid = 0.5 * (low + high)
+        res = qp.solve(solver, scale=mid)
+        if _usable(res) and kl_model(res.x) <= delta:
+            low, best = mid, res
+            if kl_model(res.x) >= delta * (1.0 - RECOVERY_KL_RTOL):
+                break
+        else:
+            high = mid
+    return best, low, f"recovery: eta scaled by {low:.3g} to keep the constrained step's KL model within delta"
+
+
+def _usable(res: QPResult) -> bool:
+    return res.status in (SolverStatus.SOLVED, SolverStatus.ITERATION_LIMIT) and bool(torch.isfinite(res.x).all())
 
 
 SPAN_RTOL = 1e-12
@@ -271,12 +405,15 @@ class FisherSpan:
         w = self.coords @ y.to(self.coords)
         return self.fisher.solve(w.to(self.vectors) @ self.vectors, u=self.uv @ w)
 
+    def qp(self, eta: float, b: torch.Tensor) -> ReducedQP:
+        """Eq. 20, ``min eta g^T D + 1/2 D^T F D s.t. P D <= b``, in these coordinates."""
+        return ReducedQP(eta * self.reduced[0], self.reduced[1:], b.to(self.reduced), self.lift)
+
     def solve(self, solver: InteriorPointSolver, eta: float, b: torch.Tensor) -> QPResult:
-        """Eq. 20, ``min eta g^T D + 1/2 D^T F D s.t. P D <= b``, from :func:`inner_start` (as :func:`solve_in_span`)."""
-        c, rows = eta * self.reduced[0], self.reduced[1:]
-        b = b.to(c)
-        res = solver.solve_qp(1.0, c, rows, b, x0=inner_start(c, rows, b))
-        return dataclasses.replace(res, x=self.lift(res.x))
+        """Eq. 20 from :func:`inner_start` (as :func:`solve_in_span`), the step in ``R^n``."""
+        qp = self.qp(eta, b)
+        res = qp.solve(solver)
+        return dataclasses.replace(res, x=qp.lift(res.x))
 
 
 class CAPOLoss(PolicyGradientLoss):
@@ -289,7 +426,8 @@ class CAPOLoss(PolicyGradientLoss):
     3. the step ``D`` from ``min eta g^T D + 1/2 ||D||^2  s.t.  P D <= -phi`` (eq. 20), solved by
        :class:`capo_rl.optim.InteriorPointSolver` (``paper`` schedule: K = 10 fixed steps of 0.01,
        eq. 26; or ``converged``). If ``theta_n`` violates a constraint (``phi_i >= 0``) the solver's
-       phase I finds a strictly feasible step first: the recovery step.
+       phase I finds a strictly feasible step first: the recovery step, kept in the KL bound by ``recovery``
+       (:data:`RECOVERY_RULES`).
 
     Args:
         actor_network: a probabilistic actor with ``get_dist`` (e.g. :class:`GaussianPolicy`).
@@ -313,6 +451,8 @@ class CAPOLoss(PolicyGradientLoss):
             KL's quadratic model: by :class:`FisherSpan` where :class:`ExactGaussianFisher` applies, else ``m + 1``
             conjugate-gradient solves per update).
         damping: ``F + damping I`` in the Fisher metric (:data:`FISHER_DAMPING`, TRPO's and CPO's default).
+        recovery: one of :data:`RECOVERY_RULES`, the step where ``theta_n`` violates a constraint and eq. 20's step
+            leaves the KL bound.
     """
 
     def __init__(self, actor_network: TensorDictModule, cost_limit: float | Sequence[float],
@@ -321,7 +461,7 @@ class CAPOLoss(PolicyGradientLoss):
                  value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
                  gae_lambda: float = GAE_LAMBDA, action_bound: ActionQuantileBound | float | None = None,
                  action_bound_z: float = 0.0, action_bound_rows: int = 5, metric: str = "euclidean",
-                 damping: float = FISHER_DAMPING, **advantage_options: Any):
+                 damping: float = FISHER_DAMPING, recovery: str = "kl_bound", **advantage_options: Any):
         super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,
                          cost_value_network=cost_value_network, gae_lambda=gae_lambda,
                          **advantage_options)
@@ -332,6 +472,9 @@ class CAPOLoss(PolicyGradientLoss):
         if metric not in METRICS:
             raise ValueError(f"metric={metric!r} is not one of {METRICS}")
         self.metric = metric
+        if recovery not in RECOVERY_RULES:
+            raise ValueError(f"recovery={recovery!r} is not one of {RECOVERY_RULES}")
+        self.recovery = recovery
         if not (math.isfinite(damping) and damping >= 0):
             raise ValueError(f"damping={damping!r} must be a non-negative finite number")
         self.damping = damping
@@ -345,7 +488,9 @@ class CAPOLoss(PolicyGradientLoss):
         ``cost_value``: ``J_C`` per constraint measured by the caller (e.g. the mean undiscounted episode
         cost, Safety-Gymnasium's convention); ``None``: the batch's mean discounted trajectory cost.
 
-        Diagnostics: ``eta``, ``gFg`` (``g^T F g``; ``g^T F^-1 g`` with ``metric="fisher"``), ``lambda``
+        Diagnostics: ``eta`` (eq. 17), ``eta_step`` (the eta of the step taken: smaller where a recovery step was
+        kept in the KL bound, :func:`kl_bounded_step`; 0 when none was taken), ``gFg`` (``g^T F g``; ``g^T F^-1 g``
+        with ``metric="fisher"``), ``lambda``
         and ``phi`` (per cost constraint; with an ``action_bound``, ``bound_quantile_max``, the batch's
         highest action quantile before the step, and ``bound_lambda``, the sum of its rows' multipliers),
         ``cost_value``, ``predicted_cost`` (the linearized ``J_C + p_i^T D`` of the step taken), ``step_norm``,
@@ -410,14 +555,20 @@ class CAPOLoss(PolicyGradientLoss):
                                 message="g or g^T F g is not finite: no step taken", step=None, old=old,
                                 td=tensordict, mask=mask)
         eta = math.sqrt(2.0 * self.delta / gFg) if gFg > FISHER_FLOOR else 0.0
-        res = (span.solve(self.solver, eta, -phi) if span is not None
-               else solve_in_span(self.solver, eta * g, P, -phi, basis=basis))
-        usable = res.status in (SolverStatus.SOLVED, SolverStatus.ITERATION_LIMIT) and bool(torch.isfinite(res.x).all())
-        step, message, recovery = res.x, res.message, bool((phi >= 0).any())
-        if usable and recovery:
+        qp = (span.qp(eta, -phi) if span is not None else span_qp(eta * g, P, -phi, basis=basis))
+        res = qp.solve(self.solver)
+        usable, recovery = _usable(res), bool((phi >= 0).any())
+        step, message, eta_taken = None, res.message, eta
+        if usable and recovery and self.recovery == "kl_bound":
+            res, scale, note = kl_bounded_step(qp, self.solver, self.delta, self._kl_model(qp, span, basis, kl_fn, params),
+                                               first=res)
+            usable, eta_taken = _usable(res), scale * eta
+            message = f"{res.message}; {note}" if note else res.message
+        if usable:
+            step = qp.lift(res.x)
+        if usable and recovery and self.recovery == "scale":
             # eq. 20 bounds a feasible step through eta (eq. 17), but a recovery step D ~ phi / |p| has no
-            # such bound: keep it inside the same imitation bound, 1/2 D^T F D <= delta (as CPO's
-            # recovery does); later updates finish the recovery
+            # such bound: keep it inside the same imitation bound, 1/2 D^T F D <= delta; later updates finish it
             dFd = float(step @ fisher_vector_product(kl_fn, params, step))
             if math.isfinite(dFd) and 0.5 * dFd > self.delta:
                 step = step * math.sqrt(2.0 * self.delta / dFd)
@@ -437,7 +588,26 @@ class CAPOLoss(PolicyGradientLoss):
         return self._report(eta=eta, gFg=gFg, phi=phi, m=m, J_C=J_C, status=res.status.name, message=message,
                             step=step if usable else None, old=old, td=tensordict, mask=mask,
                             lam=res.lam, recovery=recovery, backtracks=backtracks, kl=kl, fitted=fitted,
-                            predicted=predicted)
+                            predicted=predicted, eta_step=eta_taken if usable else 0.0)
+
+    @staticmethod
+    def _kl_model(qp: ReducedQP, span: FisherSpan | None, basis: torch.Tensor | None, kl_fn,
+                  params) -> Callable[[torch.Tensor], float]:
+        """``y -> 1/2 D^T F D`` of the step ``D = qp.lift(y)``: ``1/2 ||y||^2`` in the Fisher metric's coordinates (with
+        its damping), else ``1/2 y^T (Q^T F Q) y`` from one Fisher-vector product per coordinate, made on first use."""
+        if span is not None or basis is not None:
+            return lambda y: 0.5 * float(y @ y)
+        form: list[torch.Tensor] = []
+
+        def model(y: torch.Tensor) -> float:
+            if not form:
+                columns = [qp.lift(e) for e in torch.eye(qp.c.numel(), dtype=torch.float64, device=qp.c.device)]
+                images = torch.stack([fisher_vector_product(kl_fn, params, q) for q in columns])
+                gram = (torch.stack(columns) @ images.T).double()
+                form.append(0.5 * (gram + gram.T))
+            return 0.5 * float(y @ form[0] @ y)
+
+        return model
 
     def _within_kl(self, theta_n: torch.Tensor, step: torch.Tensor, old, td: TensorDictBase,
                    mask) -> tuple[torch.Tensor | None, int, torch.Tensor | None]:
@@ -459,7 +629,7 @@ class CAPOLoss(PolicyGradientLoss):
         return None, KL_BACKTRACK_STEPS, None
 
     def _report(self, eta, gFg, phi, m, J_C, status, message, step, old, td, mask, lam=None, recovery=False,
-                backtracks=0, kl=None, fitted=None, predicted=None):
+                backtracks=0, kl=None, fitted=None, predicted=None, eta_step=None):
         if kl is None:  # no accepted step measured it: the KL of the parameters as they are
             with torch.no_grad():
                 kl = mean_kl(old, self.actor_network.get_dist(td), mask)
@@ -468,7 +638,8 @@ class CAPOLoss(PolicyGradientLoss):
         if self.action_bound is not None:  # the bound's rows: its highest quantile and their total multiplier
             extra = {"bound_quantile_max": (phi[m:].max() + self.action_bound.limit).detach().float(),
                      "bound_lambda": lam[m:].sum()}
-        out = TensorDict({"eta": torch.tensor(eta), "gFg": torch.tensor(gFg), "phi": phi[:m].detach().float(),
+        out = TensorDict({"eta": torch.tensor(eta), "eta_step": torch.tensor(eta if eta_step is None else eta_step),
+                          "gFg": torch.tensor(gFg), "phi": phi[:m].detach().float(),
                           "cost_value": J_C.float(), "predicted_cost": J_C.float() if predicted is None else predicted,
                           **extra,
                           "lambda": lam[:m],
