@@ -26,6 +26,11 @@ from capo_rl.algos.choices import ALGOS, DETECTOR_SIZE_NAMES, train_config_keys
 from capo_rl.algos.presets import PRESET_NAMES
 
 EXIT_USAGE = 2
+TRAIN_THREADS = 1
+"""``capo-rl train --threads`` default: torch's intra-op threads per run, the setting of every benchmark and sweep
+(``capo_rl.benchmarks.workers.RUN_THREADS``). Measured 2026-12-24 on the 2-core machine with two other training runs
+beside it: one PPO-Lag update (4 epochs of 64-step minibatches, 64x64 policy, 10000 steps) took 1.7 s on one thread
+and 12.7 s on two (torch's default, one per core), the threads waiting on each other."""
 """Exit status for a configuration error (argparse's own usage-error status)."""
 
 
@@ -75,6 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "normalization, cost limit 25 on the undiscounted episode cost); key=value overrides win")
     train.add_argument("--out", default=None, help="run directory (default runs/<algo>_<env>_s<seed>)")
     train.add_argument("--overwrite", action="store_true", help="reuse an existing non-empty run directory")
+    train.add_argument("--threads", type=_positive_int, default=TRAIN_THREADS,
+                       help=f"torch intra-op threads (default {TRAIN_THREADS}, the benchmarks' setting; more can help "
+                            "a large image policy on an otherwise idle machine)")
     train.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. seed=1 hidden=32,32")
     detector = commands.add_parser(
         "train-detector", help="train the spinous-process detector on simulator frames",
@@ -118,10 +126,25 @@ def _train_detector(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    """An integer >= 1 (``--threads``), else argparse's one-line error naming the value."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer >= 1")
+    return value
+
+
 def _train(args: argparse.Namespace) -> int:
     """Run ``train``; a configuration error prints one line to stderr and returns :data:`EXIT_USAGE`."""
+    import torch
+
     from capo_rl.algos.config import config_for
     from capo_rl.algos.trainer import train
+
+    torch.set_num_threads(args.threads)
 
     fields = {"overwrite": True} if args.overwrite else {}
     if args.out is not None:

@@ -54,6 +54,8 @@ ROWS = {
     "steps zero": ([*STANDARD, "steps_per_iteration=0"], "steps_per_iteration=0 must be a positive multiple"),
     "steps negative": ([*STANDARD, "steps_per_iteration=-5"], "steps_per_iteration=-5 must be a positive multiple"),
     # unknown names
+    "threads zero": ([*TRAIN, "--threads", "0"], "'0' is not an integer >= 1"),
+    "threads not a number": ([*TRAIN, "--threads", "two"], "'two' is not an integer >= 1"),
     "unknown algorithm": (["train", "--algo", "sac", "--env", PENDULUM], "invalid choice: 'sac'"),
     "unknown preset": ([*TRAIN, "--preset", "fast"], "invalid choice: 'fast'"),
     "unknown env id": (["train", "--algo", "capo", "--env", "NoSuchEnv-v9"], "'NoSuchEnv-v9' is not a registered"),
