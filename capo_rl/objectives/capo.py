@@ -560,8 +560,8 @@ class CAPOLoss(PolicyGradientLoss):
         usable, recovery = _usable(res), bool((phi >= 0).any())
         step, message, eta_taken = None, res.message, eta
         if usable and recovery and self.recovery == "kl_bound":
-            res, scale, note = kl_bounded_step(qp, self.solver, self.delta, self._kl_model(qp, span, basis, kl_fn, params),
-                                               first=res)
+            res, scale, note = kl_bounded_step(qp, self._recovery_solver(), self.delta,
+                                               self._kl_model(qp, span, basis, kl_fn, params), first=res)
             usable, eta_taken = _usable(res), scale * eta
             message = f"{res.message}; {note}" if note else res.message
         if usable:
@@ -589,6 +589,13 @@ class CAPOLoss(PolicyGradientLoss):
                             step=step if usable else None, old=old, td=tensordict, mask=mask,
                             lam=res.lam, recovery=recovery, backtracks=backtracks, kl=kl, fitted=fitted,
                             predicted=predicted, eta_step=eta_taken if usable else 0.0)
+
+    def _recovery_solver(self) -> InteriorPointSolver:
+        """The solver of :func:`kl_bounded_step`'s small QPs: the step's own where it solves to tolerance, else a
+        ``converged`` one. The paper schedule's ten fixed steps do not solve eq. 20, and from ``eta = 0`` (the
+        shortest step into the constraints) its Newton system was singular at the first iteration (measured on
+        PendulumCost, tests/algos/test_standard_trainer.py)."""
+        return self.solver if self.solver.schedule == "converged" else InteriorPointSolver(schedule="converged")
 
     @staticmethod
     def _kl_model(qp: ReducedQP, span: FisherSpan | None, basis: torch.Tensor | None, kl_fn,

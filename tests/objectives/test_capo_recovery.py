@@ -12,6 +12,7 @@ import pytest
 import torch
 from scipy.optimize import minimize
 
+from capo_rl.objectives import CAPOLoss
 from capo_rl.objectives.capo import FISHER_DAMPING, ReducedQP, kl_bounded_step
 from capo_rl.objectives.functional import flat_params
 from capo_rl.optim import InteriorPointSolver
@@ -115,3 +116,16 @@ def test_capo_recovers_as_cpo_does_in_the_fisher_metric(case):
         assert "eta scaled" in messages["kl_bound"]
         assert predicted["kl_bound"] <= J_C - excess + 1e-6 * abs(J_C)  # the linearized limit reached
     assert predicted["kl_bound"] < predicted["scale"] - 1e-2 * reach
+
+
+@pytest.mark.parametrize("metric", ["euclidean", "fisher"])
+def test_the_paper_schedule_recovers_too(metric):
+    """The paper schedule (ten fixed interior-point steps) on a batch far above its limit: a recovery step is taken,
+    inside the KL bound, and lowers the linearized cost (its shortest-step QP is solved to tolerance: from eta = 0
+    the fixed steps' Newton system was singular and no step was taken)."""
+    _, _, td, g, P, J_C = setup(cost_limit=1e6)
+    policy, loss, td, *_ = setup(cost_limit=J_C - 5.0)
+    loss = CAPOLoss(policy, cost_limit=J_C - 5.0, delta=DELTA, schedule="paper", metric=metric)
+    info = loss.step(td)
+    assert float(info["step_norm"]) > 0 and "recovery" in info["solver_message"], info["solver_message"]
+    assert float(info["kl"]) <= DELTA * (1 + 1e-4) and float(info["predicted_cost"][0]) < J_C
