@@ -27,8 +27,8 @@ from capo_rl.algos.presets import PRESET_NAMES
 
 EXIT_USAGE = 2
 TRAIN_THREADS = 1
-"""``capo-rl train --threads`` default: torch's intra-op threads per run, the setting of every benchmark and sweep
-(``capo_rl.benchmarks.workers.RUN_THREADS``). Measured 2026-12-24 on the 2-core machine with two other training runs
+"""``capo-rl train --threads`` default: torch's intra-op threads per run, also every benchmark's and sweep's
+(``capo_rl.benchmarks.workers.RUN_THREADS`` is this value). Measured 2026-12-24 on the 2-core machine with two other training runs
 beside it: one PPO-Lag update (4 epochs of 64-step minibatches, 64x64 policy, 10000 steps) took 1.7 s on one thread
 and 12.7 s on two (torch's default, one per core), the threads waiting on each other."""
 """Exit status for a configuration error (argparse's own usage-error status)."""

@@ -26,7 +26,9 @@ from typing import Any, TypeVar
 
 import torch
 
-RUN_THREADS = 1
+from capo_rl.algos.cli import TRAIN_THREADS
+
+RUN_THREADS = TRAIN_THREADS
 """Torch threads per training run, sequential or in a worker: a run's numbers then do not depend on
 ``--workers``. Measured (tiny reproduce sweep, 2026-12-16): two threads instead of one changed a CAPO
 run's final ``P_c`` by 6e-4 relative after two updates (the detector's float sums in another order)."""

@@ -138,6 +138,10 @@ class ReducedQP:
     b: torch.Tensor
     lift: Callable[[torch.Tensor], torch.Tensor]
 
+    def columns(self) -> torch.Tensor:
+        """The lifted unit vectors ``[r, n]``: the basis ``Q`` of the coordinates, one row per coordinate."""
+        return torch.stack([self.lift(e) for e in torch.eye(self.c.numel(), dtype=torch.float64, device=self.c.device)])
+
     def solve(self, solver: InteriorPointSolver, scale: float = 1.0, x0: torch.Tensor | None = None) -> QPResult:
         """The solution in the coordinates for ``scale * c`` (CAPO's eta scaled), from ``x0`` (coordinates; default
         :func:`inner_start`)."""
@@ -167,9 +171,7 @@ def span_qp(c: torch.Tensor, P: torch.Tensor, b: torch.Tensor, basis: torch.Tens
     gram = torch.empty(1 + P.shape[0], 1 + P.shape[0], dtype=torch.float64, device=c.device)
     gram[0, 0], gram[1:, 0] = c @ c, P @ c
     gram[0, 1:], gram[1:, 1:] = gram[1:, 0], P @ P.T
-    coords = span_coordinates(gram)
-    if coords is None:  # c and P all zero: one zero coordinate, the step 0
-        coords = torch.zeros(gram.shape[0], 1, dtype=torch.float64, device=c.device)
+    coords = gram_coordinates(gram)
     reduced = gram @ coords
 
     def lift(y: torch.Tensor) -> torch.Tensor:
@@ -210,8 +212,7 @@ def solve_in_span(solver: InteriorPointSolver, c: torch.Tensor, P: torch.Tensor,
     qp = span_qp(c, P, b, basis)
     start = None
     if x0 is not None:  # the coordinates of a point of the span: least squares on the lifted unit vectors
-        units = torch.stack([qp.lift(e) for e in torch.eye(qp.c.numel(), dtype=torch.float64, device=c.device)])
-        start = torch.linalg.lstsq(units.T.double(), x0.double().unsqueeze(1)).solution.squeeze(1)
+        start = torch.linalg.lstsq(qp.columns().T.double(), x0.double().unsqueeze(1)).solution.squeeze(1)
     res = qp.solve(solver, x0=start)
     return dataclasses.replace(res, x=qp.lift(res.x))
 
@@ -268,9 +269,10 @@ def kl_bounded_step(qp: ReducedQP, solver: InteriorPointSolver, delta: float,
     for _ in range(RECOVERY_BISECTIONS):
         mid = 0.5 * (low + high)
         res = qp.solve(solver, scale=mid)
-        if _usable(res) and kl_model(res.x) <= delta:
+        kl = kl_model(res.x) if _usable(res) else math.inf
+        if kl <= delta:
             low, best = mid, res
-            if kl_model(res.x) >= delta * (1.0 - RECOVERY_KL_RTOL):
+            if kl >= delta * (1.0 - RECOVERY_KL_RTOL):
                 break
         else:
             high = mid
@@ -328,6 +330,21 @@ def span_coordinates(gram: torch.Tensor) -> torch.Tensor | None:
     if not bool(keep.any()):
         return None
     return vecs[:, keep] / values[keep].sqrt()
+
+
+def gram_coordinates(gram: torch.Tensor) -> torch.Tensor:
+    """:func:`span_coordinates` of ``gram``, never ``None``: one zero coordinate when every vector is zero (the step
+    is 0), one NaN coordinate when ``gram`` is not finite (the step and ``g^T F^-1 g`` are then NaN, reported as a
+    numerical error instead of raising in the eigendecomposition).
+
+    >>> gram_coordinates(torch.zeros(2, 2, dtype=torch.float64)).tolist(), gram_coordinates(torch.full((1, 1), math.nan)).shape
+    ([[0.0], [0.0]], torch.Size([1, 1]))
+    """
+    finite = bool(torch.isfinite(gram).all())
+    coords = span_coordinates(gram) if finite else None
+    if coords is None:
+        coords = torch.full((gram.shape[0], 1), 0.0 if finite else math.nan, dtype=torch.float64, device=gram.device)
+    return coords
 
 
 METRICS = ("euclidean", "fisher")
@@ -393,11 +410,7 @@ class FisherSpan:
         uv = fisher.u_rows(vectors) if uv is None else uv
         gram = fisher.inverse_gram(vectors, uv)
         gram = 0.5 * (gram + gram.T)
-        finite = bool(torch.isfinite(gram).all())
-        coords = span_coordinates(gram) if finite else None
-        if coords is None:  # all vectors zero (the step is 0), or some not finite (NaN coordinates: g^T F^-1 g is NaN)
-            coords = torch.full((vectors.shape[0], 1), 0.0 if finite else math.nan, dtype=torch.float64,
-                                device=gram.device)
+        coords = gram_coordinates(gram)
         return cls(vectors, uv, coords, gram @ coords, fisher)
 
     def lift(self, y: torch.Tensor) -> torch.Tensor:
@@ -608,9 +621,9 @@ class CAPOLoss(PolicyGradientLoss):
 
         def model(y: torch.Tensor) -> float:
             if not form:
-                columns = [qp.lift(e) for e in torch.eye(qp.c.numel(), dtype=torch.float64, device=qp.c.device)]
+                columns = qp.columns()
                 images = torch.stack([fisher_vector_product(kl_fn, params, q) for q in columns])
-                gram = (torch.stack(columns) @ images.T).double()
+                gram = (columns @ images.T).double()
                 form.append(0.5 * (gram + gram.T))
             return 0.5 * float(y @ form[0] @ y)
 
