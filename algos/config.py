@@ -117,6 +117,10 @@ class TrainConfig:
         cost_bias_window: CPO and CAPO get ``J_C`` plus the mean of their last ``cost_bias_window`` prediction errors
             (the measured cost of a batch minus the linearized cost the update before predicted for it), where that
             mean is positive (:mod:`capo_rl.algos.cost_bias`); ``0``: off.
+        adaptive_delta: CPO's and CAPO's updates on a feasible batch get ``delta`` scaled by how well the last such
+            update's predicted cost change came true (:mod:`capo_rl.algos.trust_radius`: a sixteenth after a rise
+            beyond two standard errors of what the loss expected, back up by 4x after a resolvable rise that held);
+            recovery updates keep the full ``delta``. Needs ``cost_bias_window >= 1`` (the prediction errors).
         gamma: discount of returns and costs.
         delta: KL / imitation bound (CAPO, TRPO, CPO; paper: 0.05), on the mean KL of the whole action distribution.
         delta_per_action_dim: read ``delta`` per action dimension: the losses get ``delta * action_dim``. This is
@@ -194,6 +198,7 @@ class TrainConfig:
     cost_keys: tuple[str, ...] = ("cost",)
     cost_margin_se: float = 0.0
     cost_bias_window: int = 0
+    adaptive_delta: bool = False
     gamma: float = 0.99
     delta: float = 0.05
     delta_per_action_dim: bool = False
@@ -254,6 +259,9 @@ class TrainConfig:
             raise ValueError(f"cost_margin_se={self.cost_margin_se!r} must be a finite number >= 0 (standard errors)")
         if not (isinstance(self.cost_bias_window, int) and self.cost_bias_window >= 0):
             raise ValueError(f"cost_bias_window={self.cost_bias_window!r} must be an integer >= 0")
+        if self.adaptive_delta is not False and not (self.adaptive_delta is True and self.cost_bias_window >= 1):
+            raise ValueError(f"adaptive_delta={self.adaptive_delta!r} must be a bool, and True needs "
+                             f"cost_bias_window >= 1 (the prediction errors it judges), not {self.cost_bias_window}")
         if self.cost_bias_window and self.algo not in PREDICTING_ALGOS:
             raise ValueError(f"cost_bias_window={self.cost_bias_window} needs a loss that predicts its cost "
                              f"{PREDICTING_ALGOS}, not algo {self.algo!r}")

@@ -60,6 +60,7 @@ class CostBiasCorrection:
         self.errors: list[list[float]] = []
         self.last_measured: list[float] | None = None
         self.last_change: list[float] | None = None
+        self.last_error: list[float] | None = None  # the error :meth:`observe` measured last (None: none)
 
     def columns(self, name: str) -> list[str]:
         """``name``'s metric-row column per cost key."""
@@ -68,10 +69,12 @@ class CostBiasCorrection:
     def observe(self, measured: Sequence[float] | None) -> dict[str, float]:
         """Take the batch's plain measured ``J_C`` (``None``: no episode ended); return the row's error columns."""
         out: dict[str, float] = {}
+        self.last_error = None
         if measured is not None and self.last_measured is not None and self.last_change is not None:
             error = [m - (prev + change) for m, prev, change in zip(measured, self.last_measured, self.last_change,
                                                                      strict=True)]
             self.errors = [*self.errors, error][-self.window:]
+            self.last_error = error
             out = dict(zip(self.columns(ERROR_COLUMN), error, strict=True))
         self.last_measured = None if measured is None else [float(m) for m in measured]
         self.last_change = None

@@ -53,7 +53,7 @@ import random
 import shutil
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -78,6 +78,7 @@ from capo_rl.algos.env_factory import (
 )
 from capo_rl.algos.episodes import EndedEpisodes, EpisodeTracker, cost_column, standard_error
 from capo_rl.algos.registry import ALGORITHMS, loss_options
+from capo_rl.algos.trust_radius import ConstraintTrustRadius
 from capo_rl.algos.vector_collector import VectorCollector
 from capo_rl.modules import GaussianPolicy, RunningNorm, ValueNetwork
 from capo_rl.objectives.base import CRITIC_ESTIMATORS, PolicyGradientLoss
@@ -436,25 +437,41 @@ def measured_cost(stats: Mapping[str, Any], cfg: TrainConfig, upper: bool = Fals
     (``cost_measure="discounted"``) or the mean undiscounted one (``"episode"``); ``None`` when the batch ended
     no episode. ``upper``: the losses' pessimistic estimate instead, the mean plus ``cfg.cost_margin_se`` standard
     errors of it (a batch with one episode has no standard error: its mean as it is)."""
-    discounted = cfg.cost_measure == "discounted"
-    name = "cost_discounted_mean" if discounted else "cost_mean"
+    name = "cost_discounted_mean" if cfg.cost_measure == "discounted" else "cost_mean"
     values = [stats.get(cost_column(name, key, cfg.cost_keys)) for key in cfg.cost_keys]
     if any(v is None for v in values):
         return None
     values = [float(v) for v in values]
     if upper and cfg.cost_margin_se > 0:
-        sem_name = "cost_discounted_sem" if discounted else "cost_sem"
-        errors = [stats.get(cost_column(sem_name, key, cfg.cost_keys)) for key in cfg.cost_keys]
-        values = [v + cfg.cost_margin_se * (e or 0.0) for v, e in zip(values, errors, strict=True)]
+        values = [v + cfg.cost_margin_se * e for v, e in zip(values, measured_sem(stats, cfg), strict=True)]
     return values
+
+
+def measured_sem(stats: Mapping[str, Any], cfg: TrainConfig) -> list[float]:
+    """The standard error of each :func:`measured_cost` over the batch's ended episodes (0 where it has none)."""
+    name = "cost_discounted_sem" if cfg.cost_measure == "discounted" else "cost_sem"
+    return [float(stats.get(cost_column(name, key, cfg.cost_keys)) or 0.0) for key in cfg.cost_keys]
+
+
+def given_cost(row: Mapping[str, Any], cfg: TrainConfig) -> list[float] | None:
+    """The cost the losses were given for a metric row's batch: :func:`measured_cost` (``upper``) plus the row's
+    bias correction (``cost_bias_window``); ``None`` where the batch ended no episode."""
+    upper = measured_cost(row, cfg, upper=True)
+    if upper is None:
+        return None
+    shift = [row.get(cost_column(BIAS_COLUMN, key, cfg.cost_keys)) or 0.0 for key in cfg.cost_keys]
+    return [u + float(b) for u, b in zip(upper, shift, strict=True)]
+
+
+def within_limits(costs: Sequence[float] | None, cfg: TrainConfig) -> bool:
+    """Every one of ``costs`` at or under its limit (``None``, an unmeasured batch: ``False``)."""
+    return costs is not None and all(c <= d for c, d in zip(costs, cfg.cost_limits, strict=True))
 
 
 def is_feasible(stats: dict[str, float], cfg: TrainConfig) -> bool | None:
     """Every measured episode cost of the batch (:func:`measured_cost`) at or under its limit (``None``: unmeasured)."""
     measured = measured_cost(stats, cfg)
-    if measured is None:
-        return None
-    return all(value <= limit for value, limit in zip(measured, cfg.cost_limits, strict=True))
+    return None if measured is None else within_limits(measured, cfg)
 
 
 def iteration_seed(seed: int, iteration: int, trajectories: int) -> int:
@@ -709,6 +726,11 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     bias = CostBiasCorrection(cfg.cost_bias_window, cfg.cost_keys) if cfg.cost_bias_window else None
     if bias is not None and rows:
         bias.load_rows(rows, measured_cost(rows[-1], cfg))
+    radius = ConstraintTrustRadius(cfg.cost_keys) if cfg.adaptive_delta else None
+    full_delta = getattr(loss, "delta", None)
+    if radius is not None and rows:
+        radius.load_rows(rows, measured_cost(rows[-1], cfg), measured_sem(rows[-1], cfg),
+                         within_limits(given_cost(rows[-1], cfg), cfg))
     writer = MetricWriter(run_dir, cfg, rows)
     stopped: str | None = None  # why training ended early, if it did
     elapsed = rows[-1]["wall_time_s"] if rows else 0.0  # a resumed run's clock continues
@@ -733,12 +755,19 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             given = cfg.cost_measure == "episode" or steps_mode or cfg.cost_margin_se > 0 or bias is not None
             measured = measured_cost(stats, cfg, upper=True) if given else None
             corrected: dict[str, float] = {}  # the linearization's bias, measured between updates (cost_bias_window)
+            shift = [0.0] * len(cfg.cost_keys)
             if bias is not None:
                 corrected.update(bias.observe(measured_cost(stats, cfg)))
                 if measured is not None:
                     shift = bias.correction()
                     measured = [m + b for m, b in zip(measured, shift, strict=True)]
                     corrected.update(zip(bias.columns(BIAS_COLUMN), shift, strict=True))
+            if radius is not None:  # the KL radius of feasible updates, from how the last one's prediction held
+                sem = measured_sem(stats, cfg) if measured is not None else None
+                corrected.update(radius.observe(bias.last_error, sem))
+                feasible_given = within_limits(measured, cfg)
+                loss.delta = full_delta * radius.scale_for(feasible_given)
+                corrected["trust_delta"] = loss.delta
 
             update_start = time.perf_counter()
             diagnostics = loss.step(batch, cost_value=measured)
@@ -747,6 +776,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             update_time = time.perf_counter() - update_start
             if bias is not None:
                 corrected.update(bias.record_step(diagnostics))
+            if radius is not None:
+                radius.record(measured_cost(stats, cfg), bias.last_change, shift, sem if sem is not None else [],
+                              feasible_given)
 
             row = {"iteration": iteration, "frames": (iteration + 1) * frames_per_batch, **stats,
                    **corrected, "cost_limit": cfg.cost_limit, "feasible": is_feasible(stats, cfg),
