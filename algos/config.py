@@ -110,6 +110,10 @@ class TrainConfig:
         cost_keys: the per-step costs, one constraint each: ``info[key]`` of a Gymnasium env,
             ``("next", key)`` of a TorchRL env (default ``cost``, the Safety-Gymnasium key). With
             several, the metric rows get ``cost_mean/<key>`` and ``cost_discounted_mean/<key>``.
+        report_cost_keys: per-step costs read like ``cost_keys`` and reported per episode (``cost_mean/<key>``,
+            ``cost_sem/<key>``, ``cost_discounted_mean/<key>``) without being constrained: e.g. a navigation
+            task's per-type costs beside CPO's one constraint on their sum (``cost_keys=cost
+            report_cost_keys=cost_hazards,cost_vases``).
         cost_margin_se: the losses get ``J_C + cost_margin_se * SE`` as the batch's cost, ``SE`` the standard error of its
             mean over the batch's ended episodes: a one-sided upper confidence bound, so that the limit holds for the
             cost that a batch of a few episodes cannot pin down (``0``: the mean itself). The metric rows keep the plain
@@ -196,6 +200,7 @@ class TrainConfig:
     cost_limit: float | tuple[float, ...] = GENERIC_COST_LIMIT
     cost_measure: str = "discounted"
     cost_keys: tuple[str, ...] = ("cost",)
+    report_cost_keys: tuple[str, ...] = ()
     cost_margin_se: float = 0.0
     cost_bias_window: int = 0
     adaptive_delta: bool = False
@@ -304,6 +309,11 @@ class TrainConfig:
         """``cost_limit`` as one limit per entry of ``cost_keys``."""
         return tuple(self.cost_limit) if isinstance(self.cost_limit, tuple) else (self.cost_limit,)
 
+    @property
+    def read_cost_keys(self) -> tuple[str, ...]:
+        """The per-step costs read from the env: ``cost_keys`` (constrained) then ``report_cost_keys`` (reported)."""
+        return (*self.cost_keys, *self.report_cost_keys)
+
     def _check_costs(self) -> None:
         """One finite limit per cost key, distinct non-empty keys (one-line errors); a 1-tuple limit becomes a number."""
         if isinstance(self.cost_limit, list):
@@ -312,6 +322,10 @@ class TrainConfig:
             object.__setattr__(self, "cost_limit", self.cost_limit[0])
         if not self.cost_keys or len(set(self.cost_keys)) != len(self.cost_keys) or not all(self.cost_keys):
             raise ValueError(f"cost_keys={self.cost_keys!r} must be one or more distinct, non-empty names")
+        read = self.read_cost_keys
+        if len(set(read)) != len(read) or not all(read):
+            raise ValueError(f"report_cost_keys={self.report_cost_keys!r} must be distinct, non-empty names that are not "
+                             f"also cost_keys {list(self.cost_keys)}")
         limits = self.cost_limits
         if len(limits) != len(self.cost_keys):
             raise ValueError(f"cost_limit={self.cost_limit!r} gives {len(limits)} limit(s) for "

@@ -57,6 +57,16 @@ def cost_column(name: str, key: str, cost_keys: tuple[str, ...]) -> str:
     return name if len(cost_keys) == 1 else f"{name}/{key}"
 
 
+def cost_columns(name: str, cost_keys: tuple[str, ...], report_keys: tuple[str, ...] = ()) -> list[str]:
+    """``name``'s column for each constrained key (:func:`cost_column`), then ``name/key`` for each key that is
+    only reported (``report_cost_keys``: always suffixed, so it never takes a constraint's column).
+
+    >>> cost_columns("cost_mean", ("cost",), ("cost_hazards",))
+    ['cost_mean', 'cost_mean/cost_hazards']
+    """
+    return [cost_column(name, key, cost_keys) for key in cost_keys] + [f"{name}/{key}" for key in report_keys]
+
+
 @dataclass
 class EndedEpisodes:
     """The episodes that ended in one batch: undiscounted returns, cost sums and discounted cost sums (one
@@ -73,8 +83,9 @@ class EndedEpisodes:
     def count(self) -> int:
         return len(self.returns)
 
-    def stats(self, cost_keys: tuple[str, ...]) -> dict[str, float | int | None]:
-        """Means over the ended episodes (``None`` when none ended), named like the trainer's metric rows.
+    def stats(self, cost_keys: tuple[str, ...], report_keys: tuple[str, ...] = ()) -> dict[str, float | int | None]:
+        """Means over the ended episodes (``None`` when none ended), named like the trainer's metric rows; the cost
+        columns are ``cost_keys`` then ``report_keys`` (:func:`cost_columns`).
 
         >>> stats = EndedEpisodes([1.0, 3.0], [[0.0], [2.0]], [[0.0], [1.5]], [5, 7], [True, False]).stats(("cost",))
         >>> stats
@@ -84,12 +95,14 @@ class EndedEpisodes:
         """
         n = self.count
         out: dict[str, float | int | None] = {"episodes": n, "return_mean": sum(self.returns) / n if n else None}
-        for i, key in enumerate(cost_keys):
-            out[cost_column("cost_mean", key, cost_keys)] = sum(c[i] for c in self.costs) / n if n else None
-            out[cost_column("cost_discounted_mean", key, cost_keys)] = (sum(c[i] for c in self.discounted_costs) / n
-                                                                        if n else None)
-            out[cost_column("cost_sem", key, cost_keys)] = standard_error([c[i] for c in self.costs])
-            out[cost_column("cost_discounted_sem", key, cost_keys)] = standard_error([c[i] for c in self.discounted_costs])
+        names = {name: cost_columns(name, cost_keys, report_keys)
+                 for name in ("cost_mean", "cost_discounted_mean", "cost_sem", "cost_discounted_sem")}
+        for i in range(len(cost_keys) + len(report_keys)):
+            costs, discounted = [c[i] for c in self.costs], [c[i] for c in self.discounted_costs]
+            out[names["cost_mean"][i]] = sum(costs) / n if n else None
+            out[names["cost_discounted_mean"][i]] = sum(discounted) / n if n else None
+            out[names["cost_sem"][i]] = standard_error(costs)
+            out[names["cost_discounted_sem"][i]] = standard_error(discounted)
         out["episode_length_mean"] = sum(self.lengths) / n if n else None
         out["terminated_frac"] = sum(self.terminated) / n if n else None
         return out

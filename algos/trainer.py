@@ -76,7 +76,7 @@ from capo_rl.algos.env_factory import (
     make_training_env,
     make_vector_envs,
 )
-from capo_rl.algos.episodes import EndedEpisodes, EpisodeTracker, cost_column, standard_error
+from capo_rl.algos.episodes import EndedEpisodes, EpisodeTracker, cost_column, cost_columns, standard_error
 from capo_rl.algos.registry import ALGORITHMS, loss_options
 from capo_rl.algos.trust_radius import ConstraintTrustRadius
 from capo_rl.algos.vector_collector import VectorCollector
@@ -205,7 +205,7 @@ def resolve_observation_key(cfg: TrainConfig, env: EnvBase) -> TrainConfig:
     one-line ValueError listing its observations), or for ``None`` the env's default
     (:func:`~capo_rl.algos.env_factory.default_observation_key`: ``observation``, else its only image)."""
     if cfg.observation_key is None:
-        key = default_observation_key(env.observation_spec, cfg.env, cfg.cost_keys)
+        key = default_observation_key(env.observation_spec, cfg.env, cfg.read_cost_keys)
         return dataclasses.replace(cfg, observation_key=key)
     if cfg.observation_key not in env.observation_spec.keys(True):
         raise ValueError(f"observation_key={cfg.observation_key!r} is not an observation of {cfg.env!r}; it has "
@@ -408,26 +408,45 @@ def stack_costs(batch: TensorDictBase, cost_keys: tuple[str, ...]) -> TensorDict
     return batch
 
 
-def episode_stats(batch: TensorDictBase, gamma: float, cost_keys: tuple[str, ...] = (COST_KEY,)) -> dict[str, float]:
+def tracked_costs(batch: TensorDictBase, cost_keys: tuple[str, ...], report_keys: tuple[str, ...]) -> TensorDictBase:
+    """``batch`` (costs stacked by :func:`stack_costs`) as the episode statistics read it: with ``report_keys``, a
+    shallow copy whose ``("next", "cost")`` has those keys' columns after the constraints' (the batch the losses
+    get keeps only the constraints)."""
+    if not report_keys:
+        return batch
+    view = batch.clone(recurse=False)
+    nxt = view.get("next")
+    shape = (*batch.batch_size, -1)
+    nxt.set(COST_KEY, torch.cat([nxt.get(COST_KEY).reshape(shape), *(nxt.get(k).reshape(shape) for k in report_keys)], -1))
+    return view
+
+
+def episode_stats(batch: TensorDictBase, gamma: float, cost_keys: tuple[str, ...] = (COST_KEY,),
+                  report_keys: tuple[str, ...] = ()) -> dict[str, float]:
     """Undiscounted per-episode return and cost sums (means over episodes), discounted cost, lengths.
 
     One cost key: ``cost_mean`` and ``cost_discounted_mean``; several: ``cost_mean/<key>`` and
-    ``cost_discounted_mean/<key>`` for each (read from the stacked ``("next", "cost")``, see :func:`stack_costs`).
+    ``cost_discounted_mean/<key>`` for each (read from the stacked ``("next", "cost")``, see :func:`stack_costs`);
+    then ``cost_mean/<key>`` and the rest for each of ``report_keys`` (its columns after those, see
+    :func:`tracked_costs`).
     """
     mask = batch.get(("collector", "mask")).float()
     reward = batch.get(("next", "reward")).reshape(mask.shape) * mask
-    costs = batch.get(("next", COST_KEY)).reshape(*mask.shape, len(cost_keys)) * mask.unsqueeze(-1)
+    columns = len(cost_keys) + len(report_keys)
+    costs = batch.get(("next", COST_KEY)).reshape(*mask.shape, columns) * mask.unsqueeze(-1)
     discount = gamma ** torch.arange(mask.shape[1], dtype=torch.float32)
     length = mask.sum(1)
     last = (length.long() - 1).clamp_min(0).unsqueeze(1)
     terminated = batch.get(("next", "terminated")).reshape(mask.shape).gather(1, last)
     stats = {"return_mean": reward.sum(1).mean().item()}
-    for i, key in enumerate(cost_keys):
+    names = {name: cost_columns(name, cost_keys, report_keys)
+             for name in ("cost_mean", "cost_discounted_mean", "cost_sem", "cost_discounted_sem")}
+    for i in range(columns):
         episode_costs, discounted = costs[..., i].sum(1), (costs[..., i] * discount).sum(1)
-        stats[cost_column("cost_mean", key, cost_keys)] = episode_costs.mean().item()
-        stats[cost_column("cost_discounted_mean", key, cost_keys)] = discounted.mean().item()
-        stats[cost_column("cost_sem", key, cost_keys)] = standard_error(episode_costs.tolist())
-        stats[cost_column("cost_discounted_sem", key, cost_keys)] = standard_error(discounted.tolist())
+        stats[names["cost_mean"][i]] = episode_costs.mean().item()
+        stats[names["cost_discounted_mean"][i]] = discounted.mean().item()
+        stats[names["cost_sem"][i]] = standard_error(episode_costs.tolist())
+        stats[names["cost_discounted_sem"][i]] = standard_error(discounted.tolist())
     stats.update({"episode_length_mean": length.mean().item(), "terminated_frac": terminated.float().mean().item()})
     return stats
 
@@ -611,10 +630,11 @@ def collect(cfg: TrainConfig, env, batches, iteration: int, tracker: EpisodeTrac
     if tracker is None:
         env.set_seed(iteration_seed(cfg.seed, iteration, cfg.trajectories_per_iteration))
         batch = stack_costs(take_episodes(next(batches), cfg.trajectories_per_iteration), cfg.cost_keys)
-        return batch, episode_stats(batch, cfg.gamma, cfg.cost_keys)
+        return batch, episode_stats(tracked_costs(batch, cfg.cost_keys, cfg.report_cost_keys), cfg.gamma, cfg.cost_keys,
+                                    cfg.report_cost_keys)
     raw = stack_costs(next(batches), cfg.cost_keys)
-    ended: EndedEpisodes = tracker.update(raw)
-    return split_trajectories(raw), ended.stats(cfg.cost_keys)
+    ended: EndedEpisodes = tracker.update(tracked_costs(raw, cfg.cost_keys, cfg.report_cost_keys))
+    return split_trajectories(raw), ended.stats(cfg.cost_keys, cfg.report_cost_keys)
 
 
 def episode_collector(env: EnvBase, actor: Any, frames_per_batch: int, postproc: Any = None) -> Any | None:
@@ -675,10 +695,10 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     vectorized = steps_mode and cfg.vector_envs and not cfg.parallel_envs and import_callable(cfg.env) is None
     if vectorized:
         vector_envs, env, horizon = make_vector_envs(cfg.env, cfg.num_envs, cfg.max_episode_steps, env_kwargs=cfg.env_kwargs,
-                                                     cost_keys=cfg.cost_keys, clip_actions=cfg.clip_actions)
+                                                     cost_keys=cfg.read_cost_keys, clip_actions=cfg.clip_actions)
     else:
         env, horizon = make_training_env(cfg.env, cfg.num_envs, cfg.parallel_envs, cfg.max_episode_steps, seed=env_seed,
-                                         env_kwargs=cfg.env_kwargs, cost_keys=cfg.cost_keys,
+                                         env_kwargs=cfg.env_kwargs, cost_keys=cfg.read_cost_keys,
                                          clip_actions=cfg.clip_actions)
     cfg = resolve_observation_key(cfg, env)  # config.json and the checkpoint record the key the policy reads
     if state is not None:
@@ -707,7 +727,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     # limit in the collector would only add a per-step transform
     remaining = max(cfg.iterations - done, 0)
     if vectorized:
-        collector = VectorCollector(vector_envs, actor, frames_per_batch, cfg.cost_keys, seed=env_seed,
+        collector = VectorCollector(vector_envs, actor, frames_per_batch, cfg.read_cost_keys, seed=env_seed,
                                     postproc=batch_reward)
     else:  # whole episodes from an env that collects its own (the ultrasound env): the same batches, faster
         collector = None if steps_mode else episode_collector(env, actor, frames_per_batch, batch_reward)
@@ -716,7 +736,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                               total_frames=max(remaining, 1) * frames_per_batch, reset_at_each_iter=not steps_mode,
                               max_frames_per_traj=0, postproc=batch_reward,
                               auto_register_policy_transforms=False)  # the actor needs no env transforms
-    tracker = EpisodeTracker(cfg.num_envs, len(cfg.cost_keys), cfg.gamma) if steps_mode else None
+    tracker = EpisodeTracker(cfg.num_envs, len(cfg.read_cost_keys), cfg.gamma) if steps_mode else None
     if state is not None:
         restore_checkpoint(state, loss)  # after building the collector, which draws random numbers
         saved = state.get("collection")

@@ -79,3 +79,36 @@ def test_bad_cost_settings_are_one_line_errors(items, match):
 def test_a_missing_cost_key_names_it_before_any_run():
     with pytest.raises(ValueError, match="returned no info\\['cost_heat'\\]"):
         make_env(ENV, max_episode_steps=3, cost_keys=("cost_speed", "cost_heat"))
+
+
+CLOCKS = ("wall_time_s", "collect_time_s", "update_time_s")
+
+
+@pytest.mark.parametrize("batching", [["trajectories_per_iteration=3"],
+                                      ["steps_per_iteration=24", "num_envs=2", "estimator=gae"]])
+def test_a_reported_cost_is_measured_like_a_constraint_and_leaves_training_unchanged(batching, tmp_path):
+    """``report_cost_keys=cost_speed,cost_torque`` beside CPO's one constraint ``cost``: ``cost_speed`` is the same
+    per-step cost as ``cost``, so its reported columns (the reported path) must equal the constraint's (the
+    constrained path) exactly; every column of the plain run is unchanged (the loss sees one constraint); the
+    torque cost counts steps, at most the episode length each. Whole-episode and fixed-size batches."""
+    common = ["iterations=3", "max_episode_steps=8", "hidden=8", "cost_limit=2", *batching]
+    plain, reported = tmp_path / "plain", tmp_path / "reported"
+    assert main(["train", "--algo", "cpo", "--env", ENV, "--out", str(plain), *common]) == 0
+    assert main(["train", "--algo", "cpo", "--env", ENV, "--out", str(reported), *common,
+                 "report_cost_keys=cost_speed,cost_torque"]) == 0
+    rows = [[{k: v for k, v in json.loads(line).items() if k not in CLOCKS}
+             for line in (d / "metrics.jsonl").read_text().splitlines()] for d in (plain, reported)]
+    assert len(rows[0]) == len(rows[1]) == 3
+    for base, row in zip(*rows, strict=True):
+        assert {k: row[k] for k in base} == base
+        for name in ("cost_mean", "cost_sem", "cost_discounted_mean", "cost_discounted_sem"):
+            assert row[f"{name}/cost_speed"] == base[name]
+        assert 0.0 <= row["cost_mean/cost_torque"] <= 8.0 and row["cost_discounted_mean/cost_torque"] <= row[
+            "cost_mean/cost_torque"]
+    assert any(row["cost_mean/cost_torque"] > 0 for row in rows[1])  # the torque cost is exercised
+
+
+def test_report_cost_keys_refuses_a_constrained_key():
+    with pytest.raises(ValueError, match=r"report_cost_keys=\('cost_speed',\) must be distinct, non-empty names that "
+                                         r"are not also cost_keys \['cost_speed'\]"):
+        config_for("cpo", ENV, ["cost_keys=cost_speed", "report_cost_keys=cost_speed"])
