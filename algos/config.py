@@ -123,7 +123,8 @@ class TrainConfig:
             mean is positive (:mod:`capo_rl.algos.cost_bias`); ``0``: off.
         adaptive_delta: CPO's and CAPO's updates on a feasible batch get ``delta`` scaled by how well the last such
             update's predicted cost change came true (:mod:`capo_rl.algos.trust_radius`: a sixteenth after a rise
-            beyond two standard errors of what the loss expected, back up by 4x after a resolvable rise that held);
+            beyond two standard errors of what the loss expected that took a quarter of the step's room under the
+            limit, back up by 4x after an update that did not);
             recovery updates keep the full ``delta``. Needs ``cost_bias_window >= 1`` (the prediction errors).
         gamma: discount of returns and costs.
         delta: KL / imitation bound (CAPO, TRPO, CPO; paper: 0.05), on the mean KL of the whole action distribution.

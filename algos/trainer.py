@@ -482,6 +482,11 @@ def given_cost(row: Mapping[str, Any], cfg: TrainConfig) -> list[float] | None:
     return [u + float(b) for u, b in zip(upper, shift, strict=True)]
 
 
+def room_under_limits(costs: Sequence[float] | None, cfg: TrainConfig) -> list[float] | None:
+    """Each limit minus its cost (``None`` for an unmeasured batch)."""
+    return None if costs is None else [d - c for c, d in zip(costs, cfg.cost_limits, strict=True)]
+
+
 def within_limits(costs: Sequence[float] | None, cfg: TrainConfig) -> bool:
     """Every one of ``costs`` at or under its limit (``None``, an unmeasured batch: ``False``)."""
     return costs is not None and all(c <= d for c, d in zip(costs, cfg.cost_limits, strict=True))
@@ -750,7 +755,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     full_delta = getattr(loss, "delta", None)
     if radius is not None and rows:
         radius.load_rows(rows, measured_cost(rows[-1], cfg), measured_sem(rows[-1], cfg),
-                         within_limits(given_cost(rows[-1], cfg), cfg))
+                         room_under_limits(given_cost(rows[-1], cfg), cfg))
     writer = MetricWriter(run_dir, cfg, rows)
     stopped: str | None = None  # why training ended early, if it did
     elapsed = rows[-1]["wall_time_s"] if rows else 0.0  # a resumed run's clock continues
@@ -798,7 +803,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 corrected.update(bias.record_step(diagnostics))
             if radius is not None:
                 radius.record(measured_cost(stats, cfg), bias.last_change, shift, sem if sem is not None else [],
-                              feasible_given)
+                              room_under_limits(measured, cfg) if feasible_given else None)
 
             row = {"iteration": iteration, "frames": (iteration + 1) * frames_per_batch, **stats,
                    **corrected, "cost_limit": cfg.cost_limit, "feasible": is_feasible(stats, cfg),

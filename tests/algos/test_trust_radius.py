@@ -15,15 +15,20 @@ import pytest
 from capo_rl.algos.config import config_for
 from capo_rl.algos.trainer import read_rows, train
 from capo_rl.algos.trust_radius import ConstraintTrustRadius
+from capo_rl.benchmarks.trust_radius_replay import first_shrink, load_run
+from capo_rl.benchmarks.trust_radius_replay import main as replay_main
 
 PENDULUM = "capo_rl/PendulumCost-v0"
 COSTLY = 'env_kwargs={"speed_limit": 1.0}'
 CLOCKS = ("wall_time_s", "collect_time_s", "update_time_s")
 
 
-def _judge(radius: ConstraintTrustRadius, change, correction, sem0, error, sem1, feasible=True, cost=None) -> dict:
+def _judge(radius: ConstraintTrustRadius, change, correction, sem0, error, sem1, feasible=True, cost=None,
+           slack=None) -> dict:
+    """One update and its judgement; ``slack`` the room under the limit (default 0: any excess is material)."""
     cost = [100.0] * len(correction) if cost is None else cost  # far above zero unless a test says otherwise
-    radius.record(cost=cost, change=change, correction=correction, sem=sem0, feasible=feasible)
+    slack = ([0.0] * len(correction) if slack is None else slack) if feasible else None
+    radius.record(cost=cost, change=change, correction=correction, sem=sem0, slack=slack)
     return radius.observe(error=error, sem=sem1)
 
 
@@ -56,7 +61,7 @@ def test_infeasible_or_unpredicted_updates_are_not_judged():
     assert radius.scale_for(True) == 1 / 16
     assert _judge(radius, [5.0], [0.0], [1.0], [0.0], [1.0], feasible=False) == {"trust_scale": 1 / 16}
     assert _judge(radius, None, [0.0], [1.0], [0.0], [1.0]) == {"trust_scale": 1 / 16}
-    radius.record(cost=[9.0], change=[5.0], correction=[0.0], sem=[1.0], feasible=True)
+    radius.record(cost=[9.0], change=[5.0], correction=[0.0], sem=[1.0], slack=[3.0])
     assert radius.observe(error=None, sem=None) == {"trust_scale": 1 / 16}  # the next batch measured nothing
     assert radius.observe(error=[0.0], sem=[1.0]) == {"trust_scale": 1 / 16}  # judged once only
 
@@ -79,6 +84,20 @@ def test_a_prediction_below_zero_is_judged_against_zero():
     assert out["trust_surprise"] == pytest.approx(0.7 / 0.28) and radius.scale_for(True) == 1 / 16
 
 
+def test_a_significant_excess_shrinks_only_where_it_takes_a_quarter_of_the_room():
+    """Cost 0.0 -> 2.0 against a limit of 25 (room 24.5): far beyond the noise, 0.08 of the room, no failure; the same
+    excess with a room of 8 (1/4 of it: 2) is one."""
+    radius = ConstraintTrustRadius(("cost",))
+    out = _judge(radius, [0.0], [0.0], [0.0], [2.0], [0.3], slack=[24.5])
+    assert out["trust_surprise"] == pytest.approx(2.0 / 0.3) and radius.scale_for(True) == 1.0
+    _judge(radius, [0.0], [0.0], [0.0], [2.0], [0.3], slack=[8.01])
+    assert radius.scale_for(True) == 1.0
+    _judge(radius, [0.0], [0.0], [0.0], [2.0], [0.3], slack=[8.0])
+    assert radius.scale_for(True) == 1 / 16
+    radius.record(cost=[1.0], change=[0.0], correction=[0.0], sem=[0.1], slack=[-0.1])  # above the limit: not judged
+    assert radius.observe(error=[50.0], sem=[0.1]) == {"trust_scale": 1 / 16}
+
+
 def test_zero_noise_judges_any_excess_as_a_failure():
     radius = ConstraintTrustRadius(("cost",))
     out = _judge(radius, [1.0], [0.0], [0.0], [0.5], [0.0])  # every episode cost the same in both batches
@@ -86,7 +105,7 @@ def test_zero_noise_judges_any_excess_as_a_failure():
 
 
 @pytest.mark.parametrize("algo", ["cpo", "capo"])
-def test_the_trainer_gives_the_loss_the_scaled_delta_and_resumes(algo, tmp_path):
+def test_the_trainer_gives_the_loss_the_scaled_delta_and_resumes(algo, tmp_path, capsys):
     """Every row's ``trust_delta`` is the full delta times the scale the rule gives from the previous rows (recomputed
     here from the rows' costs, standard errors, predictions and bias corrections), the full delta on batches above
     the limit; a run resumed after two updates writes the rows of the uninterrupted one."""
@@ -102,12 +121,13 @@ def test_the_trainer_gives_the_loss_the_scaled_delta_and_resumes(algo, tmp_path)
     scale, pending, judged = 1.0, None, 0
     for row in rows:
         if pending is not None and "cost_prediction_error" in row:
-            correction, sem0, below_zero = pending
+            correction, sem0, below_zero, room = pending
             noise = math.hypot(sem0, row["cost_sem"])
             excess = row["cost_prediction_error"] - correction - below_zero
             z = excess / noise if noise > 0 else (math.inf if excess > 0 else 0.0)
             assert row["trust_surprise"] == pytest.approx(z, rel=1e-6)
-            scale = max(scale / 16, 1 / 16) if z > 2 else min(4 * scale, 1.0)
+            failed = z > 2 and excess >= 0.25 * room
+            scale = max(scale / 16, 1 / 16) if failed else min(4 * scale, 1.0)
             judged += 1
         assert row["trust_scale"] == pytest.approx(scale)
         given = row["cost_mean"] + row["cost_sem"] + row["cost_bias"]  # the standard margin: one standard error
@@ -115,7 +135,7 @@ def test_the_trainer_gives_the_loss_the_scaled_delta_and_resumes(algo, tmp_path)
         assert row["algo/cost_value"] == pytest.approx(given, abs=1e-4)
         assert row["trust_delta"] == pytest.approx(0.05 * (scale if feasible else 1.0))
         below_zero = max(0.0, -(row["cost_mean"] + row["cost_predicted_change"]))
-        pending = (row["cost_bias"], row["cost_sem"], below_zero) if feasible else None
+        pending = (row["cost_bias"], row["cost_sem"], below_zero, 25.0 - given) if feasible else None
     # the run exercises the rule: a judged failure shrinks the radius (CAPO then takes a feasible step in it)
     assert judged >= 1 and min(r["trust_scale"] for r in rows) == pytest.approx(1 / 16)
     assert any(r["trust_delta"] == 0.05 for r in rows[1:])  # an update above the limit: the full radius
@@ -123,6 +143,20 @@ def test_the_trainer_gives_the_loss_the_scaled_delta_and_resumes(algo, tmp_path)
         assert any(r["trust_delta"] == pytest.approx(0.05 / 16) for r in rows)
     config = json.loads((tmp_path / "whole" / "config.json").read_text())
     assert config["adaptive_delta"] is True
+    # the replay of the rows (benchmarks.trust_radius_replay) finds the live run's first shrink
+    first = next(r for r, before in zip(rows[1:], rows, strict=False) if r["trust_scale"] < before["trust_scale"])
+    replay_rows, replay_cfg = load_run(tmp_path / "whole")
+    shrink = first_shrink(replay_rows, replay_cfg)
+    assert shrink["iteration"] == first["iteration"] and shrink["surprise"] == pytest.approx(first["trust_surprise"])
+    assert replay_main([str(tmp_path / "whole")]) == 0
+    assert f"first shrink after iteration {first['iteration']}" in capsys.readouterr().out
+
+
+def test_the_replay_refuses_what_is_not_a_run_or_records_no_errors(tmp_path, capsys):
+    assert replay_main([str(tmp_path)]) == 2
+    assert "is not a run directory with config.json and metrics.jsonl" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="cost_bias_window=0 records no prediction errors to replay"):
+        first_shrink([], config_for("cpo", PENDULUM))
 
 
 def test_adaptive_delta_needs_the_prediction_errors():

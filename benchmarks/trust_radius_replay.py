@@ -1,0 +1,86 @@
+"""Replay the constraint's trust radius (``adaptive_delta``) on runs' metric rows: where would it first shrink?
+
+``python -m capo_rl.benchmarks.trust_radius_replay RUN_DIR [RUN_DIR ...]`` reads each run's ``config.json`` and
+``metrics.jsonl`` (CPO or CAPO with ``cost_bias_window >= 1``, trained with or without ``adaptive_delta``) and feeds
+the rows through :class:`~capo_rl.algos.trust_radius.ConstraintTrustRadius` as the trainer does, with the trainer's
+own cost helpers. It prints one line per run: the first update after which the radius shrinks (its iteration, the
+measured cost before and after, the excess's share of the room under the limit), or ``never``. Along a run trained
+without ``adaptive_delta`` the first shrink is where the same run with it would leave the recorded trajectory; where
+the radius never shrinks, the two runs are the same run (same code, config and seed).
+
+Example (a run directory of the velocity suite)::
+
+    python -m capo_rl.benchmarks.trust_radius_replay runs/velocity/cpo/Walker2d/s0
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from capo_rl.algos.config import TrainConfig
+from capo_rl.algos.cost_bias import ERROR_COLUMN
+from capo_rl.algos.episodes import cost_column
+from capo_rl.algos.trainer import given_cost, measured_cost, measured_sem, read_rows, room_under_limits
+from capo_rl.algos.trust_radius import ConstraintTrustRadius
+
+
+def first_shrink(rows: Sequence[Mapping[str, Any]], cfg: TrainConfig) -> dict[str, Any] | None:
+    """The first judgement of ``rows`` (a run's metric rows under ``cfg``) that shrinks the radius, or ``None``."""
+    if cfg.cost_bias_window < 1:
+        raise ValueError(f"cost_bias_window={cfg.cost_bias_window} records no prediction errors to replay")
+    radius = ConstraintTrustRadius(cfg.cost_keys)
+    for previous, row in zip(rows, rows[1:], strict=False):
+        given = given_cost(previous, cfg)
+        radius.load_rows([previous], measured_cost(previous, cfg), measured_sem(previous, cfg),
+                         room_under_limits(given, cfg))
+        errors = [row.get(cost_column(ERROR_COLUMN, key, cfg.cost_keys)) for key in cfg.cost_keys]
+        if radius.pending is None or any(e is None for e in errors):
+            continue
+        before = radius.scale
+        judged = radius.observe([float(e) for e in errors], measured_sem(row, cfg))
+        if radius.scale < before:
+            room = room_under_limits(given, cfg)
+            return {"iteration": row["iteration"], "cost_before": measured_cost(previous, cfg),
+                    "cost_after": measured_cost(row, cfg), "surprise": judged["trust_surprise"], "room": room}
+    return None
+
+
+def load_run(run_dir: Path) -> tuple[list[dict[str, Any]], TrainConfig]:
+    """A run directory's metric rows and its config (one-line errors for a directory that is not a run)."""
+    if not (run_dir / "config.json").is_file() or not (run_dir / "metrics.jsonl").is_file():
+        raise ValueError(f"{str(run_dir)!r} is not a run directory with config.json and metrics.jsonl")
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    stored = {k: v for k, v in json.loads((run_dir / "config.json").read_text()).items() if k in fields}
+    return read_rows(run_dir), TrainConfig(**stored)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m capo_rl.benchmarks.trust_radius_replay",
+                                     description=__doc__.split("\n")[0])
+    parser.add_argument("run_dirs", nargs="+", type=Path, help="run directories (config.json, metrics.jsonl)")
+    args = parser.parse_args(argv)
+    for run_dir in args.run_dirs:
+        try:
+            rows, cfg = load_run(run_dir)
+            shrink = first_shrink(rows, cfg)
+        except ValueError as err:
+            print(f"trust_radius_replay: {err}", file=sys.stderr)
+            return 2
+        if shrink is None:
+            print(f"{run_dir}: never ({len(rows)} rows)")
+        else:
+            print(f"{run_dir}: first shrink after iteration {shrink['iteration']}: cost "
+                  f"{', '.join(f'{c:.1f}' for c in shrink['cost_before'])} -> "
+                  f"{', '.join(f'{c:.1f}' for c in shrink['cost_after'])} ({shrink['surprise']:.1f} standard errors "
+                  f"above the expectation; room {', '.join(f'{r:.1f}' for r in shrink['room'])})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
