@@ -125,7 +125,7 @@ class TrainConfig:
             update's predicted cost change came true (:mod:`capo_rl.algos.trust_radius`: a sixteenth after a rise
             beyond two standard errors of what the loss expected that took a quarter of the step's room under the
             limit, back up by 4x after an update that did not);
-            recovery updates keep the full ``delta``. Needs ``cost_bias_window >= 1`` (the prediction errors).
+            recovery updates keep the full ``delta``. CPO and CAPO only.
         gamma: discount of returns and costs.
         delta: KL / imitation bound (CAPO, TRPO, CPO; paper: 0.05), on the mean KL of the whole action distribution.
         delta_per_action_dim: read ``delta`` per action dimension: the losses get ``delta * action_dim``. This is
@@ -265,9 +265,11 @@ class TrainConfig:
             raise ValueError(f"cost_margin_se={self.cost_margin_se!r} must be a finite number >= 0 (standard errors)")
         if not (isinstance(self.cost_bias_window, int) and self.cost_bias_window >= 0):
             raise ValueError(f"cost_bias_window={self.cost_bias_window!r} must be an integer >= 0")
-        if self.adaptive_delta is not False and not (self.adaptive_delta is True and self.cost_bias_window >= 1):
-            raise ValueError(f"adaptive_delta={self.adaptive_delta!r} must be a bool, and True needs "
-                             f"cost_bias_window >= 1 (the prediction errors it judges), not {self.cost_bias_window}")
+        if not isinstance(self.adaptive_delta, bool):
+            raise ValueError(f"adaptive_delta={self.adaptive_delta!r} must be true or false")
+        if self.adaptive_delta and self.algo not in PREDICTING_ALGOS:
+            raise ValueError(f"adaptive_delta=True needs a loss that predicts its cost {PREDICTING_ALGOS}, not algo "
+                             f"{self.algo!r}")
         if self.cost_bias_window and self.algo not in PREDICTING_ALGOS:
             raise ValueError(f"cost_bias_window={self.cost_bias_window} needs a loss that predicts its cost "
                              f"{PREDICTING_ALGOS}, not algo {self.algo!r}")

@@ -52,11 +52,14 @@ PRESET_ALGO_FIELDS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
     # prediction errors (Hopper's linear model under-predicted by +4 to +9 as its episodes grew longer); and a margin
     # of one standard error of the batch's mean episode cost (a step aimed at the limit itself lands above it half the
     # time). CAPO solves eq. 20 to tolerance: with the constraint binding at every update, the paper's ten fixed
-    # interior-point steps barely leave the start at the boundary, and Hopper's return stayed at 68-124
+    # interior-point steps barely leave the start at the boundary, and Hopper's return stayed at 68-124; and the KL
+    # radius of feasible updates sized by how well the last one's predicted cost held (adaptive_delta: on Swimmer a
+    # step predicted +8 to +12 added +90 to +123 to the episode cost; docs/results/velocity.md, "trust radius")
     "standard": {
-        "cpo": {"cost_units": "episode", "scale_cost_advantages": False, "cost_bias_window": 5, "cost_margin_se": 1.0},
+        "cpo": {"cost_units": "episode", "scale_cost_advantages": False, "cost_bias_window": 5, "cost_margin_se": 1.0,
+                "adaptive_delta": True},
         "capo": {"cost_units": "episode", "scale_cost_advantages": False, "cost_bias_window": 5, "cost_margin_se": 1.0,
-                 "schedule": "converged"},
+                 "adaptive_delta": True, "schedule": "converged"},
     },
     "paper": {},
 }

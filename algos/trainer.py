@@ -748,7 +748,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         if saved is not None and isinstance(collector, VectorCollector):  # the envs' exact states: the run goes on
             collector.load_state_dict(saved["envs"])
             tracker.load_state_dict(saved["tracker"])
-    bias = CostBiasCorrection(cfg.cost_bias_window, cfg.cost_keys) if cfg.cost_bias_window else None
+    # the prediction errors: for the bias correction (cost_bias_window) and for the trust radius (adaptive_delta)
+    tracked = cfg.cost_bias_window or int(cfg.adaptive_delta)
+    bias = CostBiasCorrection(tracked, cfg.cost_keys) if tracked else None
     if bias is not None and rows:
         bias.load_rows(rows, measured_cost(rows[-1], cfg))
     radius = ConstraintTrustRadius(cfg.cost_keys) if cfg.adaptive_delta else None
@@ -784,7 +786,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             if bias is not None:
                 corrected.update(bias.observe(measured_cost(stats, cfg)))
                 if measured is not None:
-                    shift = bias.correction()
+                    shift = bias.correction() if cfg.cost_bias_window else shift
                     measured = [m + b for m, b in zip(measured, shift, strict=True)]
                     corrected.update(zip(bias.columns(BIAS_COLUMN), shift, strict=True))
             if radius is not None:  # the KL radius of feasible updates, from how the last one's prediction held

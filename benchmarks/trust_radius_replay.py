@@ -1,7 +1,8 @@
 """Replay the constraint's trust radius (``adaptive_delta``) on runs' metric rows: where would it first shrink?
 
 ``python -m capo_rl.benchmarks.trust_radius_replay RUN_DIR [RUN_DIR ...]`` reads each run's ``config.json`` and
-``metrics.jsonl`` (CPO or CAPO with ``cost_bias_window >= 1``, trained with or without ``adaptive_delta``) and feeds
+``metrics.jsonl`` (CPO or CAPO with ``cost_bias_window >= 1`` or ``adaptive_delta``, which record the prediction
+errors) and feeds
 the rows through :class:`~capo_rl.algos.trust_radius.ConstraintTrustRadius` as the trainer does, with the trainer's
 own cost helpers. It prints one line per run: the first update after which the radius shrinks (its iteration, the
 measured cost before and after, the excess's share of the room under the limit), or ``never``. Along a run trained
@@ -32,8 +33,8 @@ from capo_rl.algos.trust_radius import ConstraintTrustRadius
 
 def first_shrink(rows: Sequence[Mapping[str, Any]], cfg: TrainConfig) -> dict[str, Any] | None:
     """The first judgement of ``rows`` (a run's metric rows under ``cfg``) that shrinks the radius, or ``None``."""
-    if cfg.cost_bias_window < 1:
-        raise ValueError(f"cost_bias_window={cfg.cost_bias_window} records no prediction errors to replay")
+    if cfg.cost_bias_window < 1 and not cfg.adaptive_delta:
+        raise ValueError("a run with cost_bias_window=0 and adaptive_delta=false records no prediction errors to replay")
     radius = ConstraintTrustRadius(cfg.cost_keys)
     for previous, row in zip(rows, rows[1:], strict=False):
         given = given_cost(previous, cfg)

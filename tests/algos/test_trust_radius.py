@@ -155,12 +155,24 @@ def test_the_trainer_gives_the_loss_the_scaled_delta_and_resumes(algo, tmp_path,
 def test_the_replay_refuses_what_is_not_a_run_or_records_no_errors(tmp_path, capsys):
     assert replay_main([str(tmp_path)]) == 2
     assert "is not a run directory with config.json and metrics.jsonl" in capsys.readouterr().err
-    with pytest.raises(ValueError, match="cost_bias_window=0 records no prediction errors to replay"):
+    with pytest.raises(ValueError, match="cost_bias_window=0 and adaptive_delta=false records no prediction errors"):
         first_shrink([], config_for("cpo", PENDULUM))
 
 
-def test_adaptive_delta_needs_the_prediction_errors():
-    with pytest.raises(ValueError, match="adaptive_delta=True must be a bool, and True needs cost_bias_window >= 1"):
-        config_for("cpo", PENDULUM, ["adaptive_delta=true"])
-    with pytest.raises(ValueError, match="needs a loss that predicts its cost"):
-        config_for("ppo_lag", PENDULUM, ["adaptive_delta=true", "cost_bias_window=2"])
+def test_adaptive_delta_without_the_bias_correction_records_the_errors_and_corrects_nothing(tmp_path):
+    """``cost_bias_window=0 adaptive_delta=true``: the rows carry the prediction errors the radius judges, the
+    correction stays 0 (the loss gets the upper estimate itself), and the rule runs."""
+    options = ["trajectories_per_iteration=3", "max_episode_steps=20", "hidden=8", "cost_measure=episode",
+               "cost_limit=25", COSTLY, "cost_margin_se=1", "adaptive_delta=true", "delta=0.05", "iterations=4",
+               f"out={tmp_path / 'r'}"]
+    train(config_for("capo", PENDULUM, options))
+    rows = read_rows(tmp_path / "r")
+    assert all(r["cost_bias"] == 0.0 for r in rows) and all("cost_prediction_error" in r for r in rows[1:])
+    for r in rows:
+        assert r["algo/cost_value"] == pytest.approx(r["cost_mean"] + r["cost_sem"], abs=1e-4)
+    assert all("trust_scale" in r for r in rows)
+
+
+def test_adaptive_delta_is_for_the_losses_that_predict_their_cost():
+    with pytest.raises(ValueError, match=r"adaptive_delta=True needs a loss that predicts its cost \('capo', 'cpo'\)"):
+        config_for("ppo_lag", PENDULUM, ["adaptive_delta=true"])
