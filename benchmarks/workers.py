@@ -21,6 +21,8 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
+import threading
+import time
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, TypeVar
 
@@ -45,9 +47,24 @@ _SHARED: dict[str, Any] = {}
 """The pool a :func:`worker_pool` block keeps (``workers``, ``executor``: None until the first call spawns it)."""
 
 
+PARENT_POLL_S = 2.0
+"""How often a sweep worker checks that the process that spawned it is alive (s)."""
+
+
 def init_worker() -> None:
-    """A sweep worker: :data:`RUN_THREADS` torch threads (the workers share the cores)."""
+    """A sweep worker: :data:`RUN_THREADS` torch threads (the workers share the cores), and it exits when the sweep's
+    process is gone: a killed ``capo-rl benchmark`` (SIGTERM, SIGKILL) runs no cleanup, and its spawned workers went
+    on training for an hour (measured 2026-12-24)."""
     torch.set_num_threads(RUN_THREADS)
+    threading.Thread(target=exit_with_parent, args=(os.getppid(),), daemon=True).start()
+
+
+def exit_with_parent(parent: int, poll_s: float = PARENT_POLL_S) -> None:
+    """Return never: end this process (``os._exit(1)``) once its parent is no longer ``parent``."""
+    while True:
+        time.sleep(poll_s)
+        if os.getppid() != parent:
+            os._exit(1)
 
 
 @contextlib.contextmanager

@@ -133,6 +133,52 @@ def test_a_sweep_with_a_worker_killed_mid_run_completes_with_the_rows_of_an_unin
         assert _numbers(read_rows(twin)) == _numbers(read_rows(run)), twin  # resumed: the same rows
 
 
+def _report_and_wait(job: tuple[str, int]) -> int:
+    """Write this worker's pid to ``folder/<n>``, then wait far longer than the test (a run still training)."""
+    folder, n = job
+    Path(folder, str(n)).write_text(str(os.getpid()))
+    time.sleep(600)
+    return n
+
+
+ORPHANING_DRIVER = """
+import sys
+from capo_rl.benchmarks import workers
+from tests.benchmarks.test_faults import _report_and_wait
+workers.map_jobs(_report_and_wait, [(sys.argv[1], n) for n in range(2)], workers=2, progress=False)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie (exited, not yet reaped by its new parent) is gone too
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_the_workers_of_a_killed_driver_exit_with_it(tmp_path):
+    """SIGKILL to the sweep's process: its two spawned workers, each in the middle of a job, exit within a few of
+    their parent checks (``workers.PARENT_POLL_S``) instead of training on."""
+    env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}", "OMP_NUM_THREADS": "1"}
+    driver = subprocess.Popen([sys.executable, "-c", ORPHANING_DRIVER, str(tmp_path)], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while len(list(tmp_path.iterdir())) < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    pids = [int(p.read_text()) for p in tmp_path.iterdir()]
+    assert len(pids) == 2 and all(_alive(pid) for pid in pids)
+    driver.send_signal(signal.SIGKILL)
+    driver.wait(timeout=60)
+    deadline = time.monotonic() + 5 * workers.PARENT_POLL_S
+    while any(_alive(pid) for pid in pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(pid) for pid in pids)
+
+
 def test_a_killed_driver_is_resumed_by_rerunning_the_same_command(tmp_path):
     out = tmp_path / "sweep"
     env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}", "OMP_NUM_THREADS": "1"}
