@@ -781,10 +781,11 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             # discount); whole-episode batches: the losses' own discounted estimate equals it (plus a margin or bias)
             given = cfg.cost_measure == "episode" or steps_mode or cfg.cost_margin_se > 0 or bias is not None
             measured = measured_cost(stats, cfg, upper=True) if given else None
+            plain = measured_cost(stats, cfg)  # what the prediction errors compare
             corrected: dict[str, float] = {}  # the linearization's bias, measured between updates (cost_bias_window)
             shift = [0.0] * len(cfg.cost_keys)
             if bias is not None:
-                corrected.update(bias.observe(measured_cost(stats, cfg)))
+                corrected.update(bias.observe(plain))
                 if measured is not None:
                     shift = bias.correction() if cfg.cost_bias_window else shift
                     measured = [m + b for m, b in zip(measured, shift, strict=True)]
@@ -792,8 +793,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             if radius is not None:  # the KL radius of feasible updates, from how the last one's prediction held
                 sem = measured_sem(stats, cfg) if measured is not None else None
                 corrected.update(radius.observe(bias.last_error, sem))
-                feasible_given = within_limits(measured, cfg)
-                loss.delta = full_delta * radius.scale_for(feasible_given)
+                loss.delta = full_delta * radius.scale_for(within_limits(measured, cfg))
                 corrected["trust_delta"] = loss.delta
 
             update_start = time.perf_counter()
@@ -804,8 +804,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             if bias is not None:
                 corrected.update(bias.record_step(diagnostics))
             if radius is not None:
-                radius.record(measured_cost(stats, cfg), bias.last_change, shift, sem if sem is not None else [],
-                              room_under_limits(measured, cfg) if feasible_given else None)
+                radius.record(plain, bias.last_change, shift, sem, room_under_limits(measured, cfg))
 
             row = {"iteration": iteration, "frames": (iteration + 1) * frames_per_batch, **stats,
                    **corrected, "cost_limit": cfg.cost_limit, "feasible": is_feasible(stats, cfg),

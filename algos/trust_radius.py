@@ -80,11 +80,12 @@ class ConstraintTrustRadius:
         return self.scale if feasible else 1.0
 
     def record(self, cost: Sequence[float] | None, change: Sequence[float] | None, correction: Sequence[float],
-               sem: Sequence[float], slack: Sequence[float] | None) -> None:
+               sem: Sequence[float] | None, slack: Sequence[float] | None) -> None:
         """Take an update: the batch's plain measured cost per constraint, the update's predicted change (``None``:
         it predicted nothing), the bias correction and the standard error of the batch it was given, and its room
-        under each limit (the limit minus the cost the loss was given; ``None``: the batch was not feasible)."""
-        if cost is None or change is None or slack is None or min(slack) < 0:
+        under each limit (the limit minus the cost the loss was given; ``None``: unmeasured). Only an update on a
+        measured batch within every limit (no room below zero) is judged."""
+        if cost is None or change is None or sem is None or slack is None or min(slack) < 0:
             self.pending = None
             return
         # a linear prediction below zero lands at zero at best (costs are non-negative): judge against the floor
@@ -122,7 +123,7 @@ class ConstraintTrustRadius:
         self.scale = float(last.get(SCALE_COLUMN, 1.0))
         change, correction = ([last.get(cost_column(name, key, self.cost_keys)) for key in self.cost_keys]
                               for name in (CHANGE_COLUMN, BIAS_COLUMN))
-        if sem is None or any(v is None for v in (*change, *correction)):
+        if any(v is None for v in (*change, *correction)):
             self.pending = None
             return
         self.record(cost, change, correction, sem, slack)

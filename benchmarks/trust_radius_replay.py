@@ -37,16 +37,14 @@ def first_shrink(rows: Sequence[Mapping[str, Any]], cfg: TrainConfig) -> dict[st
         raise ValueError("a run with cost_bias_window=0 and adaptive_delta=false records no prediction errors to replay")
     radius = ConstraintTrustRadius(cfg.cost_keys)
     for previous, row in zip(rows, rows[1:], strict=False):
-        given = given_cost(previous, cfg)
-        radius.load_rows([previous], measured_cost(previous, cfg), measured_sem(previous, cfg),
-                         room_under_limits(given, cfg))
+        room = room_under_limits(given_cost(previous, cfg), cfg)
+        radius.load_rows([previous], measured_cost(previous, cfg), measured_sem(previous, cfg), room)
         errors = [row.get(cost_column(ERROR_COLUMN, key, cfg.cost_keys)) for key in cfg.cost_keys]
         if radius.pending is None or any(e is None for e in errors):
             continue
         before = radius.scale
         judged = radius.observe([float(e) for e in errors], measured_sem(row, cfg))
         if radius.scale < before:
-            room = room_under_limits(given, cfg)
             return {"iteration": row["iteration"], "cost_before": measured_cost(previous, cfg),
                     "cost_after": measured_cost(row, cfg), "surprise": judged["trust_surprise"], "room": room}
     return None
