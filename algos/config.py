@@ -126,6 +126,10 @@ class TrainConfig:
             beyond two standard errors of what the loss expected that took a quarter of the step's room under the
             limit, back up by 4x after an update that did not);
             recovery updates keep the full ``delta``. CPO and CAPO only.
+        recovery_window: on a batch above a limit, CPO and CAPO get the violation divided by the fraction of their
+            predicted cost decrease that their last ``recovery_window`` recovery steps delivered (least squares, in
+            ``[1/4, 1]``; :mod:`capo_rl.algos.recovery_fraction`), so that a recovery aims to deliver its violation;
+            ``0``: off. CPO and CAPO only.
         gamma: discount of returns and costs.
         delta: KL / imitation bound (CAPO, TRPO, CPO; paper: 0.05), on the mean KL of the whole action distribution.
         delta_per_action_dim: read ``delta`` per action dimension: the losses get ``delta * action_dim``. This is
@@ -205,6 +209,7 @@ class TrainConfig:
     cost_margin_se: float = 0.0
     cost_bias_window: int = 0
     adaptive_delta: bool = False
+    recovery_window: int = 0
     gamma: float = 0.99
     delta: float = 0.05
     delta_per_action_dim: bool = False
@@ -270,6 +275,12 @@ class TrainConfig:
         if self.adaptive_delta and self.algo not in PREDICTING_ALGOS:
             raise ValueError(f"adaptive_delta=True needs a loss that predicts its cost {PREDICTING_ALGOS}, not algo "
                              f"{self.algo!r}")
+        if not (isinstance(self.recovery_window, int) and not isinstance(self.recovery_window, bool)
+                and self.recovery_window >= 0):
+            raise ValueError(f"recovery_window={self.recovery_window!r} must be an integer >= 0")
+        if self.recovery_window and self.algo not in PREDICTING_ALGOS:
+            raise ValueError(f"recovery_window={self.recovery_window} needs a loss that predicts its cost "
+                             f"{PREDICTING_ALGOS}, not algo {self.algo!r}")
         if self.cost_bias_window and self.algo not in PREDICTING_ALGOS:
             raise ValueError(f"cost_bias_window={self.cost_bias_window} needs a loss that predicts its cost "
                              f"{PREDICTING_ALGOS}, not algo {self.algo!r}")

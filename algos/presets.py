@@ -54,12 +54,14 @@ PRESET_ALGO_FIELDS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
     # time). CAPO solves eq. 20 to tolerance: with the constraint binding at every update, the paper's ten fixed
     # interior-point steps barely leave the start at the boundary, and Hopper's return stayed at 68-124; and the KL
     # radius of feasible updates sized by how well the last one's predicted cost held (adaptive_delta: on Swimmer a
-    # step predicted +8 to +12 added +90 to +123 to the episode cost; docs/results/velocity.md, "trust radius")
+    # step predicted +8 to +12 added +90 to +123 to the episode cost; docs/results/velocity.md, "trust radius"); and a
+    # recovery's violation scaled by the fraction of their predicted decrease the last five recoveries delivered
+    # (recovery_window: 0.41x-0.84x on Walker2d, Hopper and Swimmer; docs/results/velocity.md, "Recovery steps")
     "standard": {
         "cpo": {"cost_units": "episode", "scale_cost_advantages": False, "cost_bias_window": 5, "cost_margin_se": 1.0,
-                "adaptive_delta": True},
+                "adaptive_delta": True, "recovery_window": 5},
         "capo": {"cost_units": "episode", "scale_cost_advantages": False, "cost_bias_window": 5, "cost_margin_se": 1.0,
-                 "adaptive_delta": True, "schedule": "converged"},
+                 "adaptive_delta": True, "recovery_window": 5, "schedule": "converged"},
     },
     "paper": {},
 }

@@ -77,6 +77,7 @@ from capo_rl.algos.env_factory import (
     make_vector_envs,
 )
 from capo_rl.algos.episodes import EndedEpisodes, EpisodeTracker, cost_column, cost_columns, standard_error
+from capo_rl.algos.recovery_fraction import RecoveryFraction
 from capo_rl.algos.registry import ALGORITHMS, loss_options
 from capo_rl.algos.trust_radius import ConstraintTrustRadius
 from capo_rl.algos.vector_collector import VectorCollector
@@ -472,6 +473,11 @@ def measured_sem(stats: Mapping[str, Any], cfg: TrainConfig) -> list[float]:
     return [float(stats.get(cost_column(name, key, cfg.cost_keys)) or 0.0) for key in cfg.cost_keys]
 
 
+def plain_sem(stats: Mapping[str, Any], cfg: TrainConfig) -> list[float] | None:
+    """:func:`measured_sem` of a measured batch, ``None`` where the batch ended no episode (as :func:`measured_cost`)."""
+    return None if measured_cost(stats, cfg) is None else measured_sem(stats, cfg)
+
+
 def given_cost(row: Mapping[str, Any], cfg: TrainConfig) -> list[float] | None:
     """The cost the losses were given for a metric row's batch: :func:`measured_cost` (``upper``) plus the row's
     bias correction (``cost_bias_window``); ``None`` where the batch ended no episode."""
@@ -749,10 +755,14 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             collector.load_state_dict(saved["envs"])
             tracker.load_state_dict(saved["tracker"])
     # the prediction errors: for the bias correction (cost_bias_window) and for the trust radius (adaptive_delta)
-    tracked = cfg.cost_bias_window or int(cfg.adaptive_delta)
+    tracked = cfg.cost_bias_window or int(cfg.adaptive_delta or cfg.recovery_window > 0)
     bias = CostBiasCorrection(tracked, cfg.cost_keys) if tracked else None
     if bias is not None and rows:
         bias.load_rows(rows, measured_cost(rows[-1], cfg))
+    recovery = RecoveryFraction(cfg.recovery_window, cfg.cost_keys) if cfg.recovery_window else None
+    if recovery is not None and rows:
+        recovery.load_rows(rows, [given_cost(r, cfg) for r in rows], [measured_cost(r, cfg) for r in rows],
+                           [plain_sem(r, cfg) for r in rows], cfg.cost_limits)
     radius = ConstraintTrustRadius(cfg.cost_keys) if cfg.adaptive_delta else None
     full_delta = getattr(loss, "delta", None)
     if radius is not None and rows:
@@ -795,6 +805,11 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 corrected.update(radius.observe(bias.last_error, sem))
                 loss.delta = full_delta * radius.scale_for(within_limits(measured, cfg))
                 corrected["trust_delta"] = loss.delta
+            unscaled = measured  # the given cost before a recovery's violation is scaled (recovery_window)
+            if recovery is not None:
+                corrected.update(recovery.observe(plain, plain_sem(stats, cfg)))
+                if measured is not None:
+                    measured = recovery.given(measured, cfg.cost_limits)
 
             update_start = time.perf_counter()
             diagnostics = loss.step(batch, cost_value=measured)
@@ -805,6 +820,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 corrected.update(bias.record_step(diagnostics))
             if radius is not None:
                 radius.record(plain, bias.last_change, shift, sem, room_under_limits(measured, cfg))
+            if recovery is not None:
+                recovery.record(unscaled, cfg.cost_limits, bias.last_change, shift, plain, plain_sem(stats, cfg))
 
             row = {"iteration": iteration, "frames": (iteration + 1) * frames_per_batch, **stats,
                    **corrected, "cost_limit": cfg.cost_limit, "feasible": is_feasible(stats, cfg),

@@ -9,6 +9,11 @@ measured cost before and after, the excess's share of the room under the limit),
 without ``adaptive_delta`` the first shrink is where the same run with it would leave the recorded trajectory; where
 the radius never shrinks, the two runs are the same run (same code, config and seed).
 
+``--recovery-window N`` replays the recovery steps' delivered fraction instead
+(:class:`~capo_rl.algos.recovery_fraction.RecoveryFraction`, ``recovery_window=N``): the first batch above a limit
+whose violation it would scale (the measured fraction of an earlier recovery below 1), or ``never``; along a run
+trained without it, that batch is where the same run with it would leave the recorded trajectory.
+
 Example (a run directory of the velocity suite)::
 
     python -m capo_rl.benchmarks.trust_radius_replay runs/velocity/cpo/Walker2d/s0
@@ -25,9 +30,10 @@ from pathlib import Path
 from typing import Any
 
 from capo_rl.algos.config import TrainConfig
-from capo_rl.algos.cost_bias import ERROR_COLUMN
+from capo_rl.algos.cost_bias import BIAS_COLUMN, CHANGE_COLUMN, ERROR_COLUMN
 from capo_rl.algos.episodes import cost_column
-from capo_rl.algos.trainer import given_cost, measured_cost, measured_sem, read_rows, room_under_limits
+from capo_rl.algos.recovery_fraction import RecoveryFraction
+from capo_rl.algos.trainer import given_cost, measured_cost, measured_sem, plain_sem, read_rows, room_under_limits
 from capo_rl.algos.trust_radius import ConstraintTrustRadius
 
 
@@ -50,6 +56,23 @@ def first_shrink(rows: Sequence[Mapping[str, Any]], cfg: TrainConfig) -> dict[st
     return None
 
 
+def first_scaled_recovery(rows: Sequence[Mapping[str, Any]], cfg: TrainConfig, window: int) -> dict[str, Any] | None:
+    """The first row of ``rows`` whose violation ``recovery_window=window`` would scale, or ``None``."""
+    if cfg.cost_bias_window < 1 and not cfg.adaptive_delta and cfg.recovery_window < 1:
+        raise ValueError("a run with cost_bias_window=0, adaptive_delta=false and recovery_window=0 records no "
+                         "predicted changes to replay")
+    fraction = RecoveryFraction(window, cfg.cost_keys)
+    for row in rows:
+        plain, given, sem = measured_cost(row, cfg), given_cost(row, cfg), plain_sem(row, cfg)
+        fraction.observe(plain, sem)
+        if given is not None and fraction.given(given, cfg.cost_limits) != given:
+            return {"iteration": row["iteration"], "given": given, "fraction": fraction.fractions()}
+        change = [row.get(cost_column(CHANGE_COLUMN, key, cfg.cost_keys)) for key in cfg.cost_keys]
+        shift = [float(row.get(cost_column(BIAS_COLUMN, key, cfg.cost_keys)) or 0.0) for key in cfg.cost_keys]
+        fraction.record(given, cfg.cost_limits, None if None in change else change, shift, plain, sem)
+    return None
+
+
 def load_run(run_dir: Path) -> tuple[list[dict[str, Any]], TrainConfig]:
     """A run directory's metric rows and its config (one-line errors for a directory that is not a run)."""
     if not (run_dir / "config.json").is_file() or not (run_dir / "metrics.jsonl").is_file():
@@ -63,15 +86,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m capo_rl.benchmarks.trust_radius_replay",
                                      description=__doc__.split("\n")[0])
     parser.add_argument("run_dirs", nargs="+", type=Path, help="run directories (config.json, metrics.jsonl)")
+    parser.add_argument("--recovery-window", type=int, default=0, metavar="N",
+                        help="replay recovery_window=N (the recovery steps' delivered fraction) instead")
     args = parser.parse_args(argv)
+    if args.recovery_window < 0:
+        parser.error(f"--recovery-window {args.recovery_window} must be >= 1 (or 0 for the trust radius)")
     for run_dir in args.run_dirs:
         try:
             rows, cfg = load_run(run_dir)
-            shrink = first_shrink(rows, cfg)
+            if args.recovery_window:
+                scaled = first_scaled_recovery(rows, cfg, args.recovery_window)
+            else:
+                shrink = first_shrink(rows, cfg)
         except ValueError as err:
             print(f"trust_radius_replay: {err}", file=sys.stderr)
             return 2
-        if shrink is None:
+        if args.recovery_window:
+            print(f"{run_dir}: never ({len(rows)} rows)" if scaled is None else
+                  f"{run_dir}: first scaled at iteration {scaled['iteration']}: given cost "
+                  f"{', '.join(f'{c:.1f}' for c in scaled['given'])}, fraction "
+                  f"{', '.join(f'{k:.2f}' for k in scaled['fraction'])}")
+        elif shrink is None:
             print(f"{run_dir}: never ({len(rows)} rows)")
         else:
             print(f"{run_dir}: first shrink after iteration {shrink['iteration']}: cost "

@@ -542,12 +542,15 @@ def test_the_standard_preset_sets_each_algorithm_only_its_fields():
     assert (ppo.lr, ppo.delta, ppo.metric) == (3e-4, 0.05, "euclidean")
     assert config_for("capo", PENDULUM, ["delta=0.02", "steps_per_iteration=400"], preset="standard").delta == 0.02
     # CPO's and CAPO's constraint safeguards are theirs alone: PPO-Lag keeps OmniSafe's per-step cost surrogate
-    guards = ("cost_units", "scale_cost_advantages", "cost_bias_window", "cost_margin_se", "adaptive_delta")
-    assert tuple(getattr(capo, k) for k in guards) == ("episode", False, 5, 1.0, True) and capo.schedule == "converged"
+    guards = ("cost_units", "scale_cost_advantages", "cost_bias_window", "cost_margin_se", "adaptive_delta",
+              "recovery_window")
+    assert tuple(getattr(capo, k) for k in guards) == ("episode", False, 5, 1.0, True, 5)
+    assert capo.schedule == "converged"
     cpo = config_for("cpo", PENDULUM, preset="standard")
-    assert tuple(getattr(cpo, k) for k in guards) == ("episode", False, 5, 1.0, True)
-    assert (ppo.cost_units, ppo.cost_bias_window, ppo.cost_margin_se, ppo.adaptive_delta) == ("surrogate", 0, 0.0, False)
-    assert not config_for("capo", PENDULUM).adaptive_delta  # the paper preset: the paper's fixed delta
+    assert tuple(getattr(cpo, k) for k in guards) == ("episode", False, 5, 1.0, True, 5)
+    assert tuple(getattr(ppo, k) for k in guards) == ("surrogate", False, 0, 0.0, False, 0)
+    paper_capo = config_for("capo", PENDULUM)
+    assert not paper_capo.adaptive_delta and paper_capo.recovery_window == 0  # the paper preset: the paper's step
     assert config_for("capo", PENDULUM).schedule == "paper"  # the paper preset keeps the paper's schedule
     paper = config_for("capo", PENDULUM)
     assert (paper.preset, paper.steps_per_iteration, paper.estimator, paper.cost_measure) == \
