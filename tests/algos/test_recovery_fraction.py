@@ -7,11 +7,7 @@ import pytest
 
 from capo_rl.algos.config import config_for
 from capo_rl.algos.recovery_fraction import FRACTION_Z, MIN_FRACTION, RecoveryFraction
-from capo_rl.algos.trainer import read_rows, train
-
-PENDULUM = "capo_rl/PendulumCost-v0"
-COSTLY = 'env_kwargs={"speed_limit": 1.0}'
-CLOCKS = ("wall_time_s", "collect_time_s", "update_time_s")
+from tests.algos.pendulum_runs import COSTLY, PENDULUM, whole_and_resumed
 
 
 def _slope(predicted: list[float], delivered: list[float], variances: list[float]) -> float:
@@ -103,12 +99,7 @@ def test_the_trainer_scales_the_violation_by_the_measured_fraction_and_resumes(a
     options = ["trajectories_per_iteration=3", "max_episode_steps=20", "hidden=8", "cost_measure=episode",
                f"cost_limit={limit}", COSTLY, "cost_bias_window=2", "cost_margin_se=1", "recovery_window=3",
                "delta=0.05", "resume=true"]
-    train(config_for(algo, PENDULUM, ["iterations=8", *options, f"out={tmp_path / 'whole'}"]))
-    train(config_for(algo, PENDULUM, ["iterations=3", *options, f"out={tmp_path / 'cut'}"]))
-    train(config_for(algo, PENDULUM, ["iterations=8", *options, f"out={tmp_path / 'cut'}"]))
-    rows = [{k: v for k, v in r.items() if k not in CLOCKS} for r in read_rows(tmp_path / "whole")]
-    cut = [{k: v for k, v in r.items() if k not in CLOCKS} for r in read_rows(tmp_path / "cut")]
-    assert cut == rows and len(rows) == 8
+    rows = whole_and_resumed(algo, options, iterations=8, cut_at=3, out=tmp_path)
     predicted, delivered, variances, recoveries, scaled = [], [], [], 0, 0
     for row, after in zip(rows, [*rows[1:], None], strict=True):
         kappa = _slope(predicted[-3:], delivered[-3:], variances[-3:]) if predicted else 1.0

@@ -17,10 +17,7 @@ from capo_rl.algos.trainer import read_rows, train
 from capo_rl.algos.trust_radius import ConstraintTrustRadius
 from capo_rl.benchmarks.trust_radius_replay import first_shrink, load_run
 from capo_rl.benchmarks.trust_radius_replay import main as replay_main
-
-PENDULUM = "capo_rl/PendulumCost-v0"
-COSTLY = 'env_kwargs={"speed_limit": 1.0}'
-CLOCKS = ("wall_time_s", "collect_time_s", "update_time_s")
+from tests.algos.pendulum_runs import COSTLY, PENDULUM, whole_and_resumed
 
 
 def _judge(radius: ConstraintTrustRadius, change, correction, sem0, error, sem1, feasible=True, cost=None,
@@ -112,12 +109,7 @@ def test_the_trainer_gives_the_loss_the_scaled_delta_and_resumes(algo, tmp_path,
     options = ["trajectories_per_iteration=3", "max_episode_steps=20", "hidden=8", "cost_measure=episode",
                "cost_limit=25", COSTLY, "cost_bias_window=2", "cost_margin_se=1", "adaptive_delta=true", "delta=0.05",
                "resume=true"]
-    train(config_for(algo, PENDULUM, ["iterations=8", *options, f"out={tmp_path / 'whole'}"]))
-    train(config_for(algo, PENDULUM, ["iterations=2", *options, f"out={tmp_path / 'cut'}"]))
-    train(config_for(algo, PENDULUM, ["iterations=8", *options, f"out={tmp_path / 'cut'}"]))
-    rows = [{k: v for k, v in r.items() if k not in CLOCKS} for r in read_rows(tmp_path / "whole")]
-    cut = [{k: v for k, v in r.items() if k not in CLOCKS} for r in read_rows(tmp_path / "cut")]
-    assert cut == rows and len(rows) == 8
+    rows = whole_and_resumed(algo, options, iterations=8, cut_at=2, out=tmp_path)
     scale, pending, judged = 1.0, None, 0
     for row in rows:
         if pending is not None and "cost_prediction_error" in row:
