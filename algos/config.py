@@ -127,9 +127,9 @@ class TrainConfig:
             limit, back up by 4x after an update that did not);
             recovery updates keep the full ``delta``. CPO and CAPO only.
         recovery_window: on a batch above a limit, CPO and CAPO get the violation divided by the fraction of their
-            predicted cost decrease that their last ``recovery_window`` recovery steps delivered (least squares, in
-            ``[1/4, 1]``; :mod:`capo_rl.algos.recovery_fraction`), so that a recovery aims to deliver its violation;
-            ``0``: off. CPO and CAPO only.
+            predicted cost decrease that their last ``recovery_window`` recovery steps delivered (the weighted least-squares
+            slope plus one standard error, in ``[1/4, 1]``; :mod:`capo_rl.algos.recovery_fraction`), so that a recovery
+            aims to deliver its violation; ``0``: off. CPO and CAPO only.
         gamma: discount of returns and costs.
         delta: KL / imitation bound (CAPO, TRPO, CPO; paper: 0.05), on the mean KL of the whole action distribution.
         delta_per_action_dim: read ``delta`` per action dimension: the losses get ``delta * action_dim``. This is

@@ -11,8 +11,11 @@ origin), so a run at the limit ends its recoveries above it.
 This module measures that fraction along the run and scales the violation the losses are given by its inverse. Each
 recovery step of a constraint gives a pair: its predicted change ``p`` and the change the next batch measured, net of
 the bias correction the batch was given (the drift :class:`~capo_rl.algos.cost_bias.CostBiasCorrection` expects on
-every step, so that the two corrections do not count the same error twice), ``m``, whose noise variance is
-``v = SE_before^2 + SE_after^2`` (the two batches' standard errors of the mean episode cost). ``kappa`` is the
+every step), ``m``, whose noise variance is ``v = SE_before^2 + SE_after^2`` (the two batches' standard errors of the
+mean episode cost). The two corrections make one model of a recovery's change, ``kappa p + shift``: the shift is the
+mean error of the last steps, recoveries among them, and ``kappa`` fits what the shift leaves, so a shortfall the
+shift has already taken up does not lower ``kappa`` as well. A pair whose predicted change is not a decrease, or
+whose values are not finite (a batch of one episode has no standard error: ``NaN``), is left out. ``kappa`` is the
 weighted least-squares slope of ``m`` on ``p`` through the origin over the last ``window`` pairs,
 ``sum(p m / v) / sum(p^2 / v)``, raised by :data:`FRACTION_Z` of its standard error ``1 / sqrt(sum(p^2 / v))`` and
 clipped to ``[MIN_FRACTION, 1]``: one noisy recovery does not make the next one overreach. A batch whose cost ``G``
@@ -110,7 +113,8 @@ class RecoveryFraction:
         if pending and plain is not None and sem is not None:
             for i, predicted, shift, before, sem_before in pending:
                 pair = (predicted, float(plain[i]) - before - shift, sem_before ** 2 + float(sem[i]) ** 2)
-                self.steps[i] = [*self.steps[i], pair][-self.window:]
+                if predicted < 0 and all(math.isfinite(x) for x in pair):  # the module's text: the pairs left out
+                    self.steps[i] = [*self.steps[i], pair][-self.window:]
         return dict(zip(self.columns(), self.fractions(), strict=True))
 
     def load_rows(self, rows: Sequence[Mapping[str, Any]], given: Sequence[Sequence[float] | None],

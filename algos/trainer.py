@@ -467,15 +467,23 @@ def measured_cost(stats: Mapping[str, Any], cfg: TrainConfig, upper: bool = Fals
     return values
 
 
+def _sem_values(stats: Mapping[str, Any], cfg: TrainConfig) -> list[Any]:
+    """The row's standard error of each :func:`measured_cost` as written (``None`` under two ended episodes)."""
+    name = "cost_discounted_sem" if cfg.cost_measure == "discounted" else "cost_sem"
+    return [stats.get(cost_column(name, key, cfg.cost_keys)) for key in cfg.cost_keys]
+
+
 def measured_sem(stats: Mapping[str, Any], cfg: TrainConfig) -> list[float]:
     """The standard error of each :func:`measured_cost` over the batch's ended episodes (0 where it has none)."""
-    name = "cost_discounted_sem" if cfg.cost_measure == "discounted" else "cost_sem"
-    return [float(stats.get(cost_column(name, key, cfg.cost_keys)) or 0.0) for key in cfg.cost_keys]
+    return [float(value or 0.0) for value in _sem_values(stats, cfg)]
 
 
 def plain_sem(stats: Mapping[str, Any], cfg: TrainConfig) -> list[float] | None:
-    """:func:`measured_sem` of a measured batch, ``None`` where the batch ended no episode (as :func:`measured_cost`)."""
-    return None if measured_cost(stats, cfg) is None else measured_sem(stats, cfg)
+    """The standard error of each :func:`measured_cost` of a measured batch, ``NaN`` where it is unknown (one ended
+    episode), ``None`` where the batch ended no episode (as :func:`measured_cost`)."""
+    if measured_cost(stats, cfg) is None:
+        return None
+    return [math.nan if value is None else float(value) for value in _sem_values(stats, cfg)]
 
 
 def given_cost(row: Mapping[str, Any], cfg: TrainConfig) -> list[float] | None:

@@ -58,9 +58,12 @@ def first_shrink(rows: Sequence[Mapping[str, Any]], cfg: TrainConfig) -> dict[st
 
 def first_scaled_recovery(rows: Sequence[Mapping[str, Any]], cfg: TrainConfig, window: int) -> dict[str, Any] | None:
     """The first row of ``rows`` whose violation ``recovery_window=window`` would scale, or ``None``."""
-    if cfg.cost_bias_window < 1 and not cfg.adaptive_delta and cfg.recovery_window < 1:
-        raise ValueError("a run with cost_bias_window=0, adaptive_delta=false and recovery_window=0 records no "
-                         "predicted changes to replay")
+    if cfg.recovery_window:
+        raise ValueError(f"a run trained with recovery_window={cfg.recovery_window} recorded steps it had already "
+                         "scaled: replay a run trained with recovery_window=0")
+    if cfg.cost_bias_window < 1 and not cfg.adaptive_delta:
+        raise ValueError("a run with cost_bias_window=0 and adaptive_delta=false records no predicted changes to "
+                         "replay")
     fraction = RecoveryFraction(window, cfg.cost_keys)
     for row in rows:
         plain, given, sem = measured_cost(row, cfg), given_cost(row, cfg), plain_sem(row, cfg)

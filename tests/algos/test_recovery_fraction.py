@@ -7,7 +7,10 @@ import pytest
 
 from capo_rl.algos.config import config_for
 from capo_rl.algos.recovery_fraction import FRACTION_Z, MIN_FRACTION, RecoveryFraction
-from tests.algos.pendulum_runs import COSTLY, PENDULUM, whole_and_resumed
+from capo_rl.algos.trainer import read_rows, train
+from capo_rl.benchmarks.trust_radius_replay import first_scaled_recovery, load_run
+from capo_rl.benchmarks.trust_radius_replay import main as replay_main
+from tests.algos.pendulum_runs import CLOCKS, COSTLY, PENDULUM, whole_and_resumed
 
 
 def _slope(predicted: list[float], delivered: list[float], variances: list[float]) -> float:
@@ -77,6 +80,14 @@ def test_nothing_is_recorded_for_an_unmeasured_batch_or_a_step_without_a_predict
     assert fraction.steps == [[]] and fraction.fractions() == [1.0]
 
 
+def test_a_step_that_predicted_no_decrease_or_an_unknown_spread_is_left_out():
+    fraction = RecoveryFraction(window=3, cost_keys=("cost",))
+    for change, sem_after in ((0.5, 0.1), (-4.0, float("nan")), (-4.0, 0.1)):
+        fraction.record(given=[30.0], limits=[25.0], change=[change], shift=[0.0], plain=[30.0], sem=[0.1])
+        fraction.observe([29.0], sem=[sem_after])
+    assert fraction.steps == [[(-4.0, -1.0, pytest.approx(0.02))]]  # the third alone
+
+
 @pytest.mark.parametrize("window", [0.5, -1, True])
 def test_a_bad_window_is_refused(window):
     with pytest.raises(ValueError, match=f"window={window!r} must be an integer >= 1"):
@@ -115,3 +126,25 @@ def test_the_trainer_scales_the_violation_by_the_measured_fraction_and_resumes(a
                 delivered.append(after["cost_mean"] - row["cost_mean"] - row["cost_bias"])
                 variances.append(row["cost_sem"] ** 2 + after["cost_sem"] ** 2)
     assert recoveries >= 3 and scaled >= 1  # the run exercises the rule: a violation given scaled up
+
+
+def test_the_replay_finds_where_the_rule_leaves_a_run_trained_without_it(tmp_path):
+    """Replayed with ``--recovery-window 3`` along a CPO run trained without the rule, the first scaled batch is
+    where the same run trained with ``recovery_window=3`` first gives its loss another cost: every row before it the
+    same (the fraction's column aside), that row's ``algo/cost_value`` different."""
+    options = ["trajectories_per_iteration=3", "max_episode_steps=20", "hidden=8", "cost_measure=episode",
+               "cost_limit=3", COSTLY, "cost_bias_window=2", "cost_margin_se=1", "delta=0.05", "iterations=8"]
+    train(config_for("cpo", PENDULUM, [*options, f"out={tmp_path / 'without'}"]))
+    train(config_for("cpo", PENDULUM, [*options, "recovery_window=3", f"out={tmp_path / 'with'}"]))
+    rows, cfg = load_run(tmp_path / "without")
+    scaled = first_scaled_recovery(rows, cfg, window=3)
+    assert scaled is not None
+    first = scaled["iteration"]
+    drop = ("recovery_fraction", *CLOCKS)
+    without = [{k: v for k, v in r.items() if k not in drop} for r in rows]
+    with_rule = [{k: v for k, v in r.items() if k not in drop} for r in read_rows(tmp_path / "with")]
+    assert 0 < first < 8 and with_rule[:first] == without[:first]
+    assert with_rule[first]["algo/cost_value"] != pytest.approx(without[first]["algo/cost_value"], rel=1e-6)
+    assert replay_main([str(tmp_path / "without"), "--recovery-window", "3"]) == 0
+    with pytest.raises(ValueError, match="recovery_window=3 recorded steps it had already scaled"):
+        first_scaled_recovery(*load_run(tmp_path / "with"), window=3)
