@@ -123,12 +123,15 @@ class RecoveryFraction:
         """Continue from a resumed run's metric rows, given each row's cost before :meth:`given` scaled it, its
         plain measured cost and its standard error (``None`` where unmeasured): every recovery step they record,
         and the last row's update as the pending one."""
-        change_columns = [cost_column(CHANGE_COLUMN, key, self.cost_keys) for key in self.cost_keys]
-        bias_columns = [cost_column(BIAS_COLUMN, key, self.cost_keys) for key in self.cost_keys]
         self.steps = [[] for _ in self.cost_keys]
         self.pending = None
         for row, g, j, e in zip(rows, given, plain, sem, strict=True):
             self.observe(j, e)
-            change = [row.get(c) for c in change_columns]
-            shift = [float(row.get(c) or 0.0) for c in bias_columns]
-            self.record(g, limits, None if any(c is None for c in change) else change, shift, j, e)
+            self.record_row(row, g, limits, j, e)
+
+    def record_row(self, row: Mapping[str, Any], given: Sequence[float] | None, limits: Sequence[float],
+                   plain: Sequence[float] | None, sem: Sequence[float] | None) -> None:
+        """:meth:`record` of a metric row's update: its predicted change and bias correction read from the row."""
+        change = [row.get(cost_column(CHANGE_COLUMN, key, self.cost_keys)) for key in self.cost_keys]
+        shift = [float(row.get(cost_column(BIAS_COLUMN, key, self.cost_keys)) or 0.0) for key in self.cost_keys]
+        self.record(given, limits, None if any(c is None for c in change) else change, shift, plain, sem)

@@ -799,7 +799,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             # discount); whole-episode batches: the losses' own discounted estimate equals it (plus a margin or bias)
             given = cfg.cost_measure == "episode" or steps_mode or cfg.cost_margin_se > 0 or bias is not None
             measured = measured_cost(stats, cfg, upper=True) if given else None
-            plain = measured_cost(stats, cfg)  # what the prediction errors compare
+            plain, plain_se = measured_cost(stats, cfg), plain_sem(stats, cfg)  # what the prediction errors compare
             corrected: dict[str, float] = {}  # the linearization's bias, measured between updates (cost_bias_window)
             shift = [0.0] * len(cfg.cost_keys)
             if bias is not None:
@@ -815,7 +815,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 corrected["trust_delta"] = loss.delta
             unscaled = measured  # the given cost before a recovery's violation is scaled (recovery_window)
             if recovery is not None:
-                corrected.update(recovery.observe(plain, plain_sem(stats, cfg)))
+                corrected.update(recovery.observe(plain, plain_se))
                 if measured is not None:
                     measured = recovery.given(measured, cfg.cost_limits)
 
@@ -827,9 +827,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             if bias is not None:
                 corrected.update(bias.record_step(diagnostics))
             if radius is not None:
-                radius.record(plain, bias.last_change, shift, sem, room_under_limits(measured, cfg))
+                radius.record(plain, bias.last_change, shift, sem, room_under_limits(unscaled, cfg))
             if recovery is not None:
-                recovery.record(unscaled, cfg.cost_limits, bias.last_change, shift, plain, plain_sem(stats, cfg))
+                recovery.record(unscaled, cfg.cost_limits, bias.last_change, shift, plain, plain_se)
 
             row = {"iteration": iteration, "frames": (iteration + 1) * frames_per_batch, **stats,
                    **corrected, "cost_limit": cfg.cost_limit, "feasible": is_feasible(stats, cfg),

@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from capo_rl.algos.config import TrainConfig
-from capo_rl.algos.cost_bias import BIAS_COLUMN, CHANGE_COLUMN, ERROR_COLUMN
+from capo_rl.algos.cost_bias import ERROR_COLUMN
 from capo_rl.algos.episodes import cost_column
 from capo_rl.algos.recovery_fraction import RecoveryFraction
 from capo_rl.algos.trainer import given_cost, measured_cost, measured_sem, plain_sem, read_rows, room_under_limits
@@ -70,9 +70,7 @@ def first_scaled_recovery(rows: Sequence[Mapping[str, Any]], cfg: TrainConfig, w
         fraction.observe(plain, sem)
         if given is not None and fraction.given(given, cfg.cost_limits) != given:
             return {"iteration": row["iteration"], "given": given, "fraction": fraction.fractions()}
-        change = [row.get(cost_column(CHANGE_COLUMN, key, cfg.cost_keys)) for key in cfg.cost_keys]
-        shift = [float(row.get(cost_column(BIAS_COLUMN, key, cfg.cost_keys)) or 0.0) for key in cfg.cost_keys]
-        fraction.record(given, cfg.cost_limits, None if None in change else change, shift, plain, sem)
+        fraction.record_row(row, given, cfg.cost_limits, plain, sem)
     return None
 
 
