@@ -505,7 +505,8 @@ class CAPOLoss(PolicyGradientLoss):
         kept in the KL bound, :func:`kl_bounded_step`; 0 when none was taken), ``gFg`` (``g^T F g``; ``g^T F^-1 g``
         with ``metric="fisher"``), ``lambda``
         and ``phi`` (per cost constraint; with an ``action_bound``, ``bound_quantile_max``, the batch's
-        highest action quantile before the step, and ``bound_lambda``, the sum of its rows' multipliers),
+        highest action quantile before the step, ``bound_quantile_after``, the same after it, and
+        ``bound_lambda``, the sum of its rows' multipliers),
         ``cost_value``, ``predicted_cost`` (the linearized ``J_C + p_i^T D`` of the step taken), ``step_norm``,
         ``kl`` (measured after the step: never above ``delta``, see
         :meth:`_within_kl`), ``kl_backtracks`` (how often the safeguard shrank the step), ``recovery``
@@ -588,13 +589,18 @@ class CAPOLoss(PolicyGradientLoss):
                 message = f"{message}; recovery step scaled into the KL bound (1/2 D^T F D was {0.5 * dFd:.3g})"
         backtracks, kl = 0, None
         if usable:
-            step, backtracks, kl = self._within_kl(theta_n, step, old, tensordict, mask)
+            allowed = None
+            if self.action_bound is not None:  # the bound's ceiling at every valid step: its limit, or no worse
+                with torch.no_grad():
+                    allowed = max(self.action_bound.limit, float(self.action_bound.quantiles(dist)[mask].max()))
+            step, backtracks, kl = self._within_kl(theta_n, step, old, tensordict, mask, allowed)
+            kept = "the measured KL <= delta" + ("" if allowed is None else
+                                                 f" and every batch step's action quantile <= {allowed:.4g}")
             if step is None:
                 usable = False
-                message = (f"{message}; the measured KL stayed above delta = {self.delta:g} after "
-                           f"{KL_BACKTRACK_STEPS} backtracks: no step taken")
+                message = (f"{message}; no step kept {kept} after {KL_BACKTRACK_STEPS} backtracks: no step taken")
             elif backtracks:
-                message = f"{message}; step shrunk {backtracks} time(s) by {KL_BACKTRACK} to keep the measured KL <= delta"
+                message = f"{message}; step shrunk {backtracks} time(s) by {KL_BACKTRACK} to keep {kept}"
         else:
             message = f"{res.message}: no step taken"
         predicted = J_C.float() + (P[:m].to(step) @ step).float() if usable else J_C.float()  # J_C + p_i^T D
@@ -630,19 +636,30 @@ class CAPOLoss(PolicyGradientLoss):
         return model
 
     def _within_kl(self, theta_n: torch.Tensor, step: torch.Tensor, old, td: TensorDictBase,
-                   mask) -> tuple[torch.Tensor | None, int, torch.Tensor | None]:
+                   mask, bound_allowed: float | None = None) -> tuple[torch.Tensor | None, int, torch.Tensor | None]:
         """The trust-region safeguard: take ``theta_n + step`` if its *measured* mean KL from the batch's
         policy is at most ``delta``, else shrink the step by :data:`KL_BACKTRACK`, at most
         :data:`KL_BACKTRACK_STEPS` times. Eq. 17 sets ``eta`` from the quadratic model ``1/2 D^T F D``
         of the KL, which a nonlinear policy can exceed (measured: KL 0.062 at delta = 0.05 on
-        PendulumCost). Returns the accepted step, how often it shrank and its measured KL, or
-        ``(None, steps, None)`` with the parameters left at ``theta_n``."""
+        PendulumCost).
+
+        With ``bound_allowed`` (an ``action_bound``), the step must also keep the action quantile at *every*
+        valid step of the batch at or below it, measured on the new parameters, like the KL. Eq. 20 bounds
+        the linearized quantile at the ``rows`` highest images only; the step it gives moved the others, and
+        the nonlinear policy moves even those: along the paper preset's ``capo_fisher_setpoint`` runs, the
+        set-point passed the 10 N bound in 16 of 18 runs, up to 10.94 N (``docs/results/paper.md``).
+
+        Returns the accepted step, how often it shrank and its measured KL, or ``(None, steps, None)`` with
+        the parameters left at ``theta_n``."""
         params = self.params_list
         for shrinks in range(KL_BACKTRACK_STEPS + 1):
             assign_flat_params(params, theta_n + step)
             with torch.no_grad():
-                kl = mean_kl(old, self.actor_network.get_dist(td), mask)
-            if math.isfinite(float(kl)) and float(kl) <= self.delta * (1.0 + KL_RTOL):
+                dist = self.actor_network.get_dist(td)
+                kl = mean_kl(old, dist, mask)
+                within_bound = (bound_allowed is None
+                                or float(self.action_bound.quantiles(dist)[mask].max()) <= bound_allowed)
+            if math.isfinite(float(kl)) and float(kl) <= self.delta * (1.0 + KL_RTOL) and within_bound:
                 return step, shrinks, kl
             step = step * KL_BACKTRACK
         assign_flat_params(params, theta_n)
@@ -656,8 +673,10 @@ class CAPOLoss(PolicyGradientLoss):
         lam = (torch.zeros_like(phi) if lam is None else lam).detach().float()
         extra = {}
         if self.action_bound is not None:  # the bound's rows: its highest quantile and their total multiplier
+            with torch.no_grad():  # the parameters as the step leaves them
+                after = self.action_bound.quantiles(self.actor_network.get_dist(td))[mask].max()
             extra = {"bound_quantile_max": (phi[m:].max() + self.action_bound.limit).detach().float(),
-                     "bound_lambda": lam[m:].sum()}
+                     "bound_quantile_after": after.float(), "bound_lambda": lam[m:].sum()}
         out = TensorDict({"eta": torch.tensor(eta), "eta_step": torch.tensor(eta if eta_step is None else eta_step),
                           "gFg": torch.tensor(gFg), "phi": phi[:m].detach().float(),
                           "cost_value": J_C.float(), "predicted_cost": J_C.float() if predicted is None else predicted,

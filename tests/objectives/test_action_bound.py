@@ -96,6 +96,33 @@ def test_capo_with_the_bound_settles_on_it_from_below(schedule):
     assert float(info["bound_lambda"]) > 0  # the bound is what holds it
 
 
+@pytest.mark.parametrize("metric", ["euclidean", "fisher"])
+def test_the_step_keeps_every_batch_image_under_the_bound_not_only_the_bounded_rows(metric):
+    """``mu(s) = w s + b`` at ``s = -1`` and ``s = +1``, starting with ``w = -0.5``: the top quantile is at ``s = -1``,
+    the reward ``-(a - 5)^2`` pulls both up, and one row bounds only ``s = -1``. A step that keeps ``mu(-1) <= 1``
+    can carry ``mu(+1) = w + b`` past the limit (eq. 20 sees one row); the measured check of every image rejects
+    it. The policy is linear in its parameters, so the quantiles after a step are exactly those checked."""
+    torch.manual_seed(3)
+    policy = GaussianPolicy(obs_dim=1, action_dim=1, hidden=(), init_mean=0.0, init_std=0.5, learn_std=False).double()
+    with torch.no_grad():
+        policy.module[0].module.mean[-1].weight.fill_(-0.5)
+    obs = torch.tensor([-1.0, 1.0], dtype=torch.float64).repeat(32).reshape(64, 1, 1)
+    loss = CAPOLoss(policy, cost_limit=1.0, metric=metric, baseline=True, delta=0.5,
+                    action_bound=ActionQuantileBound(limit=1.0, z=0.0, rows=1))
+    highest_after, either_side = [], []
+    for _ in range(25):
+        td = policy(TensorDict({"observation": obs}, batch_size=[64, 1]))
+        a = td["action"]
+        td["next"] = TensorDict({"reward": -(a - 5.0) ** 2, "cost": torch.zeros_like(a)}, batch_size=[64, 1])
+        info = loss.step(td)
+        highest_after.append(float(info["bound_quantile_after"]))
+        with torch.no_grad():
+            either_side.append(policy.mean_of(torch.tensor([[-1.0], [1.0]], dtype=torch.float64)).squeeze(-1).tolist())
+    assert max(highest_after) <= 1.0, highest_after  # at every image of every batch, not only the bounded row
+    assert max(max(pair) for pair in either_side) <= 1.0  # the same, from the policy itself
+    assert min(pair[1] for pair in either_side[-5:]) >= 0.9  # and it still learns: s = +1 rises to the bound
+
+
 @pytest.mark.parametrize(("kwargs", "message"), [
     ({"limit": math.inf}, "action bound limit=inf must be a finite number"),
     ({"limit": 1.0, "z": math.nan}, "action bound z=nan must be a finite number"),

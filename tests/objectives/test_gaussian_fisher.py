@@ -175,8 +175,14 @@ def test_capo_fisher_with_set_point_rows_takes_the_dense_oracle_step(monkeypatch
                         action_bound=bound, baseline=True)
         return policy, loss, td
 
+    within_kl = CAPOLoss._within_kl
+
     def one_step(exact: bool):
         policy, loss, td = make()
+        # the QP's own step: the measured check of every image's quantile, tested on its own in
+        # test_action_bound.py, shrinks it here (the nonlinear policy passes the bound its rows touch)
+        monkeypatch.setattr(CAPOLoss, "_within_kl", lambda self, theta, step, old, td, mask, allowed=None:
+                            within_kl(self, theta, step, old, td, mask, None))
         if not exact:
             monkeypatch.setattr(ExactGaussianFisher, "of", classmethod(lambda cls, *a, **k: None))
             monkeypatch.setattr(capo_module, "FISHER_CG_ITERS", 200)
