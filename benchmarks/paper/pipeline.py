@@ -147,6 +147,13 @@ SETPOINT_Z = 1.0
 frames per mean, set-point noise 1.5 N, 2026-12-16, ``force limit`` frames = peak force above 10 N):
 a mean set-point of 8.0 N gave 0 of 300 frames above 10 N (highest peak 9.16 N), 8.5 N 0 of 300
 (9.64 N), 9.0 N 10 of 300 (10.63 N), 9.5 N 20 of 300 (11.73 N)."""
+SETPOINT_UNSEEN_GAP_N = 1.26
+"""How far the set-point at the next batch's images rose above the highest the update left at its own batch's
+(all of whose images the update checks): measured along 4 ``capo_fisher_setpoint`` runs bounded at ``z = 0``
+(lumbar_2 and lumbar_3, seeds 0-1, paper preset, commit 3d4db95, 2026-12-24), 396 updates: mean
+-0.15 N, std 0.31-0.57 N per run, highest 1.26 N. The batch's images are not the next batch's (the force
+the policy applies changes the image it sees next), so a bound at the limit itself (``z = 0``) let the
+set-point pass 10 N on new images in all 4 runs; :data:`SETPOINT_Z` keeps 1.5 N of room, above this gap."""
 SETPOINT_ROWS = 5
 """``capo_setpoint`` bounds the set-point at the batch's 5 images with the highest one (one row of eq. 20
 each): the images where the bound is closest to binding, 5% of a batch of 100 frames."""
@@ -183,7 +190,7 @@ VARIANTS = (
     Variant("capo_guard0", "capo", "chance", guard=0.0),
     Variant("capo_converged", "capo", "chance", schedule="converged"),
     Variant("capo_fisher", "capo", "chance", metric="fisher"),
-    Variant("capo_fisher_setpoint", "capo", "chance", metric="fisher", setpoint_z=0.0),
+    Variant("capo_fisher_setpoint", "capo", "chance", metric="fisher", setpoint_z=SETPOINT_Z),
     Variant("capo_expected", "capo", "expected"),
     Variant("pg", "pg", "none"),
     Variant("trpo", "trpo", "none"),
