@@ -1,6 +1,6 @@
 """Cobb angles on held-out phantoms: detector-steered scans beside ground-truth steering (issue: the closed loop).
 
-``python -m capo_rl.benchmarks.paper.heldout --out DIR [--phantoms 2000-2019] [--force 8] [--workers 2]``
+``python -m capo_rl.benchmarks.paper.heldout --out DIR [--phantoms 2000-2019 | --extremes] [--force 8] [--workers 2]``
 
 Every phantom of ``HELD_OUT_SEEDS`` (clinical variants, ``PhantomConfig.sample``: single and double
 curves, Cobb 10-45 deg, apices thoracic to lumbar, axial rotation) is scanned from the sacrum to T1 at a
@@ -24,7 +24,7 @@ import numpy as np
 from capo_rl.benchmarks.paper.scan import parse_names, parse_profile, scan_and_assess
 from capo_rl.benchmarks.workers import map_jobs
 from capo_rl.envs.imaging.dataset import parse_seeds
-from capo_rl.envs.physics.phantom import HELD_OUT_SEEDS
+from capo_rl.envs.physics.phantom import EXTREME_SEARCH_SEEDS, HELD_OUT_SEEDS, PhantomConfig
 from capo_rl.envs.task import PLANNERS
 
 COBB_MEDIAN_TARGET_DEG = 3.0
@@ -32,9 +32,60 @@ COBB_MEDIAN_TARGET_DEG = 3.0
 variability of manual Cobb measurement)."""
 COBB_P90_TARGET_DEG = 5.0
 """Acceptance: 90th percentile of |Cobb error| (the inter-observer variability itself)."""
+EXTREME_MAX_TARGET_DEG = 8.0
+"""Acceptance on the generator's extremes (``--extremes``): no phantom's |Cobb error| above this."""
 TRACKING_MEDIAN_TARGET_MM = 2.0
 """Acceptance: median lateral tracking error of the detector-steered planner (half a thoracic process's
 ~6 mm width, so the tip stays well inside the beam's view)."""
+EXTREME_BOUNDS = {"widest": ("curve_half_width_m", ">=", 0.096), "rotated": ("rotation_per_cobb", ">=", 0.38),
+                  "narrowest": ("lateral_radius_m", "<=", 0.115)}
+"""The generator's extremes (``PhantomConfig.sample``'s ranges): the widest tenth of the curves' half-widths
+(0.06-0.10 m), the strongest tenth of axial rotation (0.2-0.4 deg per Cobb degree), the narrowest tenth of
+backs (lateral radius 0.11-0.16 m). ``all`` is a phantom at all three at once."""
+EXTREME_COBB_BINS_DEG = (10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0)
+"""The true Cobb angles an extreme group spans: one or more phantoms in each 5-degree bin of 10-45 deg."""
+
+
+def extreme_group(config: PhantomConfig) -> tuple[str, ...]:
+    """The extremes of :data:`EXTREME_BOUNDS` a phantom is at (``all`` added when it is at every one).
+
+    >>> extreme_group(PhantomConfig.sample(10395))  # a 0.098 m half-width, 0.39 deg/deg, a 0.115 m back radius
+    ('widest', 'rotated', 'narrowest', 'all')
+    >>> extreme_group(PhantomConfig.sample(2000))
+    ()
+    """
+    def at(attribute: str, side: str, bound: float) -> bool:
+        value = getattr(config, attribute)
+        return value >= bound if side == ">=" else value <= bound
+
+    groups = tuple(name for name, rule in EXTREME_BOUNDS.items() if at(*rule))
+    return groups + (("all",) if len(groups) == len(EXTREME_BOUNDS) else ())
+
+
+def extreme_seeds(per_bin: int = 2, all_per_bin: int = 1, search=EXTREME_SEARCH_SEEDS) -> dict[str, list[int]]:
+    """Per extreme group, the first ``per_bin`` seeds of ``search`` in each Cobb bin of :data:`EXTREME_COBB_BINS_DEG`
+    (``all_per_bin`` for ``all``, which is rare: about 1 phantom in 1,500); no seed in two groups.
+
+    A bin the search leaves empty stays short (the report lists each group's Cobb angles).
+    """
+    wanted = {name: per_bin for name in EXTREME_BOUNDS} | {"all": all_per_bin}
+    bins = len(EXTREME_COBB_BINS_DEG) - 1
+    found: dict[str, list[list[int]]] = {name: [[] for _ in range(bins)] for name in wanted}
+    for seed in search:
+        config = PhantomConfig.sample(seed)
+        groups = extreme_group(config)
+        if not groups:
+            continue
+        k = int(np.searchsorted(EXTREME_COBB_BINS_DEG, config.endplate_cobb_deg(), side="right")) - 1
+        if not 0 <= k < bins:
+            continue
+        for name in (("all",) if "all" in groups else groups):  # the rarest group first
+            if len(found[name][k]) < wanted[name]:
+                found[name][k].append(seed)
+                break
+        if all(len(b) >= wanted[name] for name, per in found.items() for b in per):
+            break
+    return {name: sorted(s for b in per for s in b) for name, per in found.items()}
 
 
 def _job(job: tuple[Path, int, str, float, float]) -> dict[str, Any]:
@@ -76,7 +127,9 @@ def table(entries: list[dict[str, Any]], summary: dict[str, Any]) -> str:
     seeds = sorted({e["phantom_seed"] for e in entries})
 
     def cell(e, key, fmt="{:.1f}"):
-        value = None if e is None else e.get(key)
+        if e is None:  # that planner was not run
+            return "-"
+        value = e.get(key)
         return "failed" if value is None else fmt.format(value)
 
     lines = ["| phantom | true Cobb (deg) | detector-steered: estimate | error | tracking median (mm) | lost |"
@@ -95,6 +148,24 @@ def table(entries: list[dict[str, Any]], summary: dict[str, Any]) -> str:
         lines.append(f"| {planner} | {s['phantoms']} | {s['cobb_abs_error_median_deg']:.2f} | {s['cobb_abs_error_p90_deg']:.2f} |"
                      f" {s['cobb_abs_error_max_deg']:.2f} | {s['cobb_failures']} | {s['tracking_error_median_mm']:.2f} |"
                      f" {s['lost_fraction']:.0%} |")
+    return "\n".join(lines) + "\n"
+
+
+def group_table(entries: list[dict[str, Any]], groups: dict[str, list[int]]) -> str:
+    """Per extreme group: its phantoms, their true Cobb range and the |error| median, max and worst phantom."""
+    by = {e["phantom_seed"]: e for e in entries if e["planner"] == "detector"}
+    lines = ["| group | phantoms | true Cobb (deg) | median abs error (deg) | max (deg) | worst phantom | failures |",
+             "|---|---|---|---|---|---|---|"]
+    for name, seeds in groups.items():
+        rows = [by[s] for s in seeds if s in by]
+        ok = [e for e in rows if e.get("cobb_error_deg") is not None]
+        if not ok:
+            continue
+        errors = np.array([abs(e["cobb_error_deg"]) for e in ok])
+        worst = ok[int(errors.argmax())]
+        lines.append(f"| {name} | {len(rows)} | {min(e['cobb_true_deg'] for e in ok):.1f}-"
+                     f"{max(e['cobb_true_deg'] for e in ok):.1f} | {np.median(errors):.2f} | {errors.max():.2f} | "
+                     f"{worst['phantom_seed']} ({worst['cobb_error_deg']:+.1f}) | {len(rows) - len(ok)} |")
     return "\n".join(lines) + "\n"
 
 
@@ -126,8 +197,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scan-speed", type=float, default=0.003, help="m/s (paper: 0.003)")
     parser.add_argument("--planners", default=",".join(PLANNERS))
     parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--extremes", action="store_true",
+                        help="scan the generator's extremes (extreme_seeds: the widest curves, the strongest rotation, "
+                             "the narrowest backs, each at 10-45 deg) instead of --phantoms")
     args = parser.parse_args(argv)
-    seeds = parse_seeds(args.phantoms)
+    groups = extreme_seeds() if args.extremes else None
+    seeds = sorted(s for g in groups.values() for s in g) if groups else parse_seeds(args.phantoms)
     try:
         planners = parse_names(args.planners, PLANNERS, "--planners")
     except ValueError as err:
@@ -139,10 +214,14 @@ def main(argv: list[str] | None = None) -> int:
     result = {"force_n": args.force, "scan_speed_m_per_s": args.scan_speed, "phantoms": seeds, "summary": summary,
               "targets": {"cobb_median_deg": COBB_MEDIAN_TARGET_DEG, "cobb_p90_deg": COBB_P90_TARGET_DEG,
                           "tracking_median_mm": TRACKING_MEDIAN_TARGET_MM}}
+    text = table(entries, summary)
+    if groups:
+        result |= {"groups": groups, "targets": result["targets"] | {"cobb_max_deg": EXTREME_MAX_TARGET_DEG}}
+        text += "\n" + group_table(entries, groups)
     (args.out / "heldout.json").write_text(json.dumps(result, indent=2) + "\n")
-    (args.out / "heldout.md").write_text(table(entries, summary))
+    (args.out / "heldout.md").write_text(text)
     figure(entries, args.out / "heldout_cobb.png")
-    print(table(entries, summary))
+    print(text)
     return 0
 
 

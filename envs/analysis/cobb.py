@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from capo_rl.envs.analysis.reconstruction import DROPOUT_SKIN_ECHO, Projection
+from capo_rl.envs.analysis.reconstruction import DROPOUT_SKIN_ECHO, TRACK_HALF_WIDTH_M, Projection
 from capo_rl.envs.imaging.bmode import LATERAL_PSF_SIGMA_M
 from capo_rl.envs.physics.phantom import (
     COBB_CALIBRATION_SEEDS,
@@ -136,7 +136,10 @@ def row_centres(projection: Projection, statistic: str = "mean") -> tuple[np.nda
     of ``ROW_BACKGROUND_M`` along the row, since coupling fades towards the aperture's edges), smoothed
     by the beam's width (``ROW_SMOOTHING_M``; unscanned columns ignored), peaks at the echo; rows whose peak
     does not stand ``ROW_MIN_SNR`` robust sigmas of the smoothed row above its median are skipped
-    (interspinous gaps, dropouts, rows without bone in the band). The centre is the centroid of the
+    (interspinous gaps, dropouts, rows without bone in the band). The peak is looked for within
+    ``TRACK_HALF_WIDTH_M`` of the scan's track only: a steered scan keeps the process there, and at a rotated
+    apex the convex side's facets beside it can outshine it (searched over the whole row where the process
+    under the track was faint, the facets gave phantom 10046 a Cobb angle of 59.5 deg for 41.4). The centre is the centroid of the
     unsmoothed excess within ``ROW_WINDOW_M`` of the peak.
     """
     from scipy.ndimage import gaussian_filter1d
@@ -160,7 +163,9 @@ def row_centres(projection: Projection, statistic: str = "mean") -> tuple[np.nda
     spread = np.full(image.shape[0], np.nan)
     level[keep] = np.nanmedian(smooth[keep], axis=1)
     spread[keep] = MAD_TO_STD * np.nanmedian(np.abs(smooth[keep] - level[keep, None]), axis=1)
-    smooth = np.where(covered, smooth, -np.inf)
+    on_track = np.abs(projection.x[None, :] - projection.track[:, None]) <= TRACK_HALF_WIDTH_M  # NaN track: False
+    smooth = np.where(covered & on_track, smooth, -np.inf)
+    keep &= on_track.any(axis=1)
     peak = smooth.argmax(axis=1)
     height = smooth[np.arange(image.shape[0]), peak]
     keep &= height - level > ROW_MIN_SNR * spread

@@ -60,7 +60,7 @@ import numpy as np
 
 from capo_rl.envs.entities.probe import APERTURE_M, IMAGING_DEPTH_M
 from capo_rl.envs.imaging.bmode import AXIAL_PSF_SIGMA_M, DYNAMIC_RANGE_DB, SKIN_THICKNESS_M
-from capo_rl.envs.physics.phantom import NO_BONE, THORACIC_SEGMENT_M, THORACIC_SHAPE, Phantom
+from capo_rl.envs.physics.phantom import LUMBAR_SHAPE, NO_BONE, THORACIC_SEGMENT_M, THORACIC_SHAPE, Phantom
 
 # ----- compounding --------------------------------------------------------------------------------
 DEFAULT_SPACING_M = (0.5e-3, 0.5e-3, 0.5e-3)
@@ -92,6 +92,16 @@ SHADOW_LENGTH_M = 4.5e-3
 REFERENCE_WINDOW_M = THORACIC_SEGMENT_M
 """The tip-depth profile is smoothed over one (thoracic) vertebral segment: every window then holds a
 spinous process, so the rows over an interspinous gap take the tips' depth, not the laminae's."""
+TRACK_HALF_WIDTH_M = THORACIC_SHAPE.facet_half_width[0] - LUMBAR_SHAPE.process_radius
+"""The tips are looked for within this (9 mm) of the scan's track, the lateral centre of each row's scanned
+columns (the probe's path: a steered scan keeps the process under the probe, within 1.7 mm at the 90th
+percentile), both for the band's depth (``bone_reference_depth``) and for each row's centre
+(``envs/analysis/cobb.py``). Off it, at the apex of a rotated curve, the convex side's facets rise (axial
+rotation lifts the convex side's elements, ``envs/physics/phantom.py``) and the lens, tilted with the back's
+slope, reads them shallower still: on phantom 5150 (Cobb 42 deg, 0.36 deg of rotation per Cobb degree, a
+118 mm back radius, the spine 50 mm off the back's midline at the apex) they lie 18.5 mm off the process and
+3.3 mm shallower than its tip, and the band and the centreline followed them (Cobb 68 deg for 42). The window
+ends 4 mm (the widest process's radius) short of where the thoracic facets begin (13 mm)."""
 REFERENCE_QUANTILE = 25.0
 """Percentile of the per-row shallowest bone echo taken over a window: low, because the tips are the
 shallowest bone, and not the minimum, so an odd speckle false alarm does not lift the band."""
@@ -349,12 +359,32 @@ def column_echoes(volume: Volume) -> tuple[np.ndarray, np.ndarray]:
     return contrast, where
 
 
+def scan_track(volume: Volume) -> np.ndarray:
+    """The scan's track: per row of y, the lateral centre of the columns scanned (m; NaN for an unscanned row).
+
+    A frame covers the aperture either side of the probe, so the middle of a row's scanned extent is where the
+    probe passed over it.
+
+    >>> hits = np.zeros((10, 2, 1), np.float32); hits[2:7, 0] = 1  # row 0: columns 2-6 scanned, row 1 none
+    >>> volume = Volume(values=hits, depth=hits, hits=hits, origin=np.zeros(3), spacing=np.full(3, 1e-3))
+    >>> [None if np.isnan(v) else round(float(1e3 * v), 3) for v in scan_track(volume)]
+    [4.0, None]
+    """
+    scanned = volume.visited.any(axis=2)  # (nx, ny)
+    x = volume.axis(0)[:, None]
+    rows = scanned.any(axis=0)
+    lo = np.where(scanned, x, np.inf).min(axis=0)
+    hi = np.where(scanned, x, -np.inf).max(axis=0)
+    return np.where(rows, 0.5 * (np.where(rows, lo, 0.0) + np.where(rows, hi, 0.0)), np.nan)
+
+
 def bone_reference_depth(volume: Volume) -> tuple[np.ndarray, float]:
     """Depth of the spinous-process tips below the lens along y, from the data: ``(depth (ny,), found)``.
 
-    Per row of y, the shallowest column echo that passes ``BONE_ECHO_CONTRAST`` (the tips are the
-    shallowest bone on a back); then, over a sliding window of ``REFERENCE_WINDOW_M``, the
-    ``REFERENCE_QUANTILE`` percentile of those, interpolated across rows whose window holds none. Where
+    Per row of y, the shallowest column echo within ``TRACK_HALF_WIDTH_M`` of the scan's track
+    (:func:`scan_track`) that passes ``BONE_ECHO_CONTRAST`` (the tips are the shallowest bone there); then,
+    over a sliding window of ``REFERENCE_WINDOW_M``, the ``REFERENCE_QUANTILE`` percentile of those,
+    interpolated across rows whose window holds none. Where
     no echo in the whole volume passes (nothing bone-like was imaged, e.g. the probe barely touching),
     each row's strongest echo stands in: the band then shows no bone, and ``clarity`` says so.
 
@@ -367,7 +397,8 @@ def bone_reference_depth(volume: Volume) -> tuple[np.ndarray, float]:
     rows = has_echo.any(axis=0)
     if not rows.any():
         raise ValueError("the volume has no column with a full shadow window below the skin line: too shallow a scan")
-    bone = has_echo & (contrast >= BONE_ECHO_CONTRAST)
+    on_track = np.abs(volume.axis(0)[:, None] - scan_track(volume)[None, :]) <= TRACK_HALF_WIDTH_M  # NaN: False
+    bone = has_echo & (contrast >= BONE_ECHO_CONTRAST) & on_track  # a row without: a gap, filled from the window
     shallowest = np.where(bone, depth, np.inf).min(axis=0)
     per_row = np.where(np.isfinite(shallowest), shallowest, np.nan)
     found = float(np.isfinite(per_row)[rows].mean())
@@ -416,6 +447,8 @@ class Projection:
     """Share of the visited rows with a bone echo of their own (1.0 for a ``"skin"`` reference)."""
     spacing: tuple[float, float]
     """(dx, dy): the column and row pitch (m), the volume's voxel size."""
+    track: np.ndarray
+    """(ny,) the scan's track (:func:`scan_track`): where the probe passed over each row (m; NaN unscanned)."""
 
     @property
     def visited(self) -> np.ndarray:
@@ -470,7 +503,7 @@ def project(volume: Volume, band: tuple[float, float] = DEFAULT_BAND_M, referenc
     return Projection(mean=out["mean"].T.copy(), max=out["max"].T.copy(), count=count.T.copy(),
                       skin_echo=out["skin_echo"].T.copy(), x=volume.axis(0), y=volume.axis(1), band=(d0, d1),
                       reference=reference, reference_depth=ref, bone_found=found,
-                      spacing=(float(volume.spacing[0]), float(volume.spacing[1])))
+                      spacing=(float(volume.spacing[0]), float(volume.spacing[1])), track=scan_track(volume))
 
 
 # ===== clarity =====================================================================================

@@ -95,6 +95,9 @@ DETECTOR_VAL_SEEDS = (1100, 1101)
 """Phantom variants the detector is validated on while training (model selection)."""
 HELD_OUT_SEEDS = tuple(range(2000, 2020))
 """Phantom variants nothing is trained, tuned or calibrated on: the Cobb-angle and detector evaluations."""
+EXTREME_SEARCH_SEEDS = tuple(range(10000, 30000))
+"""Phantom variants searched for the generator's extremes (``capo_rl.benchmarks.paper.heldout.extreme_seeds``):
+nothing trains, tunes or calibrates on them."""
 COBB_CALIBRATION_SEEDS = tuple(range(5000, 5600))
 """Phantom variants whose geometry calibrates the spinous-process-angle-to-Cobb regression
 (``envs/analysis/cobb.py``). The nominal phantom (seed 0 for its scatterers) is none of these."""

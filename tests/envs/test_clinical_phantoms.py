@@ -12,6 +12,7 @@ from capo_rl.envs.physics.phantom import (
     COBB_RANGE_DEG,
     DETECTOR_TRAIN_SEEDS,
     DETECTOR_VAL_SEEDS,
+    EXTREME_SEARCH_SEEDS,
     HELD_OUT_SEEDS,
     LEVELS,
     ROTATION_RADIUS_M,
@@ -22,7 +23,8 @@ from capo_rl.envs.physics.phantom import (
 
 
 def test_seed_roles_are_disjoint():
-    roles = [set(DETECTOR_TRAIN_SEEDS), set(DETECTOR_VAL_SEEDS), set(HELD_OUT_SEEDS), set(COBB_CALIBRATION_SEEDS)]
+    roles = [set(DETECTOR_TRAIN_SEEDS), set(DETECTOR_VAL_SEEDS), set(HELD_OUT_SEEDS), set(COBB_CALIBRATION_SEEDS),
+             set(EXTREME_SEARCH_SEEDS)]
     for i, a in enumerate(roles):
         for b in roles[i + 1:]:
             assert not a & b

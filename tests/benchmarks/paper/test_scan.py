@@ -78,6 +78,38 @@ def test_the_held_out_summary_takes_absolute_errors_and_percentiles_per_planner(
     assert summary["detector"]["tracking_error_median_mm"] == pytest.approx(0.2)
     text = table(entries, summary)
     assert "| 2004 | 24.0 | failed | failed |" in text and "| truth | 5 |" in text
+    assert "| 2000 | 20.0 | 21.0 | +1.0 | 0.00 | 50% | - | - |" in table(entries[:1], summarize(entries[:1]))  # not run
+
+
+def test_the_extreme_phantoms_sit_at_the_generators_extremes_and_span_the_cobb_range():
+    """Read each phantom's own numbers (not the selector's group): every group's phantoms are at its extreme of
+    ``PhantomConfig.sample``'s ranges, each 5-degree bin of 10-45 deg holds two (one for ``all``), no seed is
+    used twice or by any other role, and the selection is the same on every call."""
+    from capo_rl.benchmarks.paper.heldout import extreme_seeds
+    from capo_rl.envs.physics.phantom import EXTREME_SEARCH_SEEDS, PhantomConfig
+
+    groups = extreme_seeds()
+    assert groups == extreme_seeds()
+    seeds = [s for g in groups.values() for s in g]
+    assert len(seeds) == len(set(seeds)) >= 30 and set(seeds) <= set(EXTREME_SEARCH_SEEDS)
+    configs = {s: PhantomConfig.sample(s) for s in seeds}
+    assert all(configs[s].curve_half_width_m >= 0.096 for s in groups["widest"] + groups["all"])
+    assert all(configs[s].rotation_per_cobb >= 0.38 for s in groups["rotated"] + groups["all"])
+    assert all(configs[s].lateral_radius_m <= 0.115 for s in groups["narrowest"] + groups["all"])
+    for name, per_bin in (("widest", 2), ("rotated", 2), ("narrowest", 2), ("all", 1)):
+        cobb = [configs[s].endplate_cobb_deg() for s in groups[name]]
+        counts = np.histogram(cobb, bins=np.arange(10.0, 50.0, 5.0))[0]
+        assert counts.tolist() == [per_bin] * 7, (name, cobb)
+
+
+def test_the_extremes_table_names_each_groups_worst_phantom():
+    from capo_rl.benchmarks.paper.heldout import group_table
+
+    entries = [{"planner": "detector", "phantom_seed": s, "cobb_true_deg": t, "cobb_error_deg": e}
+               for s, t, e in ((1, 12.0, 1.5), (2, 40.0, -6.0), (3, 25.0, None), (4, 30.0, 0.5))]
+    text = group_table(entries, {"widest": [1, 2, 3], "rotated": [4]})
+    assert "| widest | 3 | 12.0-40.0 | 3.75 | 6.00 | 2 (-6.0) | 1 |" in text
+    assert "| rotated | 1 | 30.0-30.0 | 0.50 | 0.50 | 4 (+0.5) | 0 |" in text
 
 
 def test_the_half_coupling_pressure_is_a_world_parameter():

@@ -186,6 +186,63 @@ def test_bone_reference_finds_the_synthetic_tip(tip_depth):
     np.testing.assert_allclose(ref[rows], tip_depth, atol=0.5e-3)  # within a voxel
 
 
+def test_bone_reference_takes_the_tip_under_the_track_not_a_shallower_echo_beside_it():
+    """A rotated apex on a sloping back: a facet-like plate 15 mm off the track lies 3 mm above the tip. The
+    reference stays on the tip under the probe's track (the shallowest echo of the row is the plate's)."""
+    tip, plate = 0.012, 0.009
+    rec = rc.synthetic_record(lambda y: 0.0 * y, 0.10, 0.16, step=0.25e-3, tip_depth=tip,
+                              noise=rc.SPECKLE_LOG_STD, image_shape=(121, 77))
+    H, W = rec["image"].shape[1:]
+    u, d = rc._pixel_offsets(H, W, APERTURE_M, IMAGING_DEPTH_M)
+    side = (u >= 0.013) & (u <= 0.017)  # beyond TRACK_HALF_WIDTH_M of the track, inside the aperture
+    echo = (d >= plate) & (d < plate + rc.SYNTHETIC_ECHO_M)
+    image = rec["image"]
+    image[:, echo[:, None] & side[None, :]] = rc.SYNTHETIC_LEVELS["echo"]
+    image[:, (d >= plate + rc.SYNTHETIC_ECHO_M)[:, None] & side[None, :]] = rc.SYNTHETIC_LEVELS["shadow"]
+    vol = rc.compound(rec)
+    contrast, depth = rc.column_echoes(vol)
+    x = vol.axis(0)
+    beside = (x >= 0.0135) & (x <= 0.0165)
+    assert np.nanmedian(depth[beside]) < tip - 2e-3  # the plate is there, 3 mm shallower than the tip
+    ref, found = rc.bone_reference_depth(vol)
+    rows = np.isfinite(ref)
+    np.testing.assert_allclose(ref[rows], tip, atol=0.5e-3)
+    np.testing.assert_allclose(rc.scan_track(vol)[rows], 0.0, atol=0.5e-3)  # the lens's own x
+
+
+def test_bone_reference_follows_the_tips_at_a_rotated_apex_on_a_narrow_back():
+    """Phantom 5150's apex (T7, Cobb 42 deg, 0.36 deg of axial rotation per Cobb degree, a 118 mm back radius,
+    the spine 50 mm off the back's midline): the convex side's facets read 3 mm shallower than the tips under
+    the tilted lens. The reference follows the tips (against the phantom's tip sunk by force / deep stiffness)."""
+    phantom, record = scan(8.0, (0.30, 0.37), phantom_seed=5150)
+    ref, _ = rc.bone_reference_depth(rc.compound(record))
+    y = rc.compound(record).axis(1)
+    centre, R = record["probe_position"], rc.quaternion_matrix(record["probe_quaternion"])
+    tip_z = phantom.spinous_process_tip(centre[:, 1])[1] - record["force"] / calibrate_for_phantom(phantom)
+    truth = (centre[:, 2] - tip_z) / -R[:, 2, 2]
+    settled = slice(25, None)
+    estimate = np.interp(centre[settled, 1], y[np.isfinite(ref)], ref[np.isfinite(ref)])
+    assert np.median(np.abs(estimate - truth[settled])) < 1.0e-3
+
+
+def test_row_centres_stay_on_the_process_under_the_track_beside_a_plate_in_the_band():
+    """A facet-like plate at the tip's depth (inside the band), 12-16 mm off the track: the rows whose echo
+    stands out are centred on the process (x = 0; without the track's window they were centred on the plate,
+    13.7 mm off). The plate's bright and shadowed columns widen the row's spread, so few rows pass the SNR test."""
+    tip = plate = 0.012
+    rec = rc.synthetic_record(lambda y: 0.0 * y, 0.10, 0.16, step=0.25e-3, tip_depth=tip,
+                              noise=rc.SPECKLE_LOG_STD, image_shape=(121, 77))
+    H, W = rec["image"].shape[1:]
+    u, d = rc._pixel_offsets(H, W, APERTURE_M, IMAGING_DEPTH_M)
+    side = (u >= 0.012) & (u <= 0.016)
+    image = rec["image"]
+    image[:, ((d >= plate) & (d < plate + rc.SYNTHETIC_ECHO_M))[:, None] & side[None, :]] = rc.SYNTHETIC_LEVELS["echo"]
+    image[:, (d >= plate + rc.SYNTHETIC_ECHO_M)[:, None] & side[None, :]] = rc.SYNTHETIC_LEVELS["shadow"]
+    y, x = cb.row_centres(rc.project(rc.compound(rec)))
+    assert y.size >= 3
+    np.testing.assert_allclose(x, 0.0, atol=1e-3)
+
+
 @pytest.mark.parametrize("region", ["lumbar", "thoracic"])
 def test_bone_reference_follows_the_compressed_tips(region, lumbar, thoracic):
     """The tips' depth below the lens from the data, against the phantom's tip sunk by force / deep stiffness."""
@@ -257,9 +314,11 @@ def test_row_centres_follow_the_true_centreline(lumbar, thoracic):
 
 @pytest.mark.parametrize("deviation, apex, width", [(0.02, 0.2, 0.07), (0.035, 0.25, 0.06)])
 def test_estimate_cobb_on_a_closed_form_curve(deviation, apex, width):
-    """The probe follows a different path (half the curve), so the centre comes from the echo, not the footprint."""
+    """The probe follows a different path (three quarters of the curve, up to 8.75 mm off the process: within the
+    track's window, ``TRACK_HALF_WIDTH_M``), so the centre comes from the echo, not the footprint (which would
+    give a quarter less of the angle)."""
     curve, true_cobb = gaussian_curve(deviation, apex, width)
-    rec = rc.synthetic_record(curve, 0.0, 0.45, step=1e-3, probe_x=lambda y: 0.5 * curve(y), noise=rc.SPECKLE_LOG_STD,
+    rec = rc.synthetic_record(curve, 0.0, 0.45, step=1e-3, probe_x=lambda y: 0.75 * curve(y), noise=rc.SPECKLE_LOG_STD,
                               image_shape=(96, 96))
     est = cb.estimate_cobb(rc.project(rc.compound(rec, spacing=(1e-3, 1e-3, 1e-3))))
     assert est.angle_deg == pytest.approx(true_cobb, abs=1.0)
