@@ -94,8 +94,8 @@ REFERENCE_WINDOW_M = THORACIC_SEGMENT_M
 spinous process, so the rows over an interspinous gap take the tips' depth, not the laminae's."""
 TRACK_HALF_WIDTH_M = THORACIC_SHAPE.facet_half_width[0] - LUMBAR_SHAPE.process_radius
 """The tips are looked for within this (9 mm) of the scan's track, the lateral centre of each row's scanned
-columns (the probe's path: a steered scan keeps the process under the probe, within 1.7 mm at the 90th
-percentile), both for the band's depth (``bone_reference_depth``) and for each row's centre
+columns (the probe's path: a steered scan keeps the process under the probe, within 1.5 mm at the 90th
+percentile on the held-out phantoms), both for the band's depth (``bone_reference_depth``) and for each row's centre
 (``envs/analysis/cobb.py``). Off it, at the apex of a rotated curve, the convex side's facets rise (axial
 rotation lifts the convex side's elements, ``envs/physics/phantom.py``) and the lens, tilted with the back's
 slope, reads them shallower still: on phantom 5150 (Cobb 42 deg, 0.36 deg of rotation per Cobb degree, a
