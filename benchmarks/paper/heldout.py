@@ -79,7 +79,7 @@ def extreme_seeds(per_bin: int = 2, all_per_bin: int = 1, search=EXTREME_SEARCH_
         k = int(np.searchsorted(EXTREME_COBB_BINS_DEG, config.endplate_cobb_deg(), side="right")) - 1
         if not 0 <= k < bins:
             continue
-        for name in (("all",) if "all" in groups else groups):  # the rarest group first
+        for name in (("all",) if "all" in groups else groups):  # at every extreme: only ever counted as "all"
             if len(found[name][k]) < wanted[name]:
                 found[name][k].append(seed)
                 break
@@ -139,8 +139,8 @@ def table(entries: list[dict[str, Any]], summary: dict[str, Any]) -> str:
         ref = d or t
         lines.append(f"| {seed} | {ref['cobb_true_deg']:.1f} | {cell(d, 'cobb_estimated_deg')} | "
                      f"{cell(d, 'cobb_error_deg', '{:+.1f}')} | "
-                     f"{'' if d is None else format(d['tracking_error_mm']['median'], '.2f')} | "
-                     f"{'' if d is None else format(d['lost_fraction'], '.0%')} | {cell(t, 'cobb_estimated_deg')} | "
+                     f"{'-' if d is None else format(d['tracking_error_mm']['median'], '.2f')} | "
+                     f"{'-' if d is None else format(d['lost_fraction'], '.0%')} | {cell(t, 'cobb_estimated_deg')} | "
                      f"{cell(t, 'cobb_error_deg', '{:+.1f}')} |")
     lines += ["", "| planner | phantoms | median abs error (deg) | p90 (deg) | max (deg) | failures | tracking median (mm) |"
               " lost fraction |", "|---|---|---|---|---|---|---|---|"]
@@ -159,7 +159,8 @@ def group_table(entries: list[dict[str, Any]], groups: dict[str, list[int]]) -> 
     for name, seeds in groups.items():
         rows = [by[s] for s in seeds if s in by]
         ok = [e for e in rows if e.get("cobb_error_deg") is not None]
-        if not ok:
+        if not ok:  # every scan of the group failed (or none ran): the row says so
+            lines.append(f"| {name} | {len(rows)} | - | - | - | - | {len(rows)} |")
             continue
         errors = np.array([abs(e["cobb_error_deg"]) for e in ok])
         worst = ok[int(errors.argmax())]
@@ -192,12 +193,13 @@ def figure(entries: list[dict[str, Any]], path: Path) -> Path:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m capo_rl.benchmarks.paper.heldout", description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--phantoms", default=f"{HELD_OUT_SEEDS[0]}-{HELD_OUT_SEEDS[-1]}")
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument("--phantoms", default=f"{HELD_OUT_SEEDS[0]}-{HELD_OUT_SEEDS[-1]}")
     parser.add_argument("--force", type=float, default=8.0, help="constant force (N)")
     parser.add_argument("--scan-speed", type=float, default=0.003, help="m/s (paper: 0.003)")
     parser.add_argument("--planners", default=",".join(PLANNERS))
     parser.add_argument("--workers", type=int, default=1)
-    parser.add_argument("--extremes", action="store_true",
+    which.add_argument("--extremes", action="store_true",
                         help="scan the generator's extremes (extreme_seeds: the widest curves, the strongest rotation, "
                              "the narrowest backs, each at 10-45 deg) instead of --phantoms")
     args = parser.parse_args(argv)

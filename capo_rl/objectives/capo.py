@@ -645,9 +645,12 @@ class CAPOLoss(PolicyGradientLoss):
 
         With ``bound_allowed`` (an ``action_bound``), the step must also keep the action quantile at *every*
         valid step of the batch at or below it, measured on the new parameters, like the KL. Eq. 20 bounds
-        the linearized quantile at the ``rows`` highest images only; the step it gives moved the others, and
-        the nonlinear policy moves even those: along the paper preset's ``capo_fisher_setpoint`` runs, the
-        set-point passed the 10 N bound in 16 of 18 runs, up to 10.94 N (``docs/results/paper.md``).
+        the linearized quantile at the ``rows`` highest images only; its step moves the others, and the
+        nonlinear policy moves even those (without this check the paper preset's ``capo_fisher_setpoint``
+        bounded at ``mu(s) <= 10 N`` passes 10 N in 16 of 18 runs, up to 10.94 N: ``docs/results/paper.md``).
+        Where the rows miss an image that the step raises at first order, every shrink passes the bound and no
+        step is taken (0 of the paper preset's 3600 bounded updates; re-solving eq. 20 with those images as rows
+        would keep part of the step).
 
         Returns the accepted step, how often it shrank and its measured KL, or ``(None, steps, None)`` with
         the parameters left at ``theta_n``."""

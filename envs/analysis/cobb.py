@@ -137,9 +137,9 @@ def row_centres(projection: Projection, statistic: str = "mean") -> tuple[np.nda
     by the beam's width (``ROW_SMOOTHING_M``; unscanned columns ignored), peaks at the echo; rows whose peak
     does not stand ``ROW_MIN_SNR`` robust sigmas of the smoothed row above its median are skipped
     (interspinous gaps, dropouts, rows without bone in the band). The peak is looked for within
-    ``TRACK_HALF_WIDTH_M`` of the scan's track only: a steered scan keeps the process there, and at a rotated
-    apex the convex side's facets beside it can outshine it (searched over the whole row where the process
-    under the track was faint, the facets gave phantom 10046 a Cobb angle of 59.5 deg for 41.4). The centre is the centroid of the
+    ``TRACK_HALF_WIDTH_M`` of the scan's track only: a steered scan keeps the process near it, and at a rotated
+    apex the convex side's facets beside the process can outshine it (searched over the whole row wherever nothing
+    on the track passes, phantom 10046 gives 59.5 deg for 41.4). The centre is the centroid of the
     unsmoothed excess within ``ROW_WINDOW_M`` of the peak.
     """
     from scipy.ndimage import gaussian_filter1d

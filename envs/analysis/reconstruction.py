@@ -93,15 +93,19 @@ REFERENCE_WINDOW_M = THORACIC_SEGMENT_M
 """The tip-depth profile is smoothed over one (thoracic) vertebral segment: every window then holds a
 spinous process, so the rows over an interspinous gap take the tips' depth, not the laminae's."""
 TRACK_HALF_WIDTH_M = THORACIC_SHAPE.facet_half_width[0] - LUMBAR_SHAPE.process_radius
-"""The tips are looked for within this (9 mm) of the scan's track, the lateral centre of each row's scanned
-columns (the probe's path: a steered scan keeps the process under the probe, within 1.5 mm at the 90th
-percentile on the held-out phantoms), both for the band's depth (``bone_reference_depth``) and for each row's centre
-(``envs/analysis/cobb.py``). Off it, at the apex of a rotated curve, the convex side's facets rise (axial
-rotation lifts the convex side's elements, ``envs/physics/phantom.py``) and the lens, tilted with the back's
-slope, reads them shallower still: on phantom 5150 (Cobb 42 deg, 0.36 deg of rotation per Cobb degree, a
-118 mm back radius, the spine 50 mm off the back's midline at the apex) they lie 18.5 mm off the process and
-3.3 mm shallower than its tip, and the band and the centreline followed them (Cobb 68 deg for 42). The window
-ends 4 mm (the widest process's radius) short of where the thoracic facets begin (13 mm)."""
+"""The tips are looked for within this (9 mm) of the scan's track (:func:`scan_track`), both for the band's depth
+(``bone_reference_depth``) and for each row's centre (``envs/analysis/cobb.py``): 4 mm (the widest process's crown)
+short of where the thoracic facets begin, 13 mm off the process. At the apex of a rotated curve far off the back's
+midline, the convex side's facets rise (axial rotation lifts the convex side's elements, ``envs/physics/phantom.py``)
+and the lens, tilted with the back's slope, reads them shallower still: on phantom 5150 (Cobb 42 deg, 0.36 deg of
+rotation per Cobb degree, a 118 mm back radius, the spine 50 mm off the back's midline at the apex) they lie 18.5 mm
+off the process and 3.3 mm shallower than its tip. Searched over the whole row, the band and the centreline follow
+them (Cobb 68 deg for 42; within the window, 41.2 deg).
+
+The track is the beam axis at mid-depth, not at the tips' depth: on a tilted lens it lies off the process towards
+the back's midline, away from the convex facets (5150: 4.6 mm median, 9.4 mm at the 90th percentile, measured
+against the phantom's process line), so at the steepest rows the process falls outside the window and the row is
+dropped."""
 REFERENCE_QUANTILE = 25.0
 """Percentile of the per-row shallowest bone echo taken over a window: low, because the tips are the
 shallowest bone, and not the minimum, so an odd speckle false alarm does not lift the band."""
@@ -362,8 +366,9 @@ def column_echoes(volume: Volume) -> tuple[np.ndarray, np.ndarray]:
 def scan_track(volume: Volume) -> np.ndarray:
     """The scan's track: per row of y, the lateral centre of the columns scanned (m; NaN for an unscanned row).
 
-    A frame covers the aperture either side of the probe, so the middle of a row's scanned extent is where the
-    probe passed over it.
+    A frame covers the aperture either side of its beam axis down the whole imaging depth, so the middle of a row's
+    scanned extent is where the beam axis passed it at about mid-depth: over the lens for an upright probe, off it
+    towards the lower side for one tilted with the back (``TRACK_HALF_WIDTH_M`` says by how much).
 
     >>> hits = np.zeros((10, 2, 1), np.float32); hits[2:7, 0] = 1  # row 0: columns 2-6 scanned, row 1 none
     >>> volume = Volume(values=hits, depth=hits, hits=hits, origin=np.zeros(3), spacing=np.full(3, 1e-3))
@@ -384,9 +389,9 @@ def bone_reference_depth(volume: Volume) -> tuple[np.ndarray, float]:
     Per row of y, the shallowest column echo within ``TRACK_HALF_WIDTH_M`` of the scan's track
     (:func:`scan_track`) that passes ``BONE_ECHO_CONTRAST`` (the tips are the shallowest bone there); then,
     over a sliding window of ``REFERENCE_WINDOW_M``, the ``REFERENCE_QUANTILE`` percentile of those,
-    interpolated across rows whose window holds none. Where
-    no echo in the whole volume passes (nothing bone-like was imaged, e.g. the probe barely touching),
-    each row's strongest echo stands in: the band then shows no bone, and ``clarity`` says so.
+    interpolated across rows whose window holds none. Where no echo near the track passes anywhere in the
+    volume (nothing bone-like was imaged, e.g. the probe barely touching), each row's strongest echo, on the
+    track or not, stands in: the band then shows no bone, and ``clarity`` says so.
 
     Returns:
         The depth per row (m; NaN only for rows with no visited voxel) and ``found``, the share of the

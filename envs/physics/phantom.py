@@ -95,7 +95,11 @@ DETECTOR_VAL_SEEDS = (1100, 1101)
 """Phantom variants the detector is validated on while training (model selection)."""
 HELD_OUT_SEEDS = tuple(range(2000, 2020))
 """Phantom variants nothing is trained, tuned or calibrated on: the Cobb-angle and detector evaluations."""
-EXTREME_SEARCH_SEEDS = tuple(range(10000, 30000))
+EXTREME_DEVELOPMENT_SEEDS = tuple(range(10000, 30000))
+"""Phantom variants searched for the generator's extremes while the reconstruction's track window
+(``envs/analysis/reconstruction.py`` ``TRACK_HALF_WIDTH_M``) was built: two of them (10046, 10010) shaped it, so
+they evaluate nothing."""
+EXTREME_SEARCH_SEEDS = tuple(range(30000, 70000))
 """Phantom variants searched for the generator's extremes (``capo_rl.benchmarks.paper.heldout.extreme_seeds``):
 nothing trains, tunes or calibrates on them."""
 COBB_CALIBRATION_SEEDS = tuple(range(5000, 5600))

@@ -12,6 +12,7 @@ from capo_rl.envs.physics.phantom import (
     COBB_RANGE_DEG,
     DETECTOR_TRAIN_SEEDS,
     DETECTOR_VAL_SEEDS,
+    EXTREME_DEVELOPMENT_SEEDS,
     EXTREME_SEARCH_SEEDS,
     HELD_OUT_SEEDS,
     LEVELS,
@@ -24,7 +25,7 @@ from capo_rl.envs.physics.phantom import (
 
 def test_seed_roles_are_disjoint():
     roles = [set(DETECTOR_TRAIN_SEEDS), set(DETECTOR_VAL_SEEDS), set(HELD_OUT_SEEDS), set(COBB_CALIBRATION_SEEDS),
-             set(EXTREME_SEARCH_SEEDS)]
+             set(EXTREME_DEVELOPMENT_SEEDS), set(EXTREME_SEARCH_SEEDS)]
     for i, a in enumerate(roles):
         for b in roles[i + 1:]:
             assert not a & b

@@ -181,7 +181,7 @@ def test_capo_fisher_with_set_point_rows_takes_the_dense_oracle_step(monkeypatch
         policy, loss, td = make()
         # the QP's own step: the measured check of every image's quantile, tested on its own in
         # test_action_bound.py, shrinks it here (the nonlinear policy passes the bound its rows touch)
-        monkeypatch.setattr(CAPOLoss, "_within_kl", lambda self, theta, step, old, td, mask, allowed=None:
+        monkeypatch.setattr(CAPOLoss, "_within_kl", lambda self, theta, step, old, td, mask, bound_allowed=None:
                             within_kl(self, theta, step, old, td, mask, None))
         if not exact:
             monkeypatch.setattr(ExactGaussianFisher, "of", classmethod(lambda cls, *a, **k: None))

@@ -79,6 +79,7 @@ def test_the_held_out_summary_takes_absolute_errors_and_percentiles_per_planner(
     text = table(entries, summary)
     assert "| 2004 | 24.0 | failed | failed |" in text and "| truth | 5 |" in text
     assert "| 2000 | 20.0 | 21.0 | +1.0 | 0.00 | 50% | - | - |" in table(entries[:1], summarize(entries[:1]))  # not run
+    assert "| 2000 | 20.0 | - | - | - | - | 20.5 | +0.5 |" in table(entries[5:6], summarize(entries[5:6]))
 
 
 def test_the_extreme_phantoms_sit_at_the_generators_extremes_and_span_the_cobb_range():
@@ -89,7 +90,7 @@ def test_the_extreme_phantoms_sit_at_the_generators_extremes_and_span_the_cobb_r
     from capo_rl.envs.physics.phantom import EXTREME_SEARCH_SEEDS, PhantomConfig
 
     groups = extreme_seeds()
-    assert groups == extreme_seeds()
+    assert extreme_seeds(search=range(30000, 31000)) == extreme_seeds(search=range(30000, 31000))  # deterministic
     seeds = [s for g in groups.values() for s in g]
     assert len(seeds) == len(set(seeds)) >= 30 and set(seeds) <= set(EXTREME_SEARCH_SEEDS)
     configs = {s: PhantomConfig.sample(s) for s in seeds}
@@ -107,9 +108,10 @@ def test_the_extremes_table_names_each_groups_worst_phantom():
 
     entries = [{"planner": "detector", "phantom_seed": s, "cobb_true_deg": t, "cobb_error_deg": e}
                for s, t, e in ((1, 12.0, 1.5), (2, 40.0, -6.0), (3, 25.0, None), (4, 30.0, 0.5))]
-    text = group_table(entries, {"widest": [1, 2, 3], "rotated": [4]})
+    text = group_table(entries, {"widest": [1, 2, 3], "rotated": [4], "narrowest": [3]})
     assert "| widest | 3 | 12.0-40.0 | 3.75 | 6.00 | 2 (-6.0) | 1 |" in text
     assert "| rotated | 1 | 30.0-30.0 | 0.50 | 0.50 | 4 (+0.5) | 0 |" in text
+    assert "| narrowest | 1 | - | - | - | - | 1 |" in text  # its only scan failed: the row stays
 
 
 def test_the_half_coupling_pressure_is_a_world_parameter():
