@@ -591,8 +591,8 @@ class CAPOLoss(PolicyGradientLoss):
         if usable:
             allowed = None
             if self.action_bound is not None:  # the bound's ceiling at every valid step: its limit, or no worse
-                with torch.no_grad():
-                    allowed = max(self.action_bound.limit, float(self.action_bound.quantiles(dist)[mask].max()))
+                # phi's bound rows are the batch's highest quantiles minus the limit: no second pass for the max
+                allowed = self.action_bound.limit + max(0.0, float(phi[m:].max()))
             step, backtracks, kl = self._within_kl(theta_n, step, old, tensordict, mask, allowed)
             kept = "the measured KL <= delta" + ("" if allowed is None else
                                                  f" and every batch step's action quantile <= {allowed:.4g}")
