@@ -36,7 +36,7 @@ from typing import Any, Union
 # the choices below each have one source: ALGOS the registry, SCHEDULES the solver, ESTIMATORS the losses, PRESETS
 # a module of plain values (the command line lists their names without importing torch)
 from capo_rl.algos.cost_bias import PREDICTING_ALGOS
-from capo_rl.algos.presets import PRESET_ALGO_FIELDS, PRESET_NAMES, PRESETS
+from capo_rl.algos.presets import PRESET_ALGO_FIELDS, PRESET_NAMES, PRESETS, side_by_side_envs
 from capo_rl.algos.registry import ALGORITHMS, ALGOS, unused_fields
 from capo_rl.modules import ACTIVATIONS, MEAN_INITS
 from capo_rl.objectives.action_bound import ActionQuantileBound
@@ -482,4 +482,29 @@ def config_for(algo: str, env: str, overrides: Iterable[str] = (), preset: str =
     preset_fields = {**PRESETS[preset], **PRESET_ALGO_FIELDS[preset].get(algo, {})}
     cfg = TrainConfig(algo=algo, env=env, preset=preset, **{k: v for k, v in preset_fields.items() if k not in unused})
     cfg = dataclasses.replace(cfg, **{**ALGO_OVERRIDES.get(algo, {}), **fields})
-    return apply_overrides(cfg, overrides)
+    overrides = list(overrides)
+    cfg = apply_overrides(cfg, overrides)
+    chosen = "num_envs" in fields or any(item.partition("=")[0].strip() == "num_envs" for item in overrides)
+    if preset == "standard" and not chosen:
+        cfg = dataclasses.replace(cfg, num_envs=standard_num_envs(cfg))
+    return cfg
+
+
+def standard_num_envs(cfg: TrainConfig) -> int:
+    """The standard preset's ``num_envs`` where the user sets none: fixed-size batches from a Gymnasium id collected
+    in this process (:class:`~capo_rl.algos.vector_collector.VectorCollector`) use
+    :func:`~capo_rl.algos.presets.side_by_side_envs` envs (ten for 10000-step batches of 1000-step episodes); any
+    other collection keeps ``cfg.num_envs``.
+
+    >>> standard_num_envs(config_for("cpo", "capo_rl/SafetyHopperVelocity-v1", preset="standard"))
+    10
+    >>> standard_num_envs(config_for("cpo", "capo_rl/SafetyHopperVelocity-v1", ["steps_per_iteration=2000"],
+    ...                              preset="standard"))
+    2
+    """
+    if cfg.steps_per_iteration is None or not cfg.vector_envs or cfg.parallel_envs or ":" in cfg.env:
+        return cfg.num_envs
+    from capo_rl.algos.env_factory import registered_horizon
+
+    horizon = cfg.max_episode_steps or registered_horizon(cfg.env)
+    return cfg.num_envs if horizon is None else side_by_side_envs(cfg.steps_per_iteration, horizon)

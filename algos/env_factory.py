@@ -104,6 +104,23 @@ def import_callable(env_id: str):
     return fn if callable(fn) else None
 
 
+def registered_horizon(env_id: str) -> int | None:
+    """The episode length a Gymnasium id is registered with (its ``max_episode_steps``), without making the env;
+    ``None`` for a factory (``module:function``), an unknown id or an id registered without one.
+
+    >>> registered_horizon("capo_rl/SafetyHopperVelocity-v1"), registered_horizon("capo_rl.envs:nothing")
+    (1000, None)
+    """
+    if ":" in env_id:
+        return None
+    if env_id.startswith(CAPO_RL_NAMESPACE) and env_id not in gym.registry:
+        import capo_rl.envs  # noqa: F401  (registers the ultrasound ids and the Safety suites)
+    try:
+        return gym.spec(env_id).max_episode_steps
+    except gym.error.Error:
+        return None
+
+
 def prepare_gym_env(env_id: str, max_episode_steps: int | None = None, env_kwargs: Mapping[str, Any] | None = None,
                     cost_keys: tuple[str, ...] = (COST_KEY,), clip_actions: bool = False,
                     check_costs: bool = True) -> tuple[gym.Env, int]:

@@ -66,5 +66,22 @@ PRESET_ALGO_FIELDS: Mapping[str, Mapping[str, Mapping[str, Any]]] = {
     "paper": {},
 }
 """Per-algorithm fields of a preset, applied over :data:`PRESETS` ``[preset]`` for that algorithm only."""
+STANDARD_MAX_ENVS = 10
+"""The most envs the standard preset steps side by side (:func:`side_by_side_envs`): its 10000-step batch holds ten
+1000-step episodes, one per env. On HalfCheetah (CPO, 2026-12-25, ``python -m capo_rl.benchmarks.speed.rollout_speed``,
+docs/results/speed.md) a batch of ten envs collected at 3.6x the rate of one, whose policy call (0.13 ms) is three
+times the simulator's step; each env's episodes are the same in distribution as one env's in a row."""
+
+
+def side_by_side_envs(steps: int, horizon: int, most: int = STANDARD_MAX_ENVS) -> int:
+    """The largest ``n <= most`` that splits ``steps`` evenly into shares of at least one ``horizon``-step episode
+    each (the trainer's rule, ``check_steps_per_iteration``); 1 where none does.
+
+    >>> side_by_side_envs(10000, 1000), side_by_side_envs(2000, 1000), side_by_side_envs(3000, 1000)
+    (10, 2, 3)
+    >>> side_by_side_envs(500, 1000), side_by_side_envs(7001, 1000)
+    (1, 1)
+    """
+    return max((n for n in range(1, most + 1) if steps % n == 0 and steps // n >= horizon), default=1)
 PRESET_NAMES = tuple(PRESETS)
 """``capo-rl train --preset`` choices."""

@@ -15,7 +15,7 @@ Examples:
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,10 +30,14 @@ from torchrl.objectives.value import GAE, TD0Estimator, TDLambdaEstimator, Value
 
 from capo_rl.objectives.functional import (
     discounted_returns,
+    fisher_vector_product,
     flat_grad,
+    mean_kl,
     reward_to_go,
     score_function_surrogate,
 )
+from capo_rl.objectives.critic_fit import StackedCriticFit
+from capo_rl.objectives.gaussian_fisher import GaussianFisherProduct
 
 PAPER_GAMMA = 0.99
 """Discount of every loss's returns and costs; the paper does not state it for its T-step episodes (a common default)."""
@@ -357,6 +361,23 @@ class PolicyGradientLoss(LossModule):
         """The actor's trainable parameters, in a fixed order (the flat-vector layout)."""
         return [p for p in self.actor_network.parameters() if p.requires_grad]
 
+    def fisher_product(self, td: TensorDictBase, mask: torch.Tensor,
+                       old: torch.distributions.Distribution) -> Callable[[torch.Tensor], torch.Tensor]:
+        """``v -> F v``, the Hessian of the batch's masked mean KL from ``old`` (the batch's own policy, detached) at
+        the current parameters, which must be ``old``'s: the Fisher information (eq. 15).
+
+        A :class:`~capo_rl.modules.GaussianPolicy` gets
+        :class:`~capo_rl.objectives.gaussian_fisher.GaussianFisherProduct` (its graph built once, the Fisher at the
+        parameters of this call); any other actor the KL's double backward at each product
+        (:func:`~capo_rl.objectives.functional.fisher_vector_product`)."""
+        params = self.params_list
+        keys = list(getattr(self.actor_network, "in_keys", ()))
+        fast = (GaussianFisherProduct.of(self.actor_network, td.get(keys[0])[mask], params)
+                if len(keys) == 1 else None)
+        if fast is not None:
+            return fast
+        return lambda v: fisher_vector_product(lambda: mean_kl(old, self.actor_network.get_dist(td), mask), params, v)
+
     # ------------------------------------------------------------------ estimates
     def trajectories(self, td: TensorDictBase) -> TensorDictBase:
         """The batch as ``[I, T]`` trajectories: an ``[I, T]`` batch as it is; a flat ``[B]`` batch (what a
@@ -483,7 +504,8 @@ class PolicyGradientLoss(LossModule):
         """Fit the critics to the batch's value targets (computed once with the current critics).
 
         ``value_epochs`` epochs of Adam on minibatches of ``value_minibatch`` valid steps (defaults
-        :data:`VALUE_EPOCHS`, :data:`VALUE_MINIBATCH`), mean squared error. Called by each loss's ``step``
+        :data:`VALUE_EPOCHS`, :data:`VALUE_MINIBATCH`), mean squared error; MLP critics in one stacked pass
+        (:class:`~capo_rl.objectives.critic_fit.StackedCriticFit`). Called by each loss's ``step``
         after the policy update's advantages, never by ``forward``.
         Returns ``value_loss`` and ``cost_value_loss`` (before fitting); empty without critics.
         """
@@ -506,6 +528,14 @@ class PolicyGradientLoss(LossModule):
         reward_inputs = [flat.get(k) for k in reward_net.in_keys]
         cost_inputs = [flat.get(k) for k in cost_net.in_keys]
         reward_target, cost_target = targets[0], torch.stack(targets[1:], dim=-1)
+        # both MLP critics in one stacked pass where they qualify (capo_rl.objectives.critic_fit: 0.13 s against
+        # 0.82 s for 790 minibatch steps, measured), else the loop below
+        stacked = (StackedCriticFit.of([reward_fn, cost_fn], self.value_optimizer)
+                   if len(reward_inputs) == len(cost_inputs) == 1 and self.value_optimizer is not None else None)
+        if stacked is not None and stacked.out_widths == [1, cost_target.shape[-1]] and stacked.fit([reward_inputs[0], cost_inputs[0]],
+                                               [reward_target.unsqueeze(-1), cost_target], self.value_epochs,
+                                               self.value_minibatch):
+            return self._fitted(before)
         for _ in range(self.value_epochs if self.value_optimizer is not None else 0):
             for chunk in torch.randperm(idx.numel(), device=idx.device).split(self.value_minibatch):
                 value = reward_fn(*(x[chunk] for x in reward_inputs)).reshape(chunk.numel(), -1)[:, 0]
@@ -515,7 +545,11 @@ class PolicyGradientLoss(LossModule):
                 self.value_optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.value_optimizer.step()
-        return TensorDict({"value_loss": before[0].detach(), "cost_value_loss": torch.stack(before[1:]).detach()},
+        return self._fitted(before)
+
+    @staticmethod
+    def _fitted(before: Sequence[torch.Tensor]) -> TensorDictBase:
+        return TensorDict({"value_loss": before[0].detach(), "cost_value_loss": torch.stack(list(before[1:])).detach()},
                           batch_size=[])
 
     def _signals(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:

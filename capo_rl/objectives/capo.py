@@ -58,7 +58,7 @@ from capo_rl.objectives.base import (
     detached_gaussian,
     positive_finite,
 )
-from capo_rl.objectives.functional import assign_flat_params, fisher_vector_product, flat_params, mean_kl
+from capo_rl.objectives.functional import assign_flat_params, flat_params, mean_kl
 from capo_rl.objectives.gaussian_fisher import ExactGaussianFisher
 from capo_rl.objectives.signal_fraction import cost_signal_terms, fisher_inverse
 from capo_rl.optim import InteriorPointSolver, QPResult, SolverStatus, conjugate_gradient
@@ -549,12 +549,11 @@ class CAPOLoss(PolicyGradientLoss):
             P, phi = vectors[1:], torch.cat([phi, bound_phi.to(g)])  # P: a view of V = [g; P], no copy
         old = detached_gaussian(dist)
 
-        def kl_fn():
-            return mean_kl(old, self.actor_network.get_dist(tensordict), mask)
+        fisher = self.fisher_product(tensordict, mask, old)
 
         basis = span = None
         if self.metric == "euclidean":
-            gFg = float(g @ fisher_vector_product(kl_fn, params, g))
+            gFg = float(g @ fisher(g))
         else:  # eq. 20 in F-orthonormal coordinates of span(F^-1 g, F^-1 p_i): H = I there
             vectors = torch.cat([g.unsqueeze(0), P]) if vectors is None else vectors
             if exact is not None:
@@ -566,7 +565,7 @@ class CAPOLoss(PolicyGradientLoss):
             elif not bool(torch.isfinite(vectors).all()):
                 gFg = math.nan
             else:
-                basis = fisher_basis(vectors, lambda v: fisher_vector_product(kl_fn, params, v, self.damping))
+                basis = fisher_basis(vectors, lambda v: fisher(v) + self.damping * v)
                 g_reduced = basis.T @ g
                 gFg = float(g_reduced @ g_reduced)
         if not math.isfinite(gFg) or not math.isfinite(float(g.norm())):
@@ -580,7 +579,7 @@ class CAPOLoss(PolicyGradientLoss):
         step, message, eta_taken = None, res.message, eta
         if usable and recovery and self.recovery == "kl_bound":
             res, scale, note = kl_bounded_step(qp, self._recovery_solver(), self.delta,
-                                               self._kl_model(qp, span, basis, kl_fn, params), first=res)
+                                               self._kl_model(qp, span, basis, fisher), first=res)
             usable, eta_taken = _usable(res), scale * eta
             message = f"{res.message}; {note}" if note else res.message
         if usable:
@@ -588,7 +587,7 @@ class CAPOLoss(PolicyGradientLoss):
         if usable and recovery and self.recovery == "scale":
             # eq. 20 bounds a feasible step through eta (eq. 17), but a recovery step D ~ phi / |p| has no
             # such bound: keep it inside the same imitation bound, 1/2 D^T F D <= delta; later updates finish it
-            dFd = float(step @ fisher_vector_product(kl_fn, params, step))
+            dFd = float(step @ fisher(step))
             if math.isfinite(dFd) and 0.5 * dFd > self.delta:
                 step = step * math.sqrt(2.0 * self.delta / dFd)
                 message = f"{message}; recovery step scaled into the KL bound (1/2 D^T F D was {0.5 * dFd:.3g})"
@@ -622,8 +621,8 @@ class CAPOLoss(PolicyGradientLoss):
         return self.solver if self.solver.schedule == "converged" else InteriorPointSolver(schedule="converged")
 
     @staticmethod
-    def _kl_model(qp: ReducedQP, span: FisherSpan | None, basis: torch.Tensor | None, kl_fn,
-                  params) -> Callable[[torch.Tensor], float]:
+    def _kl_model(qp: ReducedQP, span: FisherSpan | None, basis: torch.Tensor | None,
+                  fisher: Callable[[torch.Tensor], torch.Tensor]) -> Callable[[torch.Tensor], float]:
         """``y -> 1/2 D^T F D`` of the step ``D = qp.lift(y)``: ``1/2 ||y||^2`` in the Fisher metric's coordinates (with
         its damping), else ``1/2 y^T (Q^T F Q) y`` from one Fisher-vector product per coordinate, made on first use."""
         if span is not None or basis is not None:
@@ -633,7 +632,7 @@ class CAPOLoss(PolicyGradientLoss):
         def model(y: torch.Tensor) -> float:
             if not form:
                 columns = qp.columns()
-                images = torch.stack([fisher_vector_product(kl_fn, params, q) for q in columns])
+                images = torch.stack([fisher(q) for q in columns])
                 gram = (columns @ images.T).double()
                 form.append(0.5 * (gram + gram.T))
             return 0.5 * float(y @ form[0] @ y)

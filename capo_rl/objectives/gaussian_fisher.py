@@ -69,6 +69,21 @@ def gram64(vectors: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def gaussian_parts(actor: nn.Module) -> tuple[nn.Module, torch.Tensor] | None:
+    """The mean network and the state-independent ``log_std`` of a :class:`~capo_rl.modules.GaussianPolicy`-shaped
+    actor (an unsquashed Gaussian whose network has ``mean`` and ``log_std``), or ``None`` for any other actor."""
+    try:
+        net = actor.module[0].module
+        sampler = actor.module[-1]
+    except (AttributeError, IndexError, TypeError):
+        return None
+    mean, log_std = getattr(net, "mean", None), getattr(net, "log_std", None)
+    squashed = bool(getattr(sampler, "distribution_kwargs", None))
+    if not isinstance(mean, nn.Module) or not isinstance(log_std, torch.Tensor) or squashed:
+        return None
+    return mean, log_std
+
+
 class ExactGaussianFisher:
     """``F + damping I`` of a Gaussian policy's mean KL at the current parameters, and its inverse, exactly.
 
@@ -145,15 +160,10 @@ class ExactGaussianFisher:
            damping: float) -> ExactGaussianFisher | None:
         """The exact operator for a :class:`~capo_rl.modules.GaussianPolicy`-shaped actor (a network with ``mean``
         and ``log_std``, parameters only in ``Linear`` layers, an unsquashed Gaussian), or ``None``."""
-        try:
-            net = actor.module[0].module
-            sampler = actor.module[-1]
-        except (AttributeError, IndexError, TypeError):
+        parts = gaussian_parts(actor)
+        if parts is None:
             return None
-        mean, log_std = getattr(net, "mean", None), getattr(net, "log_std", None)
-        squashed = bool(getattr(sampler, "distribution_kwargs", None))
-        if not isinstance(mean, nn.Module) or not isinstance(log_std, torch.Tensor) or squashed:
-            return None
+        mean, log_std = parts
         linear_params = {id(p) for m in mean.modules() if isinstance(m, nn.Linear) for p in m.parameters(recurse=False)}
         if any(id(p) not in linear_params for p in mean.parameters()) or damping <= 0:
             return None
@@ -271,3 +281,91 @@ class ExactGaussianFisher:
         gram = self._cholesky @ self._cholesky[r].T
         gram[r, torch.arange(r.numel())] -= self.damping
         return rows, gram * scale
+
+
+class GaussianFisherProduct:
+    """``v -> F v`` of a Gaussian policy's mean KL at the parameters it was built at, from one pass
+    through the mean network: the product conjugate gradient needs on batches too large for the exact inverse.
+
+    The Fisher's blocks are :class:`ExactGaussianFisher`'s (``J^T diag(1/sigma^2) J / n`` on the mean network,
+    ``2 I`` on ``log sigma``). ``J v`` comes from the network's graph, built once: ``J^T u`` is a backward pass
+    through it at a free ``u``, and that pass is linear in ``u``, so its own backward pass at ``v`` is ``J v``
+    (the double-vjp identity); ``J^T (w J v)`` is a second backward pass through the first graph. A product so
+    costs two backward passes, where the double backward of the KL (``fisher_vector_product``) rebuilds the
+    network's forward and backward graph on every call: measured on the velocity tasks' 64x64 policy at 16000
+    states (one thread, 2026-12-25), 27 ms against 79 ms per product. Any mean network qualifies (autograd makes
+    the passes), not only an MLP. The network's parameters are copied at construction, so that the product
+    stays the Fisher at ``theta_old`` while a caller moves the policy; the graph is made on the first product.
+
+    Args:
+        mean_net: the network ``obs -> mu``.
+        log_std: the state-independent ``log sigma``.
+        obs: the valid states, ``[n, *obs_shape]`` (each weighs ``1 / n``, as in the masked mean KL).
+        params: the flat-vector layout: parameters of ``mean_net`` (each must reach ``mu``), or ``log_std``.
+
+    Examples:
+        >>> _ = torch.manual_seed(0)
+        >>> net = nn.Sequential(nn.Linear(3, 5), nn.Tanh(), nn.Linear(5, 2))
+        >>> log_std = nn.Parameter(torch.zeros(2))
+        >>> params, obs = [log_std, *net.parameters()], torch.randn(7, 3)
+        >>> product = GaussianFisherProduct(net, log_std, obs, params)
+        >>> exact = ExactGaussianFisher(net, log_std, obs, params, damping=0.1)
+        >>> v = torch.randn(product.dim)
+        >>> bool(torch.allclose(product(v), exact.matvec(v) - 0.1 * v, atol=1e-5))
+        True
+    """
+
+    def __init__(self, mean_net: nn.Module, log_std: torch.Tensor, obs: torch.Tensor, params: Sequence[torch.Tensor]):
+        self.sizes = [p.numel() for p in params]
+        self.shapes = [p.shape for p in params]
+        self.dim = sum(self.sizes)
+        names = {id(p): name for name, p in mean_net.named_parameters()}
+        self.slots: list[str | None] = []  # per parameter: its name in mean_net, or None for log_std
+        for p in params:
+            if p is log_std:
+                self.slots.append(None)
+            elif id(p) in names:
+                self.slots.append(names[id(p)])
+            else:
+                raise ValueError(f"parameter of shape {tuple(p.shape)} is neither the mean network's nor log_std")
+        self._frozen = {name: p.detach().clone().requires_grad_(True) for name, p in mean_net.named_parameters()}
+        self._inputs = [self._frozen[name] for name in self.slots if name is not None]
+        self._net, self._obs, self._sigma = mean_net, obs, log_std.detach().exp().clone()
+        self._graph: tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, ...], torch.Tensor] | None = None
+
+    def _built(self) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, ...], torch.Tensor]:
+        """``mu``, the free ``u``, ``J^T u`` (with its graph) and the weights ``1 / (n sigma^2)``, made on first use
+        from the copied parameters."""
+        if self._graph is None:
+            with torch.enable_grad():
+                mu = torch.func.functional_call(self._net, self._frozen, (self._obs,))
+                u = torch.zeros_like(mu, requires_grad=True)
+                jt_u = torch.autograd.grad(mu, self._inputs, u, create_graph=True)
+            weights = (self._sigma.to(mu) ** -2 / max(mu.shape[0], 1)).expand_as(mu)
+            self._graph = mu, u, jt_u, weights
+        return self._graph
+
+    @classmethod
+    def of(cls, actor: nn.Module, obs: torch.Tensor, params: Sequence[torch.Tensor]) -> GaussianFisherProduct | None:
+        """The product for a :class:`~capo_rl.modules.GaussianPolicy`-shaped actor (:func:`gaussian_parts`) whose
+        ``params`` all belong to it, or ``None`` (then the KL's double backward applies)."""
+        parts = gaussian_parts(actor)
+        if parts is None or obs.shape[0] == 0:
+            return None
+        mean, log_std = parts
+        owned = {id(p) for p in mean.parameters()} | {id(log_std)}
+        if any(id(p) not in owned for p in params):
+            return None
+        return cls(mean, log_std, obs, params)
+
+    def __call__(self, v: torch.Tensor) -> torch.Tensor:
+        """``F v``."""
+        pieces = [part.reshape(shape) for part, shape in zip(v.split(self.sizes), self.shapes, strict=True)]
+        mean_pieces = [piece for piece, slot in zip(pieces, self.slots, strict=True) if slot is not None]
+        out = [2.0 * piece for piece in pieces]  # log sigma's block; the mean's entries are replaced below
+        if mean_pieces:
+            mu, u, jt_u, weights = self._built()
+            jv = torch.autograd.grad(jt_u, u, mean_pieces, retain_graph=True)[0]
+            back = iter(torch.autograd.grad(mu, self._inputs, jv * weights, retain_graph=True))
+            out = [next(back) if slot is not None else piece for piece, slot in zip(out, self.slots, strict=True)]
+        return torch.cat([o.reshape(-1) for o in out])

@@ -37,7 +37,6 @@ import torch
 from tensordict import TensorDictBase
 
 from capo_rl.objectives.base import PolicyGradientLoss, detached_gaussian
-from capo_rl.objectives.functional import fisher_vector_product, mean_kl
 from capo_rl.optim import conjugate_gradient
 
 MIN_TRAJECTORIES = 2
@@ -74,10 +73,10 @@ def fisher_inverse(loss: PolicyGradientLoss, td: TensorDictBase, dist: torch.dis
                    mask: torch.Tensor, damping: float, cg_iters: int) -> Inverse:
     """``v -> (F + damping I)^-1 v`` at the batch's policy ``dist``, by ``cg_iters`` conjugate-gradient steps on
     Fisher-vector products (the solve TRPO, CPO and CAPO's Fisher metric make)."""
-    old, params = detached_gaussian(dist), loss.params_list
+    fisher = loss.fisher_product(td, mask, detached_gaussian(dist))
 
     def fvp(x: torch.Tensor) -> torch.Tensor:
-        return fisher_vector_product(lambda: mean_kl(old, loss.actor_network.get_dist(td), mask), params, x, damping)
+        return fisher(x) + damping * x
 
     return lambda v: conjugate_gradient(fvp, v, max_iter=cg_iters).x
 

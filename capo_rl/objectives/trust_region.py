@@ -40,7 +40,7 @@ from capo_rl.objectives.base import (
     detached_gaussian,
     positive_finite,
 )
-from capo_rl.objectives.functional import assign_flat_params, fisher_vector_product, flat_params, mean_kl
+from capo_rl.objectives.functional import assign_flat_params, flat_params, mean_kl
 from capo_rl.objectives.signal_fraction import cost_signal_terms
 from capo_rl.optim import conjugate_gradient
 from capo_rl.optim.cg import CGResult, MatVec
@@ -191,9 +191,10 @@ class TrustRegionLoss(PolicyGradientLoss):
             old_log_prob = self._log_prob(td)[0].detach()
         reward, cost = self._signals(td)
 
+        fisher = self.fisher_product(td, mask, old)
+
         def hvp(v: torch.Tensor) -> torch.Tensor:
-            return fisher_vector_product(lambda: mean_kl(old, self.actor_network.get_dist(td), mask), params, v,
-                                         self.damping)
+            return fisher(v) + self.damping * v
 
         signal = (cost_signal_terms(self, td, P, lambda v: natural_direction(hvp, v, self.cg_iters).x, cost_value)
                   if self.measure_cost_signal else None)  # before the critics' fit

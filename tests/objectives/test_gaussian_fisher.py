@@ -9,7 +9,10 @@ import torch
 from tensordict import TensorDict
 
 from capo_rl.modules import GaussianPolicy, RunningNorm
-from capo_rl.objectives.gaussian_fisher import MAX_GRAM_ROWS, ExactGaussianFisher
+from capo_rl.objectives import CPOLoss
+from capo_rl.objectives.base import detached_gaussian
+from capo_rl.objectives.functional import fisher_vector_product, mean_kl
+from capo_rl.objectives.gaussian_fisher import MAX_GRAM_ROWS, ExactGaussianFisher, GaussianFisherProduct
 
 
 def _policy(obs_dim, action_dim, normalizer=None, learn_std=True, image=False):
@@ -53,7 +56,7 @@ def _dense_fisher(policy, obs):
 
 @pytest.mark.parametrize("action_dim, learn_std, normalized, image", [(1, True, False, True), (3, True, True, False),
                                                                       (2, False, False, False)])
-def test_the_operator_is_the_dense_kl_hessian_and_its_solve_the_dense_inverse(action_dim, learn_std, normalized, image):
+def test_the_operator_and_the_product_are_the_dense_kl_hessian_and_the_solve_its_inverse(action_dim, learn_std, normalized, image):
     obs_dim, n, damping = 6, 9, 0.1
     norm = None
     if normalized:
@@ -71,6 +74,9 @@ def test_the_operator_is_the_dense_kl_hessian_and_its_solve_the_dense_inverse(ac
         torch.testing.assert_close(fisher.matvec(v), expected, rtol=1e-4, atol=1e-5)
         solved = np.linalg.solve(dense.numpy() + damping * np.eye(fisher.dim), v.double().numpy())
         torch.testing.assert_close(fisher.solve(v), torch.from_numpy(solved).float(), rtol=1e-3, atol=1e-4)
+        # conjugate gradient's product on larger batches (GaussianFisherProduct): the same Hessian, undamped
+        product = GaussianFisherProduct.of(policy, obs, params)
+        torch.testing.assert_close(product(v), (dense @ v.double()).float(), rtol=1e-4, atol=1e-5)
 
 
 def test_a_policy_outside_its_reach_is_left_to_conjugate_gradient():
@@ -215,3 +221,45 @@ def test_capo_fisher_with_set_point_rows_takes_the_dense_oracle_step(monkeypatch
 
 FISHER_DAMPING_TEST = 0.1
 """CAPOLoss's default damping (capo_rl.objectives.capo.FISHER_DAMPING, TRPO's), spelled out for the dense oracle."""
+
+
+# ---------------------------------------------------------------------------- the product for conjugate gradient
+def test_the_product_stays_at_the_parameters_it_was_built_at():
+    policy = _policy(6, 2)
+    params = [p for p in policy.parameters() if p.requires_grad]
+    obs = torch.randn(20, 6)
+    dense, _ = _dense_fisher(policy, obs)
+    product = GaussianFisherProduct.of(policy, obs, params)
+    with torch.no_grad():  # a line search moves the policy after the product was made, before its first use
+        for p in params:
+            p.add_(0.5)
+    v = torch.randn(product.dim)
+    torch.testing.assert_close(product(v), (dense @ v.double()).float(), rtol=1e-4, atol=1e-5)
+
+
+def test_the_loss_takes_the_product_for_a_gaussian_policy_and_the_double_backward_otherwise():
+    """On an ``[I, T]`` batch with padding, the loss's product agrees with the masked KL's double backward, and a
+    squashed policy (outside the product's reach) gets the double backward itself."""
+    torch.manual_seed(5)
+    for policy, fast in ((_policy(6, 2), True), (GaussianPolicy(6, 2, hidden=(4,), action_bounds=(-1.0, 1.0)), False)):
+        loss = CPOLoss(policy, cost_limit=1.0)
+        td = policy(TensorDict({"observation": torch.randn(3, 5, 6)}, batch_size=[3, 5]))
+        mask = torch.ones(3, 5, dtype=torch.bool)
+        mask[1, 3:] = False
+        td.set(("collector", "mask"), mask)
+        old = detached_gaussian(loss.actor_network.get_dist(td))
+        product = loss.fisher_product(td, mask, old)
+        assert isinstance(product, GaussianFisherProduct) is fast
+        v = torch.randn(sum(p.numel() for p in loss.params_list))
+        expected = fisher_vector_product(lambda: mean_kl(old, policy.get_dist(td), mask), loss.params_list, v)
+        torch.testing.assert_close(product(v), expected, rtol=1e-4, atol=1e-5)
+
+
+def test_a_foreign_parameter_leaves_the_product_to_the_double_backward():
+    policy = _policy(6, 2)
+    stranger = torch.nn.Parameter(torch.zeros(3))
+    params = [*policy.parameters(), stranger]
+    assert GaussianFisherProduct.of(policy, torch.randn(4, 6), params) is None
+    assert GaussianFisherProduct.of(policy, torch.randn(0, 6), list(policy.parameters())) is None
+    with pytest.raises(ValueError, match="neither the mean network's nor log_std"):
+        GaussianFisherProduct(policy.module[0].module.mean, policy.module[0].module.log_std, torch.randn(4, 6), params)
