@@ -155,7 +155,8 @@ class StackedCriticFit:
         """Write the parameters and Adam's state back (the state as ``torch.optim.Adam`` keeps it)."""
         for (p, view), (_, avg), (_, avg_sq) in zip(self._slots(self._theta), self._slots(self._avg),
                                                     self._slots(self._avg_sq), strict=True):
-            p.data.copy_(view)
+            with torch.no_grad():  # in place, as the optimizer's own step (a graph holding the old values sees it)
+                p.copy_(view)
             self.optimizer.state[p] = {"step": torch.tensor(step, dtype=torch.get_default_dtype()),
                                        "exp_avg": avg.clone(), "exp_avg_sq": avg_sq.clone()}
 

@@ -56,7 +56,8 @@ def _dense_fisher(policy, obs):
 
 @pytest.mark.parametrize("action_dim, learn_std, normalized, image", [(1, True, False, True), (3, True, True, False),
                                                                       (2, False, False, False)])
-def test_the_operator_and_the_product_are_the_dense_kl_hessian_and_the_solve_its_inverse(action_dim, learn_std, normalized, image):
+def test_the_operator_and_the_product_are_the_dense_kl_hessian_and_the_solve_its_inverse(action_dim, learn_std, normalized,
+                                                                                          image):
     obs_dim, n, damping = 6, 9, 0.1
     norm = None
     if normalized:
@@ -237,22 +238,23 @@ def test_the_product_stays_at_the_parameters_it_was_built_at():
     torch.testing.assert_close(product(v), (dense @ v.double()).float(), rtol=1e-4, atol=1e-5)
 
 
-def test_the_loss_takes_the_product_for_a_gaussian_policy_and_the_double_backward_otherwise():
+@pytest.mark.parametrize("squashed", [False, True])
+def test_the_loss_takes_the_product_for_a_gaussian_policy_and_the_double_backward_otherwise(squashed):
     """On an ``[I, T]`` batch with padding, the loss's product agrees with the masked KL's double backward, and a
     squashed policy (outside the product's reach) gets the double backward itself."""
     torch.manual_seed(5)
-    for policy, fast in ((_policy(6, 2), True), (GaussianPolicy(6, 2, hidden=(4,), action_bounds=(-1.0, 1.0)), False)):
-        loss = CPOLoss(policy, cost_limit=1.0)
-        td = policy(TensorDict({"observation": torch.randn(3, 5, 6)}, batch_size=[3, 5]))
-        mask = torch.ones(3, 5, dtype=torch.bool)
-        mask[1, 3:] = False
-        td.set(("collector", "mask"), mask)
-        old = detached_gaussian(loss.actor_network.get_dist(td))
-        product = loss.fisher_product(td, mask, old)
-        assert isinstance(product, GaussianFisherProduct) is fast
-        v = torch.randn(sum(p.numel() for p in loss.params_list))
-        expected = fisher_vector_product(lambda: mean_kl(old, policy.get_dist(td), mask), loss.params_list, v)
-        torch.testing.assert_close(product(v), expected, rtol=1e-4, atol=1e-5)
+    policy = GaussianPolicy(6, 2, hidden=(4,), action_bounds=(-1.0, 1.0)) if squashed else _policy(6, 2)
+    loss = CPOLoss(policy, cost_limit=1.0)
+    td = policy(TensorDict({"observation": torch.randn(3, 5, 6)}, batch_size=[3, 5]))
+    mask = torch.ones(3, 5, dtype=torch.bool)
+    mask[1, 3:] = False
+    td.set(("collector", "mask"), mask)
+    old = detached_gaussian(loss.actor_network.get_dist(td))
+    product = loss.fisher_product(td, mask, old)
+    assert isinstance(product, GaussianFisherProduct) is not squashed
+    v = torch.randn(sum(p.numel() for p in loss.params_list))
+    expected = fisher_vector_product(lambda: mean_kl(old, policy.get_dist(td), mask), loss.params_list, v)
+    torch.testing.assert_close(product(v), expected, rtol=1e-4, atol=1e-5)
 
 
 def test_a_foreign_parameter_leaves_the_product_to_the_double_backward():
