@@ -14,8 +14,9 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -216,6 +217,7 @@ class PolicyGradientLoss(LossModule):
         self.measure_cost_signal = False
         """Whether CPO's and CAPO's :meth:`step` report the split-half terms of their cost rows (the trainer's
         ``cost_signal_window`` sets it)."""
+        self._advantage_memo: dict[tuple[int, int | None], tuple[TensorDictBase, Any]] | None = None
         self.value_epochs, self.value_minibatch = value_epochs, value_minibatch
         self.standardize_advantages = bool(standardize_advantages)
         self.scale_cost_advantages = bool(scale_cost_advantages)
@@ -491,14 +493,33 @@ class PolicyGradientLoss(LossModule):
     def _advantages(self, td: TensorDictBase, mask: torch.Tensor,
                     which: int | None) -> tuple[torch.Tensor, torch.Tensor]:
         """The advantages and value targets of the reward (``which=None``) or cost ``which``, both ``[I, T]``
-        (zero on padding), by torchrl's estimator with the current critic (no gradient)."""
+        (zero on padding), by torchrl's estimator with the current critic (no gradient); inside
+        :meth:`one_estimate_per_batch`, once per batch and signal."""
+        memo = self._advantage_memo
+        if memo is not None and (hit := memo.get((id(td), which))) is not None and hit[0] is td:
+            return hit[1]
         kind = "reward" if which is None else "cost"
         estimator = self._value_estimator if which is None else self._cost_value_estimator
         with torch.no_grad():
             out = estimator(self._estimator_input(td, mask, kind))
         advantage, target = (out.get(key).reshape(*td.batch_size, -1)[..., 0 if which is None else which] * mask
                              for key in ADVANTAGE_KEYS[kind])
+        if memo is not None:  # the batch is held with its result, so that its id is not reused while the memo lives
+            memo[(id(td), which)] = (td, (advantage, target))
         return advantage, target
+
+    @contextlib.contextmanager
+    def one_estimate_per_batch(self) -> Iterator[None]:
+        """Within: the critics' advantages and value targets of each batch and signal are computed once and shared
+        (the gradients, the line search's weights and the critics' targets read the same ones), until
+        :meth:`fit_values` changes the critics. A CPO update on a 10000-step batch computed them six times, 22 ms
+        each (2026-12-25, one thread); the numbers are the same."""
+        outer = self._advantage_memo
+        self._advantage_memo = {} if outer is None else outer
+        try:
+            yield
+        finally:
+            self._advantage_memo = outer
 
     def fit_values(self, td: TensorDictBase) -> TensorDictBase:
         """Fit the critics to the batch's value targets (computed once with the current critics).
@@ -516,6 +537,8 @@ class PolicyGradientLoss(LossModule):
         _, cost = self._signals(td)
         which_all = [None, *range(cost.shape[0])]
         targets = [self._advantages(td, mask, w)[1] for w in which_all]
+        if self._advantage_memo is not None:  # the fit below changes the critics
+            self._advantage_memo.clear()
         idx = mask.reshape(-1).nonzero().squeeze(-1)
         flat = td.reshape(-1)[idx]  # the valid steps, one batch dimension
         targets = [t.reshape(-1)[idx] for t in targets]

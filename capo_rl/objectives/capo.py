@@ -516,11 +516,12 @@ class CAPOLoss(PolicyGradientLoss):
         tensordict = self.trajectories(tensordict)
         params = self.params_list
         theta_n = flat_params(params)
-        g, P, J_C, dist, mask = self._gradients(tensordict, cost_value)
-        signal = (cost_signal_terms(self, tensordict, P, fisher_inverse(self, tensordict, dist, mask, self.damping,
-                                                                        FISHER_CG_ITERS), cost_value)
-                  if self.measure_cost_signal else {})
-        fitted = self.fit_values(tensordict)  # after the gradients, which use the old critics
+        with self.one_estimate_per_batch():
+            g, P, J_C, dist, mask = self._gradients(tensordict, cost_value)
+            signal = (cost_signal_terms(self, tensordict, P, fisher_inverse(self, tensordict, dist, mask, self.damping,
+                                                                            FISHER_CG_ITERS), cost_value)
+                      if self.measure_cost_signal else {})
+            fitted = self.fit_values(tensordict)  # after the gradients, which use the old critics
         P = self._scaled_cost_rows(P)
         limits = self.cost_limit.to(g)
         if P.shape[0] != limits.numel():

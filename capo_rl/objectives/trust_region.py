@@ -184,6 +184,11 @@ class TrustRegionLoss(PolicyGradientLoss):
 
     def _prepare(self, td: TensorDictBase, cost_value: torch.Tensor | Sequence[float] | None = None) -> _TrustRegionBatch:
         """Gradients, the detached old policy and log-probs, the Psi weights and ``v -> H v`` at ``theta_old``."""
+        with self.one_estimate_per_batch():  # the gradients' weights, the line search's and the critics' targets
+            return self._prepare_batch(td, cost_value)
+
+    def _prepare_batch(self, td: TensorDictBase,
+                       cost_value: torch.Tensor | Sequence[float] | None = None) -> _TrustRegionBatch:
         params = self.params_list
         g, P, J_C, dist, mask = self._gradients(td, cost_value)
         old = detached_gaussian(dist)

@@ -4,6 +4,8 @@ multi-step press CMDP."""
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
 import torch
@@ -195,3 +197,36 @@ def test_capo_with_gae_reaches_the_constrained_optimum(seed):
     tail = np.array(history[-10:])
     assert abs(tail.mean() - LIMIT) <= 0.05 * LIMIT, history[-10:]
     assert tail.max() <= 1.05 * LIMIT
+
+
+def _one_update(algo: str, shared: bool, monkeypatch) -> tuple[list[str], torch.Tensor]:
+    """The estimates an update of ``algo`` makes (their kinds, in order) and the parameters after it."""
+    from capo_rl.objectives import CPOLoss
+    from capo_rl.objectives.base import PolicyGradientLoss
+
+    torch.manual_seed(3)
+    policy = GaussianPolicy(obs_dim=1, action_dim=1, hidden=(4,), init_mean=0.5, init_std=SIGMA, learn_std=True)
+    kind = CPOLoss if algo == "cpo" else CAPOLoss
+    loss = kind(policy, cost_limit=EPISODE_LIMIT, gamma=1.0, estimator="gae", value_network=critic("state_value"),
+                cost_value_network=critic("state_cost_value"))
+    td = episodes_with_flags(policy, 32)
+    calls: list[str] = []
+    estimate = PolicyGradientLoss._estimator_input
+    monkeypatch.setattr(PolicyGradientLoss, "_estimator_input",
+                        lambda self, *a, **k: calls.append(a[-1]) or estimate(self, *a, **k))
+    if not shared:
+        monkeypatch.setattr(PolicyGradientLoss, "one_estimate_per_batch", lambda self: contextlib.nullcontext())
+    loss.step(td)
+    monkeypatch.undo()
+    return calls, torch.cat([p.detach().reshape(-1) for p in loss.parameters()])
+
+
+@pytest.mark.parametrize("algo", ["cpo", "capo"])
+def test_an_update_estimates_each_signal_once_and_takes_the_same_step(algo, monkeypatch):
+    """Inside ``one_estimate_per_batch`` the gradients, the line search and the critics' targets share one estimate
+    per signal: CPO's update made six and CAPO's four; the parameters after the update are the same bit for bit."""
+    shared_calls, shared_params = _one_update(algo, True, monkeypatch)
+    plain_calls, plain_params = _one_update(algo, False, monkeypatch)
+    assert sorted(shared_calls) == ["cost", "reward"]
+    assert len(plain_calls) == (6 if algo == "cpo" else 4)
+    assert torch.equal(shared_params, plain_params)
