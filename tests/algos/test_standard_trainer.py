@@ -680,3 +680,21 @@ def test_capo_trains_on_every_velocity_task(name, tmp_path):
                      preset="standard")
     summary = train(cfg)
     assert summary["stopped"] is None and summary["total_frames"] == 1000
+
+
+@pytest.mark.parametrize("overrides, expected", [
+    ([], 10),                                           # ten 1000-step episodes a batch, one per env
+    (["steps_per_iteration=2000"], 2),
+    (["steps_per_iteration=3000"], 3),
+    (["steps_per_iteration=2000", "max_episode_steps=500"], 4),
+    (["steps_per_iteration=500", "max_episode_steps=1000"], 1),   # no share holds an episode: the trainer says so
+    (["num_envs=4"], 4),                                # the user's count wins
+    (["vector_envs=false"], 1),                         # torchrl's SerialEnv: one env unless asked
+    (["parallel_envs=true"], 1),
+])
+def test_the_standard_preset_steps_as_many_envs_as_its_batch_holds_episodes(overrides, expected):
+    cfg = config_for("cpo", "capo_rl/SafetyHopperVelocity-v1", overrides, preset="standard")
+    assert cfg.num_envs == expected
+    paper = config_for("cpo", "capo_rl/SafetyHopperVelocity-v1", ["steps_per_iteration=10000", "estimator=gae"])
+    assert paper.num_envs == 1  # the paper preset keeps one env
+    assert config_for("cpo", "capo_rl/SafetyHopperVelocity-v1", preset="standard", num_envs=2).num_envs == 2
