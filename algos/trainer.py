@@ -514,6 +514,17 @@ def is_feasible(stats: dict[str, float], cfg: TrainConfig) -> bool | None:
     return None if measured is None else within_limits(measured, cfg)
 
 
+def run_env_seed(seed: int, num_envs: int) -> int:
+    """The seed of a run's first env, ``seed * num_envs``; env ``i`` gets ``seed * num_envs + i``. Runs of seeds
+    ``s`` and ``s + 1`` then use disjoint env seeds (with ``seed + i``, seeds 0-3 of ten envs shared seven of their
+    ten envs' streams); one env keeps the run's seed.
+
+    >>> run_env_seed(3, 1), run_env_seed(1, 10), run_env_seed(2, 10)
+    (3, 10, 20)
+    """
+    return seed * num_envs
+
+
 def iteration_seed(seed: int, iteration: int, trajectories: int) -> int:
     """The env seed of iteration ``n``'s batch, ``seed + n * I``: an env that seeds its ``k``-th episode
     with ``seed + k`` (the ultrasound env does) sees each episode seed once, and a resumed run
@@ -710,8 +721,10 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
 
     steps_mode = cfg.steps_per_iteration is not None
     # a resumed fixed-size-batch run whose env states were not saved (torchrl collector, an env VectorCollector cannot
-    # snapshot) restarts its envs on a fresh seed
-    env_seed = cfg.seed if done == 0 or not steps_mode else iteration_seed(cfg.seed, done, cfg.num_envs)
+    # snapshot) restarts its envs on a fresh seed; env i of N starts from first_env_seed + i, so that runs of
+    # different seeds never share an env's seed
+    first_env_seed = run_env_seed(cfg.seed, cfg.num_envs)
+    env_seed = first_env_seed if done == 0 or not steps_mode else iteration_seed(first_env_seed, done, cfg.num_envs)
     # fixed-size batches from a Gymnasium id: the envs stepped together in this process; else torchrl's collector
     vectorized = steps_mode and cfg.vector_envs and not cfg.parallel_envs and import_callable(cfg.env) is None
     if vectorized:

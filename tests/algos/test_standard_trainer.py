@@ -698,3 +698,21 @@ def test_the_standard_preset_steps_as_many_envs_as_its_batch_holds_episodes(over
     paper = config_for("cpo", "capo_rl/SafetyHopperVelocity-v1", ["steps_per_iteration=10000", "estimator=gae"])
     assert paper.num_envs == 1  # the paper preset keeps one env
     assert config_for("cpo", "capo_rl/SafetyHopperVelocity-v1", preset="standard", num_envs=2).num_envs == 2
+
+
+def test_runs_of_different_seeds_share_no_env_seed(tmp_path, monkeypatch):
+    """Env i of a run of seed s with N envs starts from s * N + i: the env seeds of seeds 0-3 are disjoint."""
+    seen: dict[int, list[int]] = {}
+    original = trainer.VectorCollector.__init__
+
+    def recording(self, envs, policy, frames_per_batch, cost_keys=("cost",), seed=None, postproc=None):
+        original(self, envs, policy, frames_per_batch, cost_keys, seed=seed, postproc=postproc)
+        seen[run_seed] = [self._env_seed(i) for i in range(self.num_envs)]
+
+    monkeypatch.setattr(trainer.VectorCollector, "__init__", recording)
+    for run_seed in range(4):
+        cfg = config_for("cpo", "capo_rl/PendulumCost-v0", ["steps_per_iteration=800", "num_envs=4", "iterations=1",
+                                                            f"seed={run_seed}", f"out={tmp_path / str(run_seed)}"],
+                         preset="standard")
+        train(cfg)
+    assert seen == {s: [4 * s + i for i in range(4)] for s in range(4)}
