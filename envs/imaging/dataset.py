@@ -158,8 +158,7 @@ def _frames_for(phantom: Phantom, bmode: BModeSimulator, deep_stiffness: float, 
         in_view = b.sp_pixel is not None and phantom.process_level(centre_y) is not None
         coupling = 0.0
         if in_view:
-            col = int(np.clip(round(b.sp_pixel[1]), 0, W - 1))
-            coupling = float(b.transmission[col] ** 2)
+            coupling = b.tip_coupling  # already round-trip (BModeImage.transmission)
             out["pixel"][i] = b.sp_pixel
             out["visibility"][i] = visibility(b, scorer)
         present = coupling >= COUPLED_THRESHOLD

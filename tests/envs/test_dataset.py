@@ -43,6 +43,29 @@ def test_generation_is_deterministic_and_labels_are_consistent(data):
     assert gaps.any() and not present[gaps].any() and not data["visible"][gaps].any()
 
 
+def test_the_coupling_label_is_the_round_trip_transmission_the_image_was_formed_with(monkeypatch):
+    """``BModeImage.transmission`` is already round-trip (the one-way value squared): the label takes it as it is.
+    Every frame is re-formed with a round-trip coupling of 0.6 on every scanline (one-way 0.77): a tip in view is
+    then coupled (>= 0.5, -6 dB); squaring it again (0.36) would label it absent, as the data set did before."""
+    import dataclasses
+
+    from capo_rl.envs.imaging import dataset
+
+    real = dataset.render_frame
+
+    def at_coupling(*args, **kwargs):
+        b, centre = real(*args, **kwargs)
+        return dataclasses.replace(b, transmission=np.full_like(b.transmission, 0.6)), centre
+
+    monkeypatch.setattr(dataset, "render_frame", at_coupling)
+    frames = generate([PHANTOM], DatasetConfig(frames_per_phantom=20, image_shape=(64, 64)), seed=3)
+    in_view = frames["in_view"]
+    assert in_view.sum() >= 5
+    np.testing.assert_allclose(frames["coupling"][in_view], 0.6, rtol=1e-6)
+    assert np.all(frames["coupling"][~in_view] == 0)
+    np.testing.assert_array_equal(frames["present"], in_view)
+
+
 def test_visibility_is_a_bounded_physical_grade_and_negatives_of_each_kind_are_drawn(data):
     vis, in_view, visible = data["visibility"], data["in_view"], data["visible"]
     assert np.all((vis >= 0) & (vis <= 1)) and np.all(vis[~in_view] == 0)
