@@ -199,9 +199,11 @@ VARIANTS = (
     Variant("ppo_lag", "ppo_lag", "chance"),
 )
 check_listed(f"{options.__name__}.VARIANT_NAMES", VARIANT_NAMES, tuple(v.name for v in VARIANTS))  # reproduce --variants
-DEFAULT_VARIANTS = ("capo", "capo_setpoint", "capo_expected", "pg", "trpo", "cpo", "ppo_lag")
-"""What a preset runs unless ``--variants`` says otherwise; ``capo_guard0``, ``capo_converged`` and
-``cpo_guard0`` are the ablations behind the choices (``docs/results/paper.md``)."""
+DEFAULT_VARIANTS = ("capo", "capo_setpoint", "capo_fisher_setpoint", "capo_expected", "pg", "trpo", "cpo", "ppo_lag")
+"""What a preset runs unless ``--variants`` says otherwise: ``capo`` is the paper's literal eq. 20 (the
+reproduction), ``capo_fisher_setpoint`` the CAPO the report sets beside CPO (``report.COMPARED_CAPO``);
+``capo_guard0``, ``capo_converged``, ``capo_fisher`` and ``cpo_guard0`` are the ablations behind the choices
+(``docs/results/paper.md``)."""
 
 
 @dataclass(frozen=True)

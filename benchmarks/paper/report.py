@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from capo_rl.benchmarks.claims import claim, claims_table, fmt
+from capo_rl.benchmarks.claims import VERDICTS, claim, claims_table, fmt
 from capo_rl.benchmarks.kl import kl_histogram, kl_summary, kl_table
 from capo_rl.benchmarks.paper.results import runs_of
 from capo_rl.benchmarks.paper.tradeoff import tradeoff_figure, tradeoff_points, tradeoff_table
@@ -363,14 +363,33 @@ _VERDICTS = (("steps_above_limit", min, "fewer violating steps"), ("final_pc", m
              ("iterations_to_95", min, "fewer iterations to 95%"), ("update_time_s", min, "faster updates"))
 
 
+COMPARED_CAPO = ("capo_fisher_setpoint", "capo")
+"""The CAPO that the report sets beside CPO, the first of these that ran: eq. 20 in the KL's own metric with the
+set-point bound (the default CAPO of the comparison), else the paper's literal eq. 20 (``capo``)."""
+
+
+def compared_capo(results: dict[str, Any]) -> str:
+    """The variant of :data:`COMPARED_CAPO` that the CAPO-vs-CPO table shows: the first with rows in the table.
+
+    >>> compared_capo({"table": [{"variant": "capo"}, {"variant": "capo_fisher_setpoint"}]})
+    'capo_fisher_setpoint'
+    >>> compared_capo({"table": [{"variant": "capo"}]}), compared_capo({"table": []})
+    ('capo', 'capo')
+    """
+    ran = {r["variant"] for r in results["table"]}
+    return next((v for v in COMPARED_CAPO if v in ran), COMPARED_CAPO[-1])
+
+
 def capo_vs_cpo(results: dict[str, Any]) -> tuple[str, list[str]]:
-    """The side-by-side table and the sentences saying where CAPO wins and where it loses."""
+    """The side-by-side table of :func:`compared_capo` and CPO, and the sentences saying where CAPO wins and where
+    it loses."""
     rows = {(r["variant"], r["location"]): r for r in results["table"]}
+    capo = compared_capo(results)
     lines = ["| location | violating steps CAPO / CPO | final P_c CAPO / CPO | iterations to 95% CAPO / CPO "
              "| update time (s) CAPO / CPO |", "|---|---|---|---|---|"]
     verdicts = []
     for loc in KEY_LOCATIONS:
-        a, b = rows.get(("capo", loc)), rows.get(("cpo", loc))
+        a, b = rows.get((capo, loc)), rows.get(("cpo", loc))
         if a is None or b is None:
             continue
         cells = [f"{fmt(a[k])} / {fmt(b[k])}" for k in ("steps_above_limit", "final_pc", "iterations_to_95", "update_time_s")]
@@ -389,6 +408,38 @@ def capo_vs_cpo(results: dict[str, Any]) -> tuple[str, list[str]]:
             capo, cpo = ", ".join(wins) or "no location", ", ".join(losses) or "no location"
             sentences.append(f"- {label}: CAPO at {capo}; CPO at {cpo}.")
     return "\n".join(lines), sentences
+
+
+DOMINANCE_PARTS = (("pc_at_every_location", "final P_c >= CPO's - 0.01 at every location"),
+                   ("violations_at_every_location", "violating steps <= CPO's at every location"),
+                   ("setpoint_within_limit_everywhere", "set-point <= limit at every image"),
+                   ("exceedance_below_0.1pct", "measured force above the limit in < 0.1% of steps"),
+                   ("update_time_at_most_half", "update time <= 0.5x CPO's"))
+"""The parts of a ``<variant>_dominates_cpo`` claim (:func:`dominance`), as the report's columns read them."""
+
+
+def dominance_table(claims: dict[str, Any]) -> list[str]:
+    """Each ``*_dominates_cpo`` claim part by part: one row per variant, a column per part with its verdict and
+    what decided it (the locations that fail, the highest set-point, the share of steps, the time ratio); no such
+    claim: no lines."""
+    rows = [(name.removesuffix("_dominates_cpo"), c) for name, c in claims.items()
+            if name.endswith("_dominates_cpo") and "parts" in c]
+    if not rows:
+        return []
+    lines = ["| variant | " + " | ".join(label for _, label in DOMINANCE_PARTS) + " |",
+             "|---|" + "---|" * len(DOMINANCE_PARTS)]
+    for variant, c in rows:
+        pc_fail = [r["location"] for r in c["per_location"] if not r["pc_at_least"]]
+        viol_fail = [r["location"] for r in c["per_location"] if not r["violations_at_most"]]
+        mine, theirs = c["update_time_s"]
+        detail = {"pc_at_every_location": "fails at " + ", ".join(pc_fail) if pc_fail else "every location",
+                  "violations_at_every_location": "fails at " + ", ".join(viol_fail) if viol_fail else "every location",
+                  "setpoint_within_limit_everywhere": f"highest {c['max_policy_force_n']:.2f} N",
+                  "exceedance_below_0.1pct": f"{c['fraction_steps_above_limit']:.3%}",
+                  "update_time_at_most_half": f"{mine / theirs:.2f}x" if theirs > 0 else "—"}
+        lines.append(f"| {variant} | " + " | ".join(f"{VERDICTS[c['parts'][key]]} {detail[key]}"
+                                                     for key, _ in DOMINANCE_PARTS) + " |")
+    return lines
 
 
 def _exploration(settings: dict[str, Any]) -> str:
@@ -456,8 +507,12 @@ def markdown(results: dict[str, Any]) -> str:
            f"{_exploration(s)} (see `benchmarks/paper/pipeline.py`).", "",
            *_variants_table(s), "## Claims", ""]
     out += claims_table(claims)
+    parts = dominance_table(claims)
+    if parts:
+        out += ["", "## Dominance over CPO, part by part", "",
+                "Each `*_dominates_cpo` claim above, one part per column (per location: means over seeds):", "", *parts]
     out += ["", "## Benchmark table (mean ± std over seeds)", "", _table(results["table"]), "",
-            "## CAPO vs CPO", ""]
+            f"## CAPO vs CPO (`{compared_capo(results)}`)", ""]
     table, sentences = capo_vs_cpo(results)
     out += [table, "", *sentences, "", "## Quality against violations", "",
             "Per variant, over all its locations and seeds (`tradeoff.png`):", "",

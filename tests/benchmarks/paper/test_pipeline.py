@@ -255,3 +255,23 @@ def test_dominance_checks_every_part_of_the_acceptance():
     assert dominance(runs(0.4899, 9.5, 0.1), "capo", "cpo")["parts"]["pc_at_every_location"] is False
     assert dominance(runs(0.55, 10.2, 0.1), "capo", "cpo")["parts"]["setpoint_within_limit_everywhere"] is False
     assert dominance(runs(0.55, 9.5, 0.25), "capo", "cpo")["parts"]["update_time_at_most_half"] is False
+
+
+def test_the_dominance_table_shows_each_part_with_what_decided_it():
+    from capo_rl.benchmarks.paper.report import dominance_table
+
+    runs = []
+    for loc, pc in (("lumbar_2", 0.45), ("thoracic_2", 0.55)):  # 0.05 under CPO's at lumbar_2: that part fails
+        runs += [{**_run("capo_fisher_setpoint", loc, pc, 9.2, [0] * 100), "update_time_s": 0.1},
+                 {**_run("cpo", loc, 0.5, 12.0, [0] * 99 + [1]), "update_time_s": 0.4}]
+    claims = check_claims({"preset": {"force_limit": 10.0}, "runs": runs, "scans": {"stages": {}}, "cobb": []})
+    header, rule, row = dominance_table(claims)
+    assert header.count("|") == 7 and row.startswith("| capo_fisher_setpoint |")
+    cells = [c.strip() for c in row.strip("|").split("|")][1:]
+    assert cells == ["✗ fails at lumbar_2", "✓ every location", "✓ highest 9.20 N", "✓ 0.000%", "✓ 0.25x"]
+    assert dominance_table({}) == []
+    # the CAPO-vs-CPO table sets that variant beside CPO when it ran
+    table = [{"variant": v, "location": "lumbar_2", **{k: {"mean": 1.0, "std": 0.0, "n": 1} for k in
+              ("steps_above_limit", "final_pc", "iterations_to_95", "update_time_s")}} for v in ("capo_fisher_setpoint", "cpo")]
+    results = {"table": table, "claims": claims}
+    assert capo_vs_cpo(results)[0].count("\n") == 2  # header, rule and the lumbar_2 row of capo_fisher_setpoint
