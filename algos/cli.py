@@ -96,6 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
     detector.add_argument("--frames-per-phantom", type=int, default=None)
     detector.add_argument("--train-phantoms", default=None, help="phantom seeds, e.g. 0-5")
     detector.add_argument("--val-phantoms", default=None, help="held-out phantom seeds, e.g. 100,101")
+    detector.add_argument("--lr", type=float, default=None, help="peak learning rate (default 2e-3)")
+    detector.add_argument("--init-from", default=None, metavar="CHECKPOINT",
+                          help="start from this detector's weights (fine-tuning after a change of the world)")
     for register in plugin_commands():
         register(commands)
     return parser
@@ -110,7 +113,7 @@ def _train_detector(args: argparse.Namespace) -> int:
     from capo_rl.envs.imaging.dataset import parse_seeds
 
     fields = {"size": args.size, "seed": args.seed}
-    for name in ("epochs", "frames_per_phantom"):
+    for name in ("epochs", "frames_per_phantom", "lr", "init_from"):
         if getattr(args, name) is not None:
             fields[name] = getattr(args, name)
     try:
@@ -119,7 +122,7 @@ def _train_detector(args: argparse.Namespace) -> int:
                 fields[name] = tuple(parse_seeds(getattr(args, name)))
         trainer.check_writable(args.out)
         summary = train_detector(DetectorTrainConfig(**fields), args.out)
-    except (ValueError, FileExistsError) as err:
+    except (ValueError, FileExistsError, FileNotFoundError) as err:
         print(f"capo-rl: error: {err}", file=sys.stderr)
         return EXIT_USAGE
     print(json.dumps(summary["best"]))

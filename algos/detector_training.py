@@ -39,6 +39,7 @@ from capo_rl.envs.imaging.detector import (
     DETECTOR_SIZES,
     gaussian_heatmap_targets,
     heatmap_loss,
+    load_detector,
     make_detector,
     predict,
     quality_focal_loss,
@@ -70,6 +71,10 @@ class DetectorTrainConfig:
     clearly a process shows and is ~0 with none in view; ``"coupling"``: peaks as high as the round-trip
     coupling (the detector shipped before, whose ``P_c`` tracked coupling, not visibility); ``"binary"``:
     peaks of 1 on coupled processes only, CenterNet's focal loss (confidence = detectable or not)."""
+    init_from: str | None = None
+    """A detector checkpoint (``save_checkpoint``'s format, e.g. the shipped ``SHIPPED_DETECTOR``) whose weights the
+    run starts from instead of fresh ones: fine-tuning a detector on the frames of a changed world. Its size must be
+    ``size``; ``lr`` and ``epochs`` are then the fine-tuning's (smaller than a fresh run's)."""
 
     def __post_init__(self):
         if self.targets not in TARGETS:
@@ -79,6 +84,8 @@ class DetectorTrainConfig:
         if set(self.train_phantoms) & set(self.val_phantoms):
             raise ValueError(f"train_phantoms {self.train_phantoms} and val_phantoms {self.val_phantoms} overlap: "
                              "validation must use unseen phantom variants")
+        if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"lr={self.lr!r} must be a positive finite number")
         for name in ("frames_per_phantom", "epochs", "batch_size"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"{name}={getattr(self, name)!r} must be a positive integer")
@@ -141,6 +148,24 @@ def _batches(n: int, batch_size: int, rng: np.random.Generator):
         yield order[i:i + batch_size]
 
 
+def initial_detector(cfg: DetectorTrainConfig) -> torch.nn.Module:
+    """The network a run starts from: fresh weights of ``cfg.size``, or ``cfg.init_from``'s (in training mode).
+
+    Raises ``FileNotFoundError``/``ValueError`` (``load_detector``'s) for a missing or bad checkpoint, and
+    ``ValueError`` when its size is not ``cfg.size``.
+
+    >>> initial_detector(DetectorTrainConfig(size="small")).training
+    True
+    """
+    if cfg.init_from is None:
+        return make_detector(cfg.size)
+    model, _ = load_detector(cfg.init_from)
+    if model.size_args != make_detector(cfg.size).size_args:
+        raise ValueError(f"init_from={cfg.init_from!r} is a detector of size_args {model.size_args}, not of "
+                         f"size={cfg.size!r} ({make_detector(cfg.size).size_args})")
+    return model.train()
+
+
 def train_detector(cfg: DetectorTrainConfig, out: Path, progress: bool = True) -> dict:
     """Render the data, train, validate every epoch, write checkpoints and metrics into ``out``."""
     from tqdm import tqdm
@@ -148,12 +173,12 @@ def train_detector(cfg: DetectorTrainConfig, out: Path, progress: bool = True) -
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"--out {out} is not empty; choose a new directory (nothing is overwritten)")
+    model = initial_detector(cfg)  # before the folder: a bad checkpoint leaves nothing behind
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     data_cfg = DatasetConfig(frames_per_phantom=cfg.frames_per_phantom)
     train = generate(cfg.train_phantoms, data_cfg, seed=cfg.seed, progress=progress)
     val = generate(cfg.val_phantoms, data_cfg, seed=cfg.seed + 1, progress=progress)
-    model = make_detector(cfg.size)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps = cfg.epochs * math.ceil(len(train["images"]) / cfg.batch_size)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=cfg.lr, total_steps=steps, pct_start=0.15)
@@ -206,4 +231,4 @@ def train_detector(cfg: DetectorTrainConfig, out: Path, progress: bool = True) -
     return summary
 
 
-__all__ = ["DetectorTrainConfig", "auroc", "evaluate", "pixel_pitch_mm", "train_detector"]
+__all__ = ["DetectorTrainConfig", "auroc", "evaluate", "initial_detector", "pixel_pitch_mm", "train_detector"]

@@ -163,3 +163,29 @@ def test_cli_train_detector_refuses_bad_input(tmp_path, capsys):
     assert (tmp_path / "keep.txt").read_text() == "results"  # nothing overwritten
     assert main(["train-detector", "--out", str(tmp_path / "new"), "--train-phantoms", "x"]) == EXIT_USAGE
     assert "phantom seeds 'x'" in capsys.readouterr().err
+    missing = str(tmp_path / "none.pt")
+    assert main(["train-detector", "--out", str(tmp_path / "new"), "--init-from", missing]) == EXIT_USAGE
+    assert f"detector checkpoint {missing!r} does not exist" in capsys.readouterr().err
+    assert main(["train-detector", "--out", str(tmp_path / "new"), "--lr", "0"]) == EXIT_USAGE
+    assert "lr=0.0 must be a positive finite number" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()  # no folder for a run that never started
+
+
+def test_fine_tuning_starts_from_the_checkpoints_weights_and_refuses_another_size(tmp_path):
+    import torch
+
+    from capo_rl.algos.detector_training import initial_detector, train_detector
+    from capo_rl.envs.imaging.detector import load_detector, make_detector, save_checkpoint
+
+    shipped, _ = load_detector(SHIPPED_DETECTOR)
+    start = initial_detector(DetectorTrainConfig(init_from=str(SHIPPED_DETECTOR)))
+    assert start.training
+    for (name, a), (_, b) in zip(shipped.state_dict().items(), start.state_dict().items(), strict=True):
+        assert torch.equal(a, b), name
+    fresh = make_detector("small").state_dict()
+    assert any(not torch.equal(fresh[k], v) for k, v in start.state_dict().items() if v.is_floating_point())
+    paper = tmp_path / "paper.pt"
+    save_checkpoint(paper, make_detector("paper"), {})
+    with pytest.raises(ValueError, match="not of size='small'"):
+        train_detector(DetectorTrainConfig(init_from=str(paper)), tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()
