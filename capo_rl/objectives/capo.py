@@ -550,7 +550,9 @@ class CAPOLoss(PolicyGradientLoss):
             P, phi = vectors[1:], torch.cat([phi, bound_phi.to(g)])  # P: a view of V = [g; P], no copy
         old = detached_gaussian(dist)
 
-        fisher = self.fisher_product(tensordict, mask, old)
+        # Fisher-vector products: not needed where the exact Fisher solves eq. 20 (unless a recovery is scaled by them)
+        fisher = (None if self.metric == "fisher" and exact is not None and self.recovery != "scale"
+                  else self.fisher_product(tensordict, mask, old))
 
         basis = span = None
         quadratic = getattr(fisher, "quadratic_form", None)  # v^T F v by one forward-mode pass, where the product has it
@@ -593,13 +595,13 @@ class CAPOLoss(PolicyGradientLoss):
             if math.isfinite(dFd) and 0.5 * dFd > self.delta:
                 step = step * math.sqrt(2.0 * self.delta / dFd)
                 message = f"{message}; recovery step scaled into the KL bound (1/2 D^T F D was {0.5 * dFd:.3g})"
-        backtracks, kl = 0, None
+        backtracks, kl, after = 0, None, None
         if usable:
             allowed = None
             if self.action_bound is not None:  # the bound's ceiling at every valid step: its limit, or no worse
                 # phi's bound rows are the batch's highest quantiles minus the limit: no second pass for the max
                 allowed = self.action_bound.limit + max(0.0, float(phi[m:].max()))
-            step, backtracks, kl = self._within_kl(theta_n, step, old, tensordict, mask, allowed)
+            step, backtracks, kl, after = self._within_kl(theta_n, step, old, tensordict, mask, allowed)
             kept = "the measured KL <= delta" + ("" if allowed is None else
                                                  f" and every batch step's action quantile <= {allowed:.4g}")
             if step is None:
@@ -612,7 +614,8 @@ class CAPOLoss(PolicyGradientLoss):
         predicted = J_C.float() + (P[:m].to(step) @ step).float() if usable else J_C.float()  # J_C + p_i^T D
         return self._report(eta=eta, gFg=gFg, phi=phi, m=m, J_C=J_C, status=res.status.name, message=message,
                             step=step if usable else None, old=old, td=tensordict, mask=mask,
-                            lam=res.lam, recovery=recovery, backtracks=backtracks, kl=kl, fitted=fitted, signal=signal,
+                            lam=res.lam, recovery=recovery, backtracks=backtracks, kl=kl, quantile_after=after,
+                            fitted=fitted, signal=signal,
                             predicted=predicted, eta_step=eta_taken if usable else 0.0)
 
     def _recovery_solver(self) -> InteriorPointSolver:
@@ -624,7 +627,7 @@ class CAPOLoss(PolicyGradientLoss):
 
     @staticmethod
     def _kl_model(qp: ReducedQP, span: FisherSpan | None, basis: torch.Tensor | None,
-                  fisher: Callable[[torch.Tensor], torch.Tensor]) -> Callable[[torch.Tensor], float]:
+                  fisher: Callable[[torch.Tensor], torch.Tensor] | None) -> Callable[[torch.Tensor], float]:
         """``y -> 1/2 D^T F D`` of the step ``D = qp.lift(y)``: ``1/2 ||y||^2`` in the Fisher metric's coordinates (with
         its damping), else ``1/2 y^T (Q^T F Q) y`` from one Fisher-vector product per coordinate, made on first use."""
         if span is not None or basis is not None:
@@ -642,7 +645,8 @@ class CAPOLoss(PolicyGradientLoss):
         return model
 
     def _within_kl(self, theta_n: torch.Tensor, step: torch.Tensor, old, td: TensorDictBase,
-                   mask, bound_allowed: float | None = None) -> tuple[torch.Tensor | None, int, torch.Tensor | None]:
+                   mask, bound_allowed: float | None = None
+                   ) -> tuple[torch.Tensor | None, int, torch.Tensor | None, torch.Tensor | None]:
         """The trust-region safeguard: take ``theta_n + step`` if its *measured* mean KL from the batch's
         policy is at most ``delta``, else shrink the step by :data:`KL_BACKTRACK`, at most
         :data:`KL_BACKTRACK_STEPS` times. Eq. 17 sets ``eta`` from the quadratic model ``1/2 D^T F D``
@@ -658,32 +662,34 @@ class CAPOLoss(PolicyGradientLoss):
         step is taken (0 of the paper preset's 3600 bounded updates; re-solving eq. 20 with those images as rows
         would keep part of the step).
 
-        Returns the accepted step, how often it shrank and its measured KL, or ``(None, steps, None)`` with
-        the parameters left at ``theta_n``."""
+        Returns the accepted step, how often it shrank, its measured KL and (with ``bound_allowed``) the batch's highest
+        action quantile it leaves, or ``(None, steps, None, None)`` with the parameters left at ``theta_n``."""
         params = self.params_list
         for shrinks in range(KL_BACKTRACK_STEPS + 1):
             assign_flat_params(params, theta_n + step)
             with torch.no_grad():
                 dist = self.actor_network.get_dist(td)
                 kl = mean_kl(old, dist, mask)
-                within_bound = (bound_allowed is None
-                                or float(self.action_bound.quantiles(dist)[mask].max()) <= bound_allowed)
+                highest = None if bound_allowed is None else self.action_bound.quantiles(dist)[mask].max()
+            within_bound = highest is None or float(highest) <= bound_allowed
             if math.isfinite(float(kl)) and float(kl) <= self.delta * (1.0 + KL_RTOL) and within_bound:
-                return step, shrinks, kl
+                return step, shrinks, kl, highest
             step = step * KL_BACKTRACK
         assign_flat_params(params, theta_n)
-        return None, KL_BACKTRACK_STEPS, None
+        return None, KL_BACKTRACK_STEPS, None, None
 
     def _report(self, eta, gFg, phi, m, J_C, status, message, step, old, td, mask, lam=None, recovery=False,
-                backtracks=0, kl=None, fitted=None, predicted=None, eta_step=None, signal=None):
+                backtracks=0, kl=None, quantile_after=None, fitted=None, predicted=None, eta_step=None, signal=None):
         if kl is None:  # no accepted step measured it: the KL of the parameters as they are
             with torch.no_grad():
                 kl = mean_kl(old, self.actor_network.get_dist(td), mask)
         lam = (torch.zeros_like(phi) if lam is None else lam).detach().float()
         extra = {}
         if self.action_bound is not None:  # the bound's rows: its highest quantile and their total multiplier
-            with torch.no_grad():  # the parameters as the step leaves them
-                after = self.action_bound.quantiles(self.actor_network.get_dist(td))[mask].max()
+            after = quantile_after  # measured on the accepted step's parameters by _within_kl
+            if after is None:  # no step kept (or none checked): the parameters as they are
+                with torch.no_grad():
+                    after = self.action_bound.quantiles(self.actor_network.get_dist(td))[mask].max()
             extra = {"bound_quantile_max": (phi[m:].max() + self.action_bound.limit).detach().float(),
                      "bound_quantile_after": after.float(), "bound_lambda": lam[m:].sum()}
         out = TensorDict({"eta": torch.tensor(eta), "eta_step": torch.tensor(eta if eta_step is None else eta_step),

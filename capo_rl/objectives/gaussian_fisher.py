@@ -150,8 +150,11 @@ class ExactGaussianFisher:
         self.acts = {layer: inputs[layer].reshape(n, -1).repeat(k, 1) for layer in self.layers}  # [n k, in_l]
         gram = torch.zeros(n * k, n * k, dtype=torch.float64)
         for layer in self.layers:
-            d, a = self.deltas[layer].double(), self.acts[layer].double()
-            gram += (d @ d.T) * (a @ a.T + (1.0 if layer.bias is not None else 0.0))
+            d = self.deltas[layer].double()
+            # the inputs' Gram from float32 blocks summed in float64 (gram64): the image layer's 16384 inputs took
+            # 9 ms a update as a float64 copy and product, against 1-2 ms
+            inner = gram64(inputs[layer].reshape(n, -1)).repeat(k, k)
+            gram += (d @ d.T) * (inner + (1.0 if layer.bias is not None else 0.0))
         gram.diagonal().add_(self.damping)
         self._cholesky = torch.linalg.cholesky(gram)
 

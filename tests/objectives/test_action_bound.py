@@ -136,6 +136,8 @@ def test_the_step_keeps_every_batch_image_under_the_bound_not_only_the_bounded_r
         highest_after.append(float(info["bound_quantile_after"]))
         with torch.no_grad():
             either_side.append(policy.mean_of(torch.tensor([[-1.0], [1.0]], dtype=torch.float64)).squeeze(-1).tolist())
+        # the reported quantile is the policy's as the update leaves it (z = 0: the mean), measured on its own
+        assert highest_after[-1] == pytest.approx(max(either_side[-1]), abs=1e-6)  # reported in float32
     assert max(highest_after) <= 1.0, highest_after  # at every image of every batch, not only the bounded row
     assert max(max(pair) for pair in either_side) <= 1.0  # the same, from the policy itself
     assert min(pair[1] for pair in either_side[-5:]) >= 0.9  # and it still learns: s = +1 rises to the bound
