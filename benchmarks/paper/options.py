@@ -54,7 +54,7 @@ DEFAULT_FORCE_LIMIT_N = 10.0
 def add_reproduce_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``capo-rl reproduce`` options (also ``python -m capo_rl.benchmarks.paper.pipeline``'s)."""
     parser.add_argument("--preset", default="quick", choices=PRESET_NAMES,
-                        help="quick: 1 seed, 20 updates, faster scans (about 4 min on 2 cores); "
+                        help="quick: 1 seed, 20 updates, faster scans (about 6 min on 2 cores); "
                              "paper: the paper's settings, 3 seeds")
     parser.add_argument("--out", required=True, help="output directory; rerun the same command to resume")
     parser.add_argument("--seeds", default=None, help="override the preset's seeds, e.g. 0-2 or 0,3")
