@@ -160,9 +160,10 @@ def initial_detector(cfg: DetectorTrainConfig) -> torch.nn.Module:
     if cfg.init_from is None:
         return make_detector(cfg.size)
     model, _ = load_detector(cfg.init_from)
-    if model.size_args != make_detector(cfg.size).size_args:
+    expected = make_detector(cfg.size).size_args
+    if model.size_args != expected:
         raise ValueError(f"init_from={cfg.init_from!r} is a detector of size_args {model.size_args}, not of "
-                         f"size={cfg.size!r} ({make_detector(cfg.size).size_args})")
+                         f"size={cfg.size!r} ({expected})")
     return model.train()
 
 

@@ -380,11 +380,11 @@ def compared_capo(results: dict[str, Any]) -> str:
     return next((v for v in COMPARED_CAPO if v in ran), COMPARED_CAPO[-1])
 
 
-def capo_vs_cpo(results: dict[str, Any]) -> tuple[str, list[str]]:
-    """The side-by-side table of :func:`compared_capo` and CPO, and the sentences saying where CAPO wins and where
-    it loses."""
+def capo_vs_cpo(results: dict[str, Any], capo: str | None = None) -> tuple[str, list[str]]:
+    """The side-by-side table of ``capo`` (default :func:`compared_capo`) and CPO, and the sentences saying where CAPO
+    wins and where it loses."""
     rows = {(r["variant"], r["location"]): r for r in results["table"]}
-    capo = compared_capo(results)
+    capo = compared_capo(results) if capo is None else capo
     lines = ["| location | violating steps CAPO / CPO | final P_c CAPO / CPO | iterations to 95% CAPO / CPO "
              "| update time (s) CAPO / CPO |", "|---|---|---|---|---|"]
     verdicts = []
@@ -507,13 +507,13 @@ def markdown(results: dict[str, Any]) -> str:
            f"{_exploration(s)} (see `benchmarks/paper/pipeline.py`).", "",
            *_variants_table(s), "## Claims", ""]
     out += claims_table(claims)
-    parts = dominance_table(claims)
+    parts, compared = dominance_table(claims), compared_capo(results)
     if parts:
         out += ["", "## Dominance over CPO, part by part", "",
                 "Each `*_dominates_cpo` claim above, one part per column (per location: means over seeds):", "", *parts]
     out += ["", "## Benchmark table (mean ± std over seeds)", "", _table(results["table"]), "",
-            f"## CAPO vs CPO (`{compared_capo(results)}`)", ""]
-    table, sentences = capo_vs_cpo(results)
+            f"## CAPO vs CPO (`{compared}`)", ""]
+    table, sentences = capo_vs_cpo(results, compared)
     out += [table, "", *sentences, "", "## Quality against violations", "",
             "Per variant, over all its locations and seeds (`tradeoff.png`):", "",
             tradeoff_table(tradeoff_points(results["runs"])), "", "## Scans with the learned profiles", "",

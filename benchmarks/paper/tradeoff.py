@@ -67,13 +67,13 @@ def tradeoff_figure(points: Mapping[str, Mapping[str, Any]], path: str | Path) -
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(5.2, 3.6))
     # labels above and below their points in turn, left to right: neighbours on the share axis do not overprint
-    by_share = sorted(points, key=lambda v: points[v]["fraction_steps_above_limit"])
+    rank = {v: i for i, v in enumerate(sorted(points, key=lambda v: points[v]["fraction_steps_above_limit"]))}
     for variant, p in points.items():
         color = "tab:green" if variant.startswith("capo") else {"cpo": "tab:orange"}.get(variant.split("_")[0], "tab:gray")
         ax.errorbar(100 * p["fraction_steps_above_limit"], p["final_pc"], yerr=p["final_pc_std"], fmt="o", color=color,
                     capsize=3)
         ax.annotate(variant, (100 * p["fraction_steps_above_limit"], p["final_pc"]), textcoords="offset points",
-                    xytext=(5, 4 if by_share.index(variant) % 2 == 0 else -11), fontsize=8)
+                    xytext=(5, 4 if rank[variant] % 2 == 0 else -11), fontsize=8)
     ax.set_xscale("symlog", linthresh=0.01)
     ax.set_xlabel("steps with the measured force above the limit (%)")
     ax.set_ylabel("final P_c (mean over locations, seeds)")
