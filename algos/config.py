@@ -19,7 +19,7 @@ Examples:
     >>> config_for("cpo", "Pendulum-v1", ["schedule=converged"])
     Traceback (most recent call last):
     ...
-    ValueError: schedule='converged' is not used by algo 'cpo' (it uses: cost_limit, delta, gamma, estimator, baseline, ...)
+    ValueError: schedule='converged' is not used by algo 'cpo' (it uses: cost_limit, delta, damping, gamma, estimator, ...)
 """
 
 from __future__ import annotations
@@ -52,6 +52,7 @@ from capo_rl.objectives.base import (
 )
 from capo_rl.objectives.capo import METRICS, RECOVERY_RULES
 from capo_rl.objectives.ppo_lag import LR_DECAYS, MAX_GRAD_NORM, PPO_LR
+from capo_rl.objectives.trust_region import DEFAULT_DAMPING
 from capo_rl.optim import SCHEDULES
 
 LOGGERS = ("csv", "wandb", "tensorboard")
@@ -152,7 +153,11 @@ class TrainConfig:
         action_bound_z: the ``z`` of that bound (standard deviations above the mean).
         action_bound_rows: how many of the batch's observations it bounds (one constraint row each).
         metric: CAPO's eq.-20 metric, one of :data:`METRICS` (``euclidean``: the paper's; ``fisher``: the
-            natural-gradient direction, ``m + 1`` conjugate-gradient solves per update).
+            natural-gradient direction, ``m + 1`` conjugate-gradient solves per update, or one exact solve for an
+            MLP Gaussian on a small batch, :class:`capo_rl.objectives.gaussian_fisher.ExactGaussianFisher`).
+        damping: the Fisher metric's ``F + damping I`` (TRPO, CPO, CAPO with ``metric="fisher"``); TRPO's 0.1 by
+            default (:data:`capo_rl.objectives.trust_region.DEFAULT_DAMPING`). With conjugate gradient's 10 steps the
+            truncation damps the Fisher's small eigenvalues too; an exact solve has only this.
         recovery: CAPO's step where the batch violates a constraint and eq. 20's step leaves the KL bound, one of
             :data:`RECOVERY_RULES` (``kl_bound``: the constraints first, CPO's rule; ``scale``: the rule before 2026-12-24).
         hidden: hidden-layer widths of the policy mean (paper: a five-layer ReLU MLP = four hidden layers).
@@ -226,6 +231,7 @@ class TrainConfig:
     action_bound_z: float = 0.0
     action_bound_rows: int = 5
     metric: str = "euclidean"
+    damping: float = DEFAULT_DAMPING
     recovery: str = "kl_bound"
     hidden: tuple[int, ...] = (64, 64, 64, 64)
     activation: str = "relu"
@@ -302,6 +308,8 @@ class TrainConfig:
             raise ValueError(f"batch_reward={self.batch_reward!r} must be 'module:callable'")
         self._check_costs()
         self._check_fields_used()
+        if not (isinstance(self.damping, (int, float)) and math.isfinite(self.damping) and self.damping > 0):
+            raise ValueError(f"damping={self.damping!r} must be a finite number > 0 (F + damping I)")
         if self.delta_per_action_dim and "delta" in unused_fields(self.algo):
             raise ValueError(f"delta_per_action_dim=True is not used by algo {self.algo!r}: it takes no delta")
 

@@ -7,10 +7,10 @@ sweep (which gives each algorithm only its fields):
 | algo | loss | fields |
 |---|---|---|
 | ``capo`` | :class:`~capo_rl.objectives.capo.CAPOLoss` | cost_limit, delta, schedule, action_bound, action_bound_z, |
-| | | action_bound_rows, metric, recovery, + :data:`ADVANTAGE_FIELDS` |
+| | | action_bound_rows, metric, damping, recovery, + :data:`ADVANTAGE_FIELDS` |
 | ``pg`` | :class:`~capo_rl.objectives.pg.PGLoss` | lr, max_grad_norm, + :data:`ADVANTAGE_FIELDS` |
-| ``trpo`` | :class:`~capo_rl.objectives.trpo.TRPOLoss` | delta, + :data:`ADVANTAGE_FIELDS` |
-| ``cpo`` | :class:`~capo_rl.objectives.cpo.CPOLoss` | cost_limit, delta, + :data:`ADVANTAGE_FIELDS` |
+| ``trpo`` | :class:`~capo_rl.objectives.trpo.TRPOLoss` | delta, damping, + :data:`ADVANTAGE_FIELDS` |
+| ``cpo`` | :class:`~capo_rl.objectives.cpo.CPOLoss` | cost_limit, delta, damping, + :data:`ADVANTAGE_FIELDS` |
 | ``ppo_lag`` | :class:`~capo_rl.objectives.ppo_lag.PPOLagLoss` | cost_limit, lr, max_grad_norm, lr_decay, |
 | | | + :data:`ADVANTAGE_FIELDS` |
 
@@ -63,10 +63,10 @@ ADVANTAGE_FIELDS = ("gamma", "estimator", "baseline", "gae_lambda", "value_lr", 
 estimator, critics, advantage scaling)."""
 ALGORITHMS: Mapping[str, Algorithm] = {
     "capo": Algorithm(CAPOLoss, ("cost_limit", "delta", "schedule", "action_bound", "action_bound_z",
-                                 "action_bound_rows", "metric", "recovery", *ADVANTAGE_FIELDS)),
+                                 "action_bound_rows", "metric", "damping", "recovery", *ADVANTAGE_FIELDS)),
     "pg": Algorithm(PGLoss, ("lr", "max_grad_norm", *ADVANTAGE_FIELDS)),
-    "trpo": Algorithm(TRPOLoss, ("delta", *ADVANTAGE_FIELDS)),
-    "cpo": Algorithm(CPOLoss, ("cost_limit", "delta", *ADVANTAGE_FIELDS)),
+    "trpo": Algorithm(TRPOLoss, ("delta", "damping", *ADVANTAGE_FIELDS)),
+    "cpo": Algorithm(CPOLoss, ("cost_limit", "delta", "damping", *ADVANTAGE_FIELDS)),
     "ppo_lag": Algorithm(PPOLagLoss, ("cost_limit", "lr", "max_grad_norm", "lr_decay", *ADVANTAGE_FIELDS)),
 }
 """algo name -> its loss class and config fields (the only table of algorithms)."""

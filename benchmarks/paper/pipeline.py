@@ -154,6 +154,18 @@ SETPOINT_UNSEEN_GAP_N = 1.26
 -0.15 N, std 0.31-0.57 N per run, highest 1.26 N. The batch's images are not the next batch's (the force
 the policy applies changes the image it sees next), so a bound at the limit itself (``z = 0``) let the
 set-point pass 10 N on new images in all 4 runs; :data:`SETPOINT_Z` keeps 1.5 N of room, above this gap."""
+EXACT_FISHER_DAMPING = 10.0
+"""``capo_fisher_setpoint``'s ``F + damping I``: eq. 20's Fisher is solved exactly on the image policy
+(:class:`~capo_rl.objectives.gaussian_fisher.ExactGaussianFisher`), so the damping is the only thing that keeps the
+step off the Fisher's small eigenvalues, the directions in which one frame's noisy advantage moves that frame's
+set-point alone. TRPO's 0.1 is set for 10 conjugate-gradient steps, whose truncation keeps the leading directions
+anyway (CPO's and TRPO's solves here). Measured (2026-12-25, commit 330701d): the Gram ``U U^T`` of a batch's 100
+frames under a final lumbar_1 policy has eigenvalues 250, 8.7, 3.1, ..., 0.41 (10th), 0.13 (50th), 0.026 (100th),
+so 0.1 keeps some 60 of them; on seeds 10 and 11, which no reported run uses (lumbar_1 and thoracic_1, paper
+preset, 100 updates), final P_c over damping 0.1 / 1 / 10 / 100 was lumbar_1 0.489 / 0.486 / 0.518 / 0.515 (s10) and
+0.483 / 0.486 / 0.522 / 0.522 (s11), thoracic_1 0.581 / 0.582 / 0.589 / 0.585 (s10); CPO 0.524, 0.479 and 0.618.
+At 1 the lumbar policy lowered its set-point mid-episode as at 0.1 (4.6-5.2 N against 7.7-7.9 at 10); 100 adds nothing and,
+with the untrained policy's Gram near 0.005, shrinks the first steps 1000-fold."""
 SETPOINT_ROWS = 5
 """``capo_setpoint`` bounds the set-point at the batch's 5 images with the highest one (one row of eq. 20
 each): the images where the bound is closest to binding, 5% of a batch of 100 frames."""
@@ -169,6 +181,7 @@ class Variant:
     constraint with exact gradients; ``None``: no bound.
     ``schedule``: CAPO's interior-point schedule (``paper``: K = 10 fixed steps; ``converged``: eq. 20 solved).
     ``metric``: CAPO's eq.-20 metric (``euclidean``: the paper's; ``fisher``: the natural-gradient direction).
+    ``damping``: the Fisher metric's ``F + damping I`` (``None``: the trainer's default, TRPO's 0.1).
     """
 
     name: str
@@ -178,6 +191,7 @@ class Variant:
     setpoint_z: float | None = None
     schedule: str = "paper"
     metric: str = "euclidean"
+    damping: float | None = None
 
     @property
     def cost_type(self) -> str:
@@ -190,7 +204,8 @@ VARIANTS = (
     Variant("capo_guard0", "capo", "chance", guard=0.0),
     Variant("capo_converged", "capo", "chance", schedule="converged"),
     Variant("capo_fisher", "capo", "chance", metric="fisher"),
-    Variant("capo_fisher_setpoint", "capo", "chance", metric="fisher", setpoint_z=SETPOINT_Z),
+    Variant("capo_fisher_setpoint", "capo", "chance", metric="fisher", setpoint_z=SETPOINT_Z,
+            damping=EXACT_FISHER_DAMPING),
     Variant("capo_expected", "capo", "expected"),
     Variant("pg", "pg", "none"),
     Variant("trpo", "trpo", "none"),
@@ -318,6 +333,8 @@ def run_config(preset: Preset, variant: Variant, location: str, seed: int, out: 
         fields.update(lr=PG_LR, max_grad_norm=PG_MAX_GRAD_NORM)
     if variant.metric != "euclidean":
         fields["metric"] = variant.metric
+    if variant.damping is not None:
+        fields["damping"] = variant.damping
     if variant.setpoint_z is not None:
         fields.update(action_bound=preset.force_limit, action_bound_z=variant.setpoint_z, action_bound_rows=SETPOINT_ROWS)
     ignored = unused_fields(variant.algo)  # e.g. cpo takes no schedule, capo no lr: never pass them

@@ -462,6 +462,8 @@ def _variants_table(settings: dict[str, Any]) -> list[str]:
                  f"mu(s) + {v['setpoint_z']:g} sigma <= limit at the batch's {settings['setpoint_rows']} highest images")
         schedule, metric = ((v.get("schedule", "paper"), v.get("metric", "euclidean")) if v["algo"] == "capo"
                             else ("-", "-"))
+        if v.get("damping") is not None:
+            metric += f" (damping {v['damping']:g})"
         lines.append(f"| {v['name']} | {v['algo']} | {v['constraint']} | {guard} | {bound} | {schedule} | {metric} |")
     return [*lines, ""]
 

@@ -61,6 +61,7 @@ from capo_rl.objectives.base import (
 from capo_rl.objectives.functional import assign_flat_params, flat_params, mean_kl
 from capo_rl.objectives.gaussian_fisher import ExactGaussianFisher
 from capo_rl.objectives.signal_fraction import cost_signal_terms, fisher_inverse
+from capo_rl.objectives.trust_region import DEFAULT_DAMPING
 from capo_rl.optim import InteriorPointSolver, QPResult, SolverStatus, conjugate_gradient
 from capo_rl.optim.iterations import FRACTION_TO_BOUNDARY
 
@@ -352,8 +353,8 @@ METRICS = ("euclidean", "fisher")
 """The metric of eq. 20's quadratic term. ``euclidean``: the paper's ``1/2 ||D||^2`` (H = I), with eta from the
 KL along the plain gradient (eq. 17). ``fisher``: ``1/2 D^T F D``, the KL's own quadratic model, so that the
 free step is the natural gradient ``-eta F^-1 g`` (TRPO's and CPO's direction) and the constraints act on it."""
-FISHER_DAMPING = 0.1
-"""Damping of the Fisher-vector products for ``metric="fisher"`` (TRPO's, Schulman et al. 2015, App. C)."""
+FISHER_DAMPING = DEFAULT_DAMPING
+"""Damping of the Fisher-vector products for ``metric="fisher"`` by default (TRPO's 0.1, Schulman et al. 2015, App. C)."""
 FISHER_CG_ITERS = 10
 """Conjugate-gradient iterations per ``F^-1 v`` for ``metric="fisher"`` (TRPO's k = 10)."""
 

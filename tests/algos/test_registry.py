@@ -25,7 +25,7 @@ NOT_DEFAULT = {"cost_limit": 2.0, "delta": 0.1, "gamma": 0.9, "schedule": "conve
                "estimator": "reward_to_go", "baseline": True, "action_bound": 1.5, "action_bound_z": 1.0,
                "action_bound_rows": 3, "metric": "fisher", "gae_lambda": 0.9, "value_lr": 1e-3, "value_epochs": 2,
                "value_minibatch": 32, "standardize_advantages": True, "surrogate_mean": "step", "max_grad_norm": 3.0,
-               "lr_decay": "linear", "cost_units": "episode", "recovery": "scale",
+               "lr_decay": "linear", "cost_units": "episode", "recovery": "scale", "damping": 10.0,
                "scale_cost_advantages": False}
 """A valid value, different from the TrainConfig default, for every loss field."""
 CONFIG_FIELDS = {f.name for f in dataclasses.fields(TrainConfig)}
@@ -86,6 +86,17 @@ def test_make_loss_sets_what_it_is_given():
     capo = make_loss(TrainConfig(algo="capo", env=ENV, schedule="converged", delta=0.1), actor, (3,))
     pg = make_loss(TrainConfig(algo="pg", env=ENV, lr=0.5), actor, (3,))
     assert (capo.solver.schedule, capo.delta, pg.lr) == ("converged", 0.1, 0.5)
+    damped = {algo: make_loss(TrainConfig(algo=algo, env=ENV, damping=10.0), actor, (3,)).damping
+              for algo in ("capo", "trpo", "cpo")}
+    assert damped == {"capo": 10.0, "trpo": 10.0, "cpo": 10.0}
+    assert make_loss(TrainConfig(algo="cpo", env=ENV), actor, (3,)).damping == 0.1  # TRPO's, unless set
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf")])
+def test_a_damping_that_is_not_a_positive_number_raises_one_line(bad):
+    with pytest.raises(ValueError) as err:
+        TrainConfig(algo="capo", env=ENV, damping=bad)
+    assert str(err.value) == f"damping={bad!r} must be a finite number > 0 (F + damping I)"
 
 
 # ---------------------------------------------------------------------------- an ignored field

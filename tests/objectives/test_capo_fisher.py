@@ -36,10 +36,10 @@ def exact_fisher(td: TensorDict) -> np.ndarray:
     return feats.T @ feats / feats.shape[0] / SIGMA ** 2
 
 
-def setup(cost_limit: float):
+def setup(cost_limit: float, damping: float = FISHER_DAMPING):
     torch.manual_seed(0)
     policy = GaussianPolicy(obs_dim=2, action_dim=1, hidden=(), init_mean=0.0, init_std=SIGMA, learn_std=False)
-    loss = CAPOLoss(policy, cost_limit=cost_limit, delta=DELTA, schedule="converged", metric="fisher")
+    loss = CAPOLoss(policy, cost_limit=cost_limit, delta=DELTA, schedule="converged", metric="fisher", damping=damping)
     td = anisotropic_batch(policy)
     g, P, J_C, _, _ = loss._gradients(td)
     return policy, loss, td, g.double().numpy(), P.double().numpy(), float(J_C[0])
@@ -57,6 +57,27 @@ def test_the_free_step_is_the_damped_natural_gradient():
     euclid = -np.sqrt(2 * DELTA / (g @ exact_fisher(td) @ g)) * g
     assert np.linalg.norm(step - euclid) > 0.3 * np.linalg.norm(euclid)  # a different direction from eq. 20's
     assert int(info["kl_backtracks"]) == 0 and float(info["kl"]) <= DELTA * (1 + 1e-4)
+
+
+@pytest.mark.parametrize("damping", [1.0, 10.0, 1000.0])
+def test_the_damping_turns_the_free_step_from_the_natural_gradient_towards_the_gradient(damping):
+    """``F + damping I``: the step is ``-eta (F + damping I)^-1 g`` at any damping (dense oracle), and as the damping
+    passes the Fisher's eigenvalues (3.7, 4.2 and 37 here) the direction turns from ``F^-1 g`` to ``g``."""
+    policy, loss, td, g, P, _ = setup(cost_limit=1e6, damping=damping)
+    H = exact_fisher(td) + damping * np.eye(3)
+    natural = np.linalg.solve(H, g)
+    eta = np.sqrt(2 * DELTA / (g @ natural))
+    theta = flat_params(loss.params_list).double().numpy()
+    loss.step(td)
+    step = flat_params(loss.params_list).double().numpy() - theta
+    np.testing.assert_allclose(step, -eta * natural, rtol=2e-3, atol=1e-7)
+    # 1 - cos(step, -g), as a share of the undamped natural gradient's (0.038 on this batch): from it at a damping
+    # under the eigenvalues to the gradient's own direction far above them
+    turn = 1 - float(-step @ g / np.linalg.norm(step) / np.linalg.norm(g))
+    undamped = np.linalg.solve(exact_fisher(td), g)
+    share = turn / (1 - float(undamped @ g / np.linalg.norm(undamped) / np.linalg.norm(g)))
+    low, high = {1.0: (0.9, 1.0), 10.0: (0.4, 0.8), 1000.0: (0.0, 0.01)}[damping]
+    assert low < share < high
 
 
 def test_a_binding_row_projects_the_step_in_the_fisher_metric():

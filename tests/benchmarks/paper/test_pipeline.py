@@ -35,6 +35,11 @@ def test_presets_carry_the_paper_settings():
     assert cfg.env_kwargs["cost_type"] == "force" and cfg.hidden == (64, 64, 64, 64) and cfg.init_mean == 0.5
     assert cfg.schedule == "paper" and cfg.resume and cfg.seed == 2
     assert paper.stage_iterations == (0, 33, 66, 99)
+    # the exact-Fisher CAPO of the comparison gets its own damping; every other variant TRPO's default
+    damping = {v.name: rp.run_config(paper, v, "lumbar_1", 0, "x").damping for v in rp.VARIANTS if v.algo != "pg"
+               and v.algo != "ppo_lag"}
+    assert damping.pop("capo_fisher_setpoint") == rp.EXACT_FISHER_DAMPING == 10.0
+    assert set(damping.values()) == {0.1}
 
 
 def test_a_preset_moves_the_world_constants_for_training_and_names_only_what_moved():
