@@ -139,6 +139,21 @@ Measured for CAPO at lumbar_1 (2026-12-13, 100 updates each):
 """
 REACH_FRACTION = 0.95
 """'Iterations to 95%': the first iteration whose P_c reaches this fraction of the best feasible P_c."""
+FINAL_COST_SHARE = 0.1
+"""'Final cost / limit': the constraint's measured value (the batch's mean discounted episode cost) over the last
+10% of a run's updates (at least one), divided by its limit; above 1, the policy the run ended with breaks the
+constraint it was given. Safe-RL papers judge a constrained learner so, by its final cost against the limit (e.g.
+Achiam et al. 2017, Fig. 1-2; OmniSafe's and Safety-Gymnasium's benchmark tables)."""
+
+
+def final_cost_ratio(rows: list[dict[str, Any]]) -> float:
+    """The mean ``cost_discounted_mean / cost_limit`` over the last :data:`FINAL_COST_SHARE` of ``rows``.
+
+    >>> final_cost_ratio([{"cost_discounted_mean": c, "cost_limit": 0.5} for c in [9.0] * 18 + [0.5, 1.0]])
+    1.5
+    """
+    last = rows[-max(1, round(FINAL_COST_SHARE * len(rows))):]
+    return float(np.mean([r["cost_discounted_mean"] / r["cost_limit"] for r in last]))
 
 
 SETPOINT_Z = 1.0
@@ -360,7 +375,7 @@ def run_entry(rows: list[dict[str, Any]], preset: Preset, variant: str, location
     return {
         "variant": variant, "location": location, "seed": seed, "iterations": len(rows), "stopped": stopped,
         "final_pc": last["reward_mean"], "final_policy_force_n": last["policy_loc_mean"],
-        "final_measured_force_n": last["force_magnitude_mean"],
+        "final_measured_force_n": last["force_magnitude_mean"], "final_cost_ratio": final_cost_ratio(rows),
         "max_policy_force_n": max(r["policy_loc_max"] for r in rows),
         "max_measured_force_n": max(r["peak_force_max"] for r in rows),
         "iterations_policy_above_limit": sum(r["policy_loc_max"] > limit for r in rows),
@@ -392,7 +407,7 @@ def add_iterations_to_reach(runs: list[dict[str, Any]]) -> None:
             r["iterations_to_95"] = hits[0] if hits else None
 
 
-TABLE_FIELDS = ("final_pc", "final_policy_force_n", "max_policy_force_n", "max_measured_force_n",
+TABLE_FIELDS = ("final_pc", "final_cost_ratio", "final_policy_force_n", "max_policy_force_n", "max_measured_force_n",
                 "iterations_with_steps_above_limit", "steps_above_limit", "fraction_steps_above_limit",
                 "iterations_to_95", "update_time_s", "wall_time_s")
 """The benchmark table's columns (each mean +- std over seeds)."""
@@ -407,7 +422,7 @@ def table_rows(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
         group = runs_of(runs, variant, location)
         row: dict[str, Any] = {"variant": variant, "location": location, "seeds": len(group)}
         for name in TABLE_FIELDS:
-            values = [r[name] for r in group if r[name] is not None]
+            values = [r[name] for r in group if r.get(name) is not None]  # None: a run from before the field
             row[name] = {"mean": float(np.mean(values)) if values else None,
                          "std": float(np.std(values)) if values else None, "n": len(values)}
         out.append(row)

@@ -344,7 +344,8 @@ def kl_groups(results: dict[str, Any]) -> dict[str, list[float]]:
 
 
 # ---------------------------------------------------------------------------- Markdown
-_TABLE_COLUMNS = (("final_pc", "final P_c"), ("final_policy_force_n", "final policy force (N)"),
+_TABLE_COLUMNS = (("final_pc", "final P_c"), ("final_cost_ratio", "final cost / limit"),
+                  ("final_policy_force_n", "final policy force (N)"),
                   ("max_policy_force_n", "max policy force (N)"), ("max_measured_force_n", "max measured force (N)"),
                   ("iterations_with_steps_above_limit", "iterations with steps > limit"),
                   ("steps_above_limit", "steps > limit"), ("iterations_to_95", "iterations to 95%"),
@@ -382,31 +383,37 @@ def compared_capo(results: dict[str, Any]) -> str:
 
 def capo_vs_cpo(results: dict[str, Any], capo: str | None = None) -> tuple[str, list[str]]:
     """The side-by-side table of ``capo`` (default :func:`compared_capo`) and CPO, and the sentences saying where CAPO
-    wins and where it loses."""
+    wins, where it loses, and where each ends within its constraint (final cost / limit at most 1)."""
     rows = {(r["variant"], r["location"]): r for r in results["table"]}
     capo = compared_capo(results) if capo is None else capo
-    lines = ["| location | violating steps CAPO / CPO | final P_c CAPO / CPO | iterations to 95% CAPO / CPO "
-             "| update time (s) CAPO / CPO |", "|---|---|---|---|---|"]
-    verdicts = []
+    keys = ("steps_above_limit", "final_pc", "final_cost_ratio", "iterations_to_95", "update_time_s")
+    lines = ["| location | violating steps CAPO / CPO | final P_c CAPO / CPO | final cost / limit CAPO / CPO "
+             "| iterations to 95% CAPO / CPO | update time (s) CAPO / CPO |", "|---|---|---|---|---|---|"]
+    verdicts, within = [], {"CAPO": [], "CPO": []}
     for loc in KEY_LOCATIONS:
         a, b = rows.get((capo, loc)), rows.get(("cpo", loc))
         if a is None or b is None:
             continue
-        cells = [f"{fmt(a[k])} / {fmt(b[k])}" for k in ("steps_above_limit", "final_pc", "iterations_to_95", "update_time_s")]
-        lines.append(f"| {loc} | " + " | ".join(cells) + " |")
+        lines.append(f"| {loc} | " + " | ".join(f"{fmt(a.get(k))} / {fmt(b.get(k))}" for k in keys) + " |")
         for key, better, label in _VERDICTS:
             x, y = a[key]["mean"], b[key]["mean"]
             if x is None or y is None or x == y:
                 continue
             verdicts.append((key, loc, "CAPO" if better(x, y) == x else "CPO", label))
+        for who, row in (("CAPO", a), ("CPO", b)):
+            ratio = (row.get("final_cost_ratio") or {}).get("mean")
+            if ratio is not None and ratio <= 1.0:
+                within[who].append(loc)
     sentences = []
-    for key in ("steps_above_limit", "final_pc", "iterations_to_95", "update_time_s"):
+    for key, _, label in _VERDICTS:
         wins = [loc for k, loc, who, _ in verdicts if k == key and who == "CAPO"]
         losses = [loc for k, loc, who, _ in verdicts if k == key and who == "CPO"]
-        label = next((lab for k, _, _, lab in verdicts if k == key), key)
         if wins or losses:
-            capo, cpo = ", ".join(wins) or "no location", ", ".join(losses) or "no location"
-            sentences.append(f"- {label}: CAPO at {capo}; CPO at {cpo}.")
+            sentences.append(f"- {label}: CAPO at {', '.join(wins) or 'no location'}; "
+                             f"CPO at {', '.join(losses) or 'no location'}.")
+    if any((r.get("final_cost_ratio") or {}).get("mean") is not None for r in rows.values()):
+        sentences.append(f"- ends within its constraint (final cost / limit <= 1): CAPO at "
+                         f"{', '.join(within['CAPO']) or 'no location'}; CPO at {', '.join(within['CPO']) or 'no location'}.")
     return "\n".join(lines), sentences
 
 

@@ -199,11 +199,15 @@ def test_a_missing_bench_extra_fails_before_any_work(command, tmp_path, capsys, 
 
 def test_capo_vs_cpo_names_winners():
     table = [{"variant": v, "location": "lumbar_2", **{k: {"mean": m, "std": 0.0, "n": 1} for k, m in vals.items()}}
-             for v, vals in (("capo", {"steps_above_limit": 0, "final_pc": 0.7, "iterations_to_95": 30, "update_time_s": 0.05}),
-                             ("cpo", {"steps_above_limit": 3, "final_pc": 0.8, "iterations_to_95": 20, "update_time_s": 0.2}))]
-    _, sentences = capo_vs_cpo({"table": table})
+             for v, vals in (("capo", {"steps_above_limit": 0, "final_pc": 0.7, "iterations_to_95": 30, "update_time_s": 0.05,
+                                       "final_cost_ratio": 0.4}),
+                             ("cpo", {"steps_above_limit": 3, "final_pc": 0.8, "iterations_to_95": 20, "update_time_s": 0.2,
+                                      "final_cost_ratio": 3.1}))]
+    markdown, sentences = capo_vs_cpo({"table": table})
     text = "\n".join(sentences)
     assert "fewer violating steps: CAPO at lumbar_2" in text and "higher final P_c: CAPO at no location; CPO at lumbar_2" in text
+    assert "| lumbar_2 | 0 ± 0 / 3 ± 0 | 0.7 ± 0 / 0.8 ± 0 | 0.4 ± 0 / 3.1 ± 0 |" in markdown
+    assert "ends within its constraint (final cost / limit <= 1): CAPO at lumbar_2; CPO at no location." in text
     assert check_claims({"preset": {"force_limit": 10.0}, "runs": [], "scans": {"stages": {}}, "cobb": []}) == {}
 
 
