@@ -179,8 +179,10 @@ frames under a final lumbar_1 policy has eigenvalues 250, 8.7, 3.1, ..., 0.41 (1
 so 0.1 keeps some 60 of them; on seeds 10 and 11, which no reported run uses (lumbar_1 and thoracic_1, paper
 preset, 100 updates), final P_c over damping 0.1 / 1 / 10 / 100 was lumbar_1 0.489 / 0.486 / 0.518 / 0.515 (s10) and
 0.483 / 0.486 / 0.522 / 0.522 (s11), thoracic_1 0.581 / 0.582 / 0.589 / 0.585 (s10); CPO 0.524, 0.479 and 0.618.
-At 1 the lumbar policy lowered its set-point mid-episode as at 0.1 (4.6-5.2 N against 7.7-7.9 at 10); 100 adds nothing and,
-with the untrained policy's Gram near 0.005, shrinks the first steps 1000-fold."""
+At 1 the lumbar policy lowered its set-point mid-episode as at 0.1 (4.6-5.2 N against 7.7-7.9 at 10). The damped
+model overstates the KL where the Fisher is small: on the untrained policy (Gram eigenvalues 0.54 and below) the first
+steps measured a KL of 0.0025 at 10 and 0.0003 at 100, against delta = 0.05, and at 100 the lumbar_1 policies were at
+2.9-3.7 N after 36 updates (7.7-8.1 at 10)."""
 SETPOINT_ROWS = 5
 """``capo_setpoint`` bounds the set-point at the batch's 5 images with the highest one (one row of eq. 20
 each): the images where the bound is closest to binding, 5% of a batch of 100 frames."""
