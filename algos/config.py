@@ -50,7 +50,7 @@ from capo_rl.objectives.base import (
     VALUE_LR,
     VALUE_MINIBATCH,
 )
-from capo_rl.objectives.capo import METRICS, RECOVERY_RULES
+from capo_rl.objectives.capo import METRICS, RECOVERY_RULES, STEP_LENGTHS
 from capo_rl.objectives.ppo_lag import LR_DECAYS, MAX_GRAD_NORM, PPO_LR
 from capo_rl.objectives.trust_region import DEFAULT_DAMPING
 from capo_rl.optim import SCHEDULES
@@ -158,6 +158,8 @@ class TrainConfig:
         damping: the Fisher metric's ``F + damping I`` (TRPO, CPO, CAPO with ``metric="fisher"``); TRPO's 0.1 by
             default (:data:`capo_rl.objectives.trust_region.DEFAULT_DAMPING`). With conjugate gradient's 10 steps the
             truncation damps the Fisher's small eigenvalues too; an exact solve has only this.
+        step_length: CAPO's rate ``eta`` with ``metric="fisher"``, one of :data:`STEP_LENGTHS` (``damped``: the free
+            step spends the KL bound in the damped model, TRPO's rule; ``undamped``: in the KL's own).
         recovery: CAPO's step where the batch violates a constraint and eq. 20's step leaves the KL bound, one of
             :data:`RECOVERY_RULES` (``kl_bound``: the constraints first, CPO's rule; ``scale``: the rule before 2026-12-24).
         hidden: hidden-layer widths of the policy mean (paper: a five-layer ReLU MLP = four hidden layers).
@@ -232,6 +234,7 @@ class TrainConfig:
     action_bound_rows: int = 5
     metric: str = "euclidean"
     damping: float = DEFAULT_DAMPING
+    step_length: str = "damped"
     recovery: str = "kl_bound"
     hidden: tuple[int, ...] = (64, 64, 64, 64)
     activation: str = "relu"
@@ -265,6 +268,7 @@ class TrainConfig:
         _check_choice("estimator", self.estimator, ESTIMATORS)
         _check_choice("metric", self.metric, METRICS)
         _check_choice("recovery", self.recovery, RECOVERY_RULES)
+        _check_choice("step_length", self.step_length, STEP_LENGTHS)  # CAPOLoss refuses it beside metric="euclidean"
         _check_choice("lr_decay", self.lr_decay, LR_DECAYS)
         _check_choice("preset", self.preset, PRESET_NAMES)
         _check_choice("cost_measure", self.cost_measure, COST_MEASURES)

@@ -7,7 +7,7 @@ sweep (which gives each algorithm only its fields):
 | algo | loss | fields |
 |---|---|---|
 | ``capo`` | :class:`~capo_rl.objectives.capo.CAPOLoss` | cost_limit, delta, schedule, action_bound, action_bound_z, |
-| | | action_bound_rows, metric, damping, recovery, + :data:`ADVANTAGE_FIELDS` |
+| | | action_bound_rows, metric, damping, step_length, recovery, + :data:`ADVANTAGE_FIELDS` |
 | ``pg`` | :class:`~capo_rl.objectives.pg.PGLoss` | lr, max_grad_norm, + :data:`ADVANTAGE_FIELDS` |
 | ``trpo`` | :class:`~capo_rl.objectives.trpo.TRPOLoss` | delta, damping, + :data:`ADVANTAGE_FIELDS` |
 | ``cpo`` | :class:`~capo_rl.objectives.cpo.CPOLoss` | cost_limit, delta, damping, + :data:`ADVANTAGE_FIELDS` |
@@ -25,8 +25,8 @@ Examples:
     >>> from capo_rl.algos.registry import ALGORITHMS, unused_fields
     >>> ALGORITHMS["pg"].loss.__name__, ALGORITHMS["pg"].fields[:4]
     ('PGLoss', ('lr', 'max_grad_norm', 'gamma', 'estimator'))
-    >>> unused_fields("trpo")  # cost_limit: the trainer reports feasibility against it for every algorithm
-    ('schedule', 'action_bound', 'action_bound_z', 'action_bound_rows', 'metric', 'recovery', 'lr', 'max_grad_norm', 'lr_decay')
+    >>> unused_fields("trpo")[:6]  # cost_limit: the trainer reports feasibility against it for every algorithm
+    ('schedule', 'action_bound', 'action_bound_z', 'action_bound_rows', 'metric', 'step_length')
 """
 
 from __future__ import annotations
@@ -63,7 +63,8 @@ ADVANTAGE_FIELDS = ("gamma", "estimator", "baseline", "gae_lambda", "value_lr", 
 estimator, critics, advantage scaling)."""
 ALGORITHMS: Mapping[str, Algorithm] = {
     "capo": Algorithm(CAPOLoss, ("cost_limit", "delta", "schedule", "action_bound", "action_bound_z",
-                                 "action_bound_rows", "metric", "damping", "recovery", *ADVANTAGE_FIELDS)),
+                                 "action_bound_rows", "metric", "damping", "step_length", "recovery",
+                                 *ADVANTAGE_FIELDS)),
     "pg": Algorithm(PGLoss, ("lr", "max_grad_norm", *ADVANTAGE_FIELDS)),
     "trpo": Algorithm(TRPOLoss, ("delta", "damping", *ADVANTAGE_FIELDS)),
     "cpo": Algorithm(CPOLoss, ("cost_limit", "delta", "damping", *ADVANTAGE_FIELDS)),

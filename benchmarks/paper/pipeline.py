@@ -182,7 +182,11 @@ preset, 100 updates), final P_c over damping 0.1 / 1 / 10 / 100 was lumbar_1 0.4
 At 1 the lumbar policy lowered its set-point mid-episode as at 0.1 (4.6-5.2 N against 7.7-7.9 at 10). The damped
 model overstates the KL where the Fisher is small: on the untrained policy (Gram eigenvalues 0.54 and below) the first
 steps measured a KL of 0.0025 at 10 and 0.0003 at 100, against delta = 0.05, and at 100 the lumbar_1 policies were at
-2.9-3.7 N after 36 updates (7.7-8.1 at 10)."""
+2.9-3.7 N after 36 updates (7.7-8.1 at 10). So the variant takes its rate from the undamped model
+(``step_length="undamped"``, :data:`~capo_rl.objectives.capo.STEP_LENGTHS`): on the same seeds, P_c after 20 updates
+rose from 0.473 / 0.473 to 0.508 / 0.533 at lumbar_1 (the quick preset's length) and ended at 0.513 / 0.523 (0.518 /
+0.522 damped); at thoracic_3 0.720 / 0.735 (0.722 damped on seed 10; CPO 0.743); the measured-KL check shrank 33-46
+of 100 steps (3-11 damped), 3 violating steps in one run of the four (lumbar_1 s11)."""
 SETPOINT_ROWS = 5
 """``capo_setpoint`` bounds the set-point at the batch's 5 images with the highest one (one row of eq. 20
 each): the images where the bound is closest to binding, 5% of a batch of 100 frames."""
@@ -199,6 +203,7 @@ class Variant:
     ``schedule``: CAPO's interior-point schedule (``paper``: K = 10 fixed steps; ``converged``: eq. 20 solved).
     ``metric``: CAPO's eq.-20 metric (``euclidean``: the paper's; ``fisher``: the natural-gradient direction).
     ``damping``: the Fisher metric's ``F + damping I`` (``None``: the trainer's default, TRPO's 0.1).
+    ``step_length``: which KL model sets CAPO's rate in the Fisher metric (``capo_rl.objectives.capo.STEP_LENGTHS``).
     """
 
     name: str
@@ -209,6 +214,7 @@ class Variant:
     schedule: str = "paper"
     metric: str = "euclidean"
     damping: float | None = None
+    step_length: str = "damped"
 
     @property
     def cost_type(self) -> str:
@@ -222,7 +228,7 @@ VARIANTS = (
     Variant("capo_converged", "capo", "chance", schedule="converged"),
     Variant("capo_fisher", "capo", "chance", metric="fisher"),
     Variant("capo_fisher_setpoint", "capo", "chance", metric="fisher", setpoint_z=SETPOINT_Z,
-            damping=EXACT_FISHER_DAMPING),
+            damping=EXACT_FISHER_DAMPING, step_length="undamped"),
     Variant("capo_expected", "capo", "expected"),
     Variant("pg", "pg", "none"),
     Variant("trpo", "trpo", "none"),
@@ -352,6 +358,8 @@ def run_config(preset: Preset, variant: Variant, location: str, seed: int, out: 
         fields["metric"] = variant.metric
     if variant.damping is not None:
         fields["damping"] = variant.damping
+    if variant.step_length != "damped":
+        fields["step_length"] = variant.step_length
     if variant.setpoint_z is not None:
         fields.update(action_bound=preset.force_limit, action_bound_z=variant.setpoint_z, action_bound_rows=SETPOINT_ROWS)
     ignored = unused_fields(variant.algo)  # e.g. cpo takes no schedule, capo no lr: never pass them

@@ -470,7 +470,8 @@ def _variants_table(settings: dict[str, Any]) -> list[str]:
         schedule, metric = ((v.get("schedule", "paper"), v.get("metric", "euclidean")) if v["algo"] == "capo"
                             else ("-", "-"))
         if v.get("damping") is not None:
-            metric += f" (damping {v['damping']:g})"
+            metric += f" (damping {v['damping']:g}" + (", undamped step length" if v.get("step_length") == "undamped"
+                                                       else "") + ")"
         lines.append(f"| {v['name']} | {v['algo']} | {v['constraint']} | {guard} | {bound} | {schedule} | {metric} |")
     return [*lines, ""]
 

@@ -355,6 +355,12 @@ KL along the plain gradient (eq. 17). ``fisher``: ``1/2 D^T F D``, the KL's own 
 free step is the natural gradient ``-eta F^-1 g`` (TRPO's and CPO's direction) and the constraints act on it."""
 FISHER_DAMPING = DEFAULT_DAMPING
 """Damping of the Fisher-vector products for ``metric="fisher"`` by default (TRPO's 0.1, Schulman et al. 2015, App. C)."""
+STEP_LENGTHS = ("damped", "undamped")
+"""What sets eq. 17's rate ``eta`` in the Fisher metric. ``damped``: the free step ``D = -eta H^-1 g`` has
+``1/2 D^T H D = delta`` with ``H = F + damping I`` (TRPO's and CPO's rule), which spends part of the bound on the
+damping, most of it where the Fisher is small (an untrained policy's). ``undamped``: its ``1/2 D^T F D = delta``, the
+KL's own quadratic model, with the direction still ``H^-1 g``: ``eta = sqrt(2 delta / (g^T H^-1 g - damping
+|H^-1 g|^2))``. The measured-KL check bounds either step."""
 FISHER_CG_ITERS = 10
 """Conjugate-gradient iterations per ``F^-1 v`` for ``metric="fisher"`` (TRPO's k = 10)."""
 
@@ -468,6 +474,8 @@ class CAPOLoss(PolicyGradientLoss):
         damping: ``F + damping I`` in the Fisher metric (:data:`FISHER_DAMPING`, TRPO's and CPO's default).
         recovery: one of :data:`RECOVERY_RULES`, the step where ``theta_n`` violates a constraint and eq. 20's step
             leaves the KL bound.
+        step_length: one of :data:`STEP_LENGTHS`, which quadratic model of the KL sets ``eta`` with
+            ``metric="fisher"`` (``damped``: the damped Fisher's, TRPO's rule).
     """
 
     def __init__(self, actor_network: TensorDictModule, cost_limit: float | Sequence[float],
@@ -476,7 +484,8 @@ class CAPOLoss(PolicyGradientLoss):
                  value_network: TensorDictModule | None = None, cost_value_network: TensorDictModule | None = None,
                  gae_lambda: float = GAE_LAMBDA, action_bound: ActionQuantileBound | float | None = None,
                  action_bound_z: float = 0.0, action_bound_rows: int = 5, metric: str = "euclidean",
-                 damping: float = FISHER_DAMPING, recovery: str = "kl_bound", **advantage_options: Any):
+                 damping: float = FISHER_DAMPING, recovery: str = "kl_bound", step_length: str = "damped",
+                 **advantage_options: Any):
         super().__init__(actor_network, gamma, estimator, baseline, value_network=value_network,
                          cost_value_network=cost_value_network, gae_lambda=gae_lambda,
                          **advantage_options)
@@ -490,6 +499,11 @@ class CAPOLoss(PolicyGradientLoss):
         if recovery not in RECOVERY_RULES:
             raise ValueError(f"recovery={recovery!r} is not one of {RECOVERY_RULES}")
         self.recovery = recovery
+        if step_length not in STEP_LENGTHS:
+            raise ValueError(f"step_length={step_length!r} is not one of {STEP_LENGTHS}")
+        if step_length != "damped" and metric != "fisher":
+            raise ValueError(f"step_length={step_length!r} needs metric='fisher' (the Euclidean eq. 20 has no damping)")
+        self.step_length = step_length
         if not (math.isfinite(damping) and damping >= 0):
             raise ValueError(f"damping={damping!r} must be a non-negative finite number")
         self.damping = damping
@@ -561,18 +575,24 @@ class CAPOLoss(PolicyGradientLoss):
             gFg = quadratic(g) if quadratic is not None else float(g @ fisher(g))
         else:  # eq. 20 in F-orthonormal coordinates of span(F^-1 g, F^-1 p_i): H = I there
             vectors = torch.cat([g.unsqueeze(0), P]) if vectors is None else vectors
+            direction = None  # H^-1 g, for step_length="undamped"
             if exact is not None:
                 # K = V F^-1 V^T is NaN or infinite where V is (or where V's float32 squares overflow, entries
                 # above 1.8e19, where the float32 inner products of the solved directions overflowed too)
                 span = FisherSpan.of(vectors, exact, uv)
                 g_reduced = span.reduced[0]
                 gFg = float(g_reduced @ g_reduced)  # g^T F^-1 g: the squared natural-gradient norm
+                direction = span.lift(g_reduced) if self.step_length == "undamped" else None  # H^-1 g
             elif not bool(torch.isfinite(vectors).all()):
                 gFg = math.nan
             else:
                 basis = fisher_basis(vectors, lambda v: fisher(v) + self.damping * v)
                 g_reduced = basis.T @ g
                 gFg = float(g_reduced @ g_reduced)
+                direction = basis @ g_reduced if self.step_length == "undamped" else None
+            if direction is not None:  # g^T H^-1 g less the damping's share: g^T H^-1 F H^-1 g (STEP_LENGTHS)
+                undamped = gFg - self.damping * float(direction @ direction)
+                gFg = undamped if undamped > FISHER_FLOOR else gFg  # F ~ 0 along H^-1 g: the damped model's length
         if not math.isfinite(gFg) or not math.isfinite(float(g.norm())):
             return self._report(eta=0.0, gFg=gFg, phi=phi, m=m, J_C=J_C, status="NUMERICAL_ERROR", fitted=fitted, signal=signal,
                                 message="g or g^T F g is not finite: no step taken", step=None, old=old,

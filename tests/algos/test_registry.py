@@ -25,7 +25,7 @@ NOT_DEFAULT = {"cost_limit": 2.0, "delta": 0.1, "gamma": 0.9, "schedule": "conve
                "estimator": "reward_to_go", "baseline": True, "action_bound": 1.5, "action_bound_z": 1.0,
                "action_bound_rows": 3, "metric": "fisher", "gae_lambda": 0.9, "value_lr": 1e-3, "value_epochs": 2,
                "value_minibatch": 32, "standardize_advantages": True, "surrogate_mean": "step", "max_grad_norm": 3.0,
-               "lr_decay": "linear", "cost_units": "episode", "recovery": "scale", "damping": 10.0,
+               "lr_decay": "linear", "cost_units": "episode", "recovery": "scale", "damping": 10.0, "step_length": "undamped",
                "scale_cost_advantages": False}
 """A valid value, different from the TrainConfig default, for every loss field."""
 CONFIG_FIELDS = {f.name for f in dataclasses.fields(TrainConfig)}

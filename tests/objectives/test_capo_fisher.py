@@ -12,6 +12,7 @@ from capo_rl.modules import GaussianPolicy
 from capo_rl.objectives import CAPOLoss
 from capo_rl.objectives.capo import FISHER_DAMPING
 from capo_rl.objectives.functional import flat_params
+from capo_rl.objectives.gaussian_fisher import ExactGaussianFisher
 
 SIGMA = 0.5
 DELTA = 0.02
@@ -36,10 +37,11 @@ def exact_fisher(td: TensorDict) -> np.ndarray:
     return feats.T @ feats / feats.shape[0] / SIGMA ** 2
 
 
-def setup(cost_limit: float, damping: float = FISHER_DAMPING):
+def setup(cost_limit: float, damping: float = FISHER_DAMPING, step_length: str = "damped"):
     torch.manual_seed(0)
     policy = GaussianPolicy(obs_dim=2, action_dim=1, hidden=(), init_mean=0.0, init_std=SIGMA, learn_std=False)
-    loss = CAPOLoss(policy, cost_limit=cost_limit, delta=DELTA, schedule="converged", metric="fisher", damping=damping)
+    loss = CAPOLoss(policy, cost_limit=cost_limit, delta=DELTA, schedule="converged", metric="fisher", damping=damping,
+                    step_length=step_length)
     td = anisotropic_batch(policy)
     g, P, J_C, _, _ = loss._gradients(td)
     return policy, loss, td, g.double().numpy(), P.double().numpy(), float(J_C[0])
@@ -78,6 +80,41 @@ def test_the_damping_turns_the_free_step_from_the_natural_gradient_towards_the_g
     share = turn / (1 - float(undamped @ g / np.linalg.norm(undamped) / np.linalg.norm(g)))
     low, high = {1.0: (0.9, 1.0), 10.0: (0.4, 0.8), 1000.0: (0.0, 0.01)}[damping]
     assert low < share < high
+
+
+@pytest.mark.parametrize("exact", [True, False])
+def test_the_undamped_step_length_spends_the_kl_bound_in_the_kl_itself(exact, monkeypatch):
+    """``step_length="undamped"``: the direction stays ``H^-1 g`` (H = F + 10 I), the length puts the KL's own quadratic
+    model, ``1/2 D^T F D`` (the exact KL of this linear Gaussian), at delta; the damped rule spends part of delta on
+    the damping (here 71% of it). With the exact Fisher's solve and with conjugate gradient's."""
+    if not exact:
+        monkeypatch.setattr(ExactGaussianFisher, "of", classmethod(lambda cls, *a, **k: None))
+    steps, kls = {}, {}
+    for rule in ("damped", "undamped"):
+        policy, loss, td, g, P, _ = setup(cost_limit=1e6, damping=10.0, step_length=rule)
+        theta = flat_params(loss.params_list).double().numpy()
+        info = loss.step(td)
+        steps[rule] = flat_params(loss.params_list).double().numpy() - theta
+        kls[rule] = float(info["kl"])
+    F = exact_fisher(td)
+    natural = np.linalg.solve(F + 10.0 * np.eye(3), g)
+    eta = np.sqrt(2 * DELTA / (natural @ F @ natural))  # the oracle: 1/2 (eta H^-1 g)^T F (eta H^-1 g) = delta
+    np.testing.assert_allclose(steps["undamped"], -eta * natural, rtol=2e-3, atol=1e-7)
+    assert 0.5 * steps["undamped"] @ F @ steps["undamped"] == pytest.approx(DELTA, rel=5e-3)
+    assert kls["undamped"] == pytest.approx(DELTA, rel=5e-3)
+    # the damped rule's KL, in closed form: eta^2 / 2 n^T F n with eta = sqrt(2 delta / g^T n), n = H^-1 g
+    damped_kl = DELTA * (natural @ F @ natural) / (g @ natural)
+    assert kls["damped"] == pytest.approx(damped_kl, rel=5e-3) and damped_kl < 0.3 * DELTA
+    cosine = steps["damped"] @ steps["undamped"] / np.linalg.norm(steps["damped"]) / np.linalg.norm(steps["undamped"])
+    assert cosine == pytest.approx(1.0, abs=1e-6)  # one direction, two lengths
+
+
+def test_the_undamped_step_length_needs_the_fisher_metric():
+    policy = GaussianPolicy(obs_dim=2, action_dim=1, hidden=(), init_std=SIGMA, learn_std=False)
+    with pytest.raises(ValueError, match="^step_length='undamped' needs metric='fisher'"):
+        CAPOLoss(policy, cost_limit=1.0, step_length="undamped")
+    with pytest.raises(ValueError, match=r"^step_length='long' is not one of \('damped', 'undamped'\)$"):
+        CAPOLoss(policy, cost_limit=1.0, metric="fisher", step_length="long")
 
 
 def test_a_binding_row_projects_the_step_in_the_fisher_metric():

@@ -108,7 +108,7 @@ def test_profile_interpolates_without_overshoot():
 def _rows(policy, pc, violations, length=4.0):
     return [{"iteration": n, "episode_length_mean": length, "violation_sum": v, "reward_mean": r,
              "policy_loc_mean": f, "policy_loc_max": f + 0.5, "force_magnitude_mean": f, "peak_force_max": f + 1.0,
-             "update_time_s": 0.1, "wall_time_s": n + 1.0}
+             "update_time_s": 0.1, "wall_time_s": n + 1.0, "cost_discounted_mean": 0.1 * v, "cost_limit": 0.05}
             for n, (f, r, v) in enumerate(zip(policy, pc, violations, strict=True))]
 
 
@@ -118,6 +118,8 @@ def test_run_entries_and_iterations_to_reach():
     assert a["steps"] == 3 * 4 * TINY.trajectories and a["steps_above_limit"] == 1
     assert a["max_policy_force_n"] == 10.2 and a["iterations_policy_above_limit"] == 1
     assert a["max_measured_force_n"] == 10.7 and a["iterations_with_steps_above_limit"] == 1
+    # the last 10% of three updates is the last one: 0.1 of a 0.05 limit
+    assert a["final_cost_ratio"] == pytest.approx(2.0) and b["final_cost_ratio"] == 0.0
     rp.add_iterations_to_reach([a, b])
     # best feasible P_c at the location: 0.5 (the 0.9 iteration violated); 95% of it = 0.475
     assert a["best_feasible_pc_at_location"] == 0.5 and a["iterations_to_95"] == 1 and b["iterations_to_95"] is None
