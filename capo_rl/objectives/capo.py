@@ -575,24 +575,25 @@ class CAPOLoss(PolicyGradientLoss):
             gFg = quadratic(g) if quadratic is not None else float(g @ fisher(g))
         else:  # eq. 20 in F-orthonormal coordinates of span(F^-1 g, F^-1 p_i): H = I there
             vectors = torch.cat([g.unsqueeze(0), P]) if vectors is None else vectors
-            direction = None  # H^-1 g, for step_length="undamped"
             if exact is not None:
                 # K = V F^-1 V^T is NaN or infinite where V is (or where V's float32 squares overflow, entries
                 # above 1.8e19, where the float32 inner products of the solved directions overflowed too)
                 span = FisherSpan.of(vectors, exact, uv)
                 g_reduced = span.reduced[0]
                 gFg = float(g_reduced @ g_reduced)  # g^T F^-1 g: the squared natural-gradient norm
-                direction = span.lift(g_reduced) if self.step_length == "undamped" else None  # H^-1 g
+                if self.step_length == "undamped":  # g^T H^-1 F H^-1 g from the Gram (uv's first column is U g)
+                    undamped = exact.solved_form(g, None if uv is None else uv[:, 0])
+                    gFg = undamped if undamped > FISHER_FLOOR else gFg  # F ~ 0 along H^-1 g: the damped length
             elif not bool(torch.isfinite(vectors).all()):
                 gFg = math.nan
             else:
                 basis = fisher_basis(vectors, lambda v: fisher(v) + self.damping * v)
                 g_reduced = basis.T @ g
                 gFg = float(g_reduced @ g_reduced)
-                direction = basis @ g_reduced if self.step_length == "undamped" else None
-            if direction is not None:  # g^T H^-1 g less the damping's share: g^T H^-1 F H^-1 g (STEP_LENGTHS)
-                undamped = gFg - self.damping * float(direction @ direction)
-                gFg = undamped if undamped > FISHER_FLOOR else gFg  # F ~ 0 along H^-1 g: the damped model's length
+                if self.step_length == "undamped":  # g^T H^-1 g less the damping's share: g^T H^-1 F H^-1 g
+                    direction = basis @ g_reduced  # H^-1 g
+                    undamped = gFg - self.damping * float(direction @ direction)
+                    gFg = undamped if undamped > FISHER_FLOOR else gFg
         if not math.isfinite(gFg) or not math.isfinite(float(g.norm())):
             return self._report(eta=0.0, gFg=gFg, phi=phi, m=m, J_C=J_C, status="NUMERICAL_ERROR", fitted=fitted, signal=signal,
                                 message="g or g^T F g is not finite: no step taken", step=None, old=old,

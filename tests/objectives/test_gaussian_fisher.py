@@ -75,6 +75,10 @@ def test_the_operator_and_the_product_are_the_dense_kl_hessian_and_the_solve_its
         torch.testing.assert_close(fisher.matvec(v), expected, rtol=1e-4, atol=1e-5)
         solved = np.linalg.solve(dense.numpy() + damping * np.eye(fisher.dim), v.double().numpy())
         torch.testing.assert_close(fisher.solve(v), torch.from_numpy(solved).float(), rtol=1e-3, atol=1e-4)
+        # the undamped KL's form at the solved direction, from the Gram alone (CAPO's step_length="undamped")
+        form = float(solved @ dense.numpy() @ solved)
+        assert fisher.solved_form(v) == pytest.approx(form, rel=1e-3)
+        assert fisher.solved_form(v, u=fisher.u_rows(v.unsqueeze(0))[:, 0]) == pytest.approx(form, rel=1e-3)
         # conjugate gradient's product on larger batches (GaussianFisherProduct): the same Hessian, undamped
         product = GaussianFisherProduct.of(policy, obs, params)
         torch.testing.assert_close(product(v), (dense @ v.double()).float(), rtol=1e-4, atol=1e-5)
