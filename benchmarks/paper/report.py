@@ -469,9 +469,10 @@ def _variants_table(settings: dict[str, Any]) -> list[str]:
                  f"mu(s) + {v['setpoint_z']:g} sigma <= limit at the batch's {settings['setpoint_rows']} highest images")
         schedule, metric = ((v.get("schedule", "paper"), v.get("metric", "euclidean")) if v["algo"] == "capo"
                             else ("-", "-"))
-        if v.get("damping") is not None:
-            metric += f" (damping {v['damping']:g}" + (", undamped step length" if v.get("step_length") == "undamped"
-                                                       else "") + ")"
+        notes = ([f"damping {v['damping']:g}"] if v.get("damping") is not None else []) + (
+            ["undamped step length"] if v.get("step_length", "damped") != "damped" else [])
+        if notes:
+            metric += f" ({', '.join(notes)})"
         lines.append(f"| {v['name']} | {v['algo']} | {v['constraint']} | {guard} | {bound} | {schedule} | {metric} |")
     return [*lines, ""]
 

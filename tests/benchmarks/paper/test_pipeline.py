@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sys
@@ -286,3 +287,13 @@ def test_the_dominance_table_shows_each_part_with_what_decided_it():
               ("steps_above_limit", "final_pc", "iterations_to_95", "update_time_s")}} for v in ("capo_fisher_setpoint", "cpo")]
     results = {"table": table, "claims": claims}
     assert capo_vs_cpo(results)[0].count("\n") == 2  # header, rule and the lumbar_2 row of capo_fisher_setpoint
+
+
+def test_the_variants_table_names_each_capo_metric_with_its_damping_and_step_length():
+    from capo_rl.benchmarks.paper.report import _variants_table
+
+    chosen = [dataclasses.asdict(v) for v in rp.VARIANTS if v.name in ("capo", "capo_fisher_setpoint", "cpo")]
+    lines = _variants_table({"variants": chosen, "setpoint_rows": rp.SETPOINT_ROWS})
+    rows = {line.split(" | ")[0].removeprefix("| "): line for line in lines[2:] if line}
+    assert rows["capo"].endswith("| paper | euclidean |") and rows["cpo"].endswith("| - | - |")
+    assert rows["capo_fisher_setpoint"].endswith("| paper | fisher (damping 10, undamped step length) |")
