@@ -157,7 +157,8 @@ class TrainConfig:
             MLP Gaussian on a small batch, :class:`capo_rl.objectives.gaussian_fisher.ExactGaussianFisher`).
         damping: the Fisher metric's ``F + damping I`` (TRPO, CPO, CAPO with ``metric="fisher"``); TRPO's 0.1 by
             default (:data:`capo_rl.objectives.trust_region.DEFAULT_DAMPING`). With conjugate gradient's 10 steps the
-            truncation damps the Fisher's small eigenvalues too; an exact solve has only this.
+            truncation damps the Fisher's small eigenvalues too; an exact solve has only this. With
+            ``delta_per_action_dim`` the losses get it times the action dimension, as ``delta``.
         step_length: CAPO's rate ``eta`` with ``metric="fisher"``, one of :data:`STEP_LENGTHS` (``damped``: the free
             step spends the KL bound in the damped model, TRPO's rule; ``undamped``: in the KL's own).
         recovery: CAPO's step where the batch violates a constraint and eq. 20's step leaves the KL bound, one of
@@ -268,7 +269,10 @@ class TrainConfig:
         _check_choice("estimator", self.estimator, ESTIMATORS)
         _check_choice("metric", self.metric, METRICS)
         _check_choice("recovery", self.recovery, RECOVERY_RULES)
-        _check_choice("step_length", self.step_length, STEP_LENGTHS)  # CAPOLoss refuses it beside metric="euclidean"
+        _check_choice("step_length", self.step_length, STEP_LENGTHS)
+        if self.step_length != "damped" and self.metric != "fisher" and self.algo == "capo":
+            raise ValueError(f"step_length={self.step_length!r} needs metric='fisher' (metric={self.metric!r} has no "
+                             "damping to leave out)")
         _check_choice("lr_decay", self.lr_decay, LR_DECAYS)
         _check_choice("preset", self.preset, PRESET_NAMES)
         _check_choice("cost_measure", self.cost_measure, COST_MEASURES)

@@ -179,7 +179,7 @@ def make_loss(cfg: TrainConfig, actor: GaussianPolicy, obs_shape: tuple[int, ...
 
     ``cfg.delta_per_action_dim``: the trust region of a KL averaged over the ``action_dim`` dimensions too,
     ``1/2 x^T (F / d + damping I) x <= delta``, is ``1/2 x^T (F + d damping I) x <= d delta`` in the total KL's
-    Fisher matrix ``F``: the loss gets ``delta * d`` and its (default) Fisher damping times ``d``.
+    Fisher matrix ``F``: the loss gets ``delta * d`` and ``cfg.damping * d``.
     ``cfg.lr_decay="linear"``: the loss's rate decays over the run's ``cfg.iterations`` updates.
     """
     options = loss_options(cfg.algo, cfg)

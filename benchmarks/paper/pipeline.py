@@ -141,19 +141,21 @@ REACH_FRACTION = 0.95
 """'Iterations to 95%': the first iteration whose P_c reaches this fraction of the best feasible P_c."""
 FINAL_COST_SHARE = 0.1
 """'Final cost / limit': the constraint's measured value (the batch's mean discounted episode cost) over the last
-10% of a run's updates (at least one), divided by its limit; above 1, the policy the run ended with breaks the
-constraint it was given. Safe-RL papers judge a constrained learner so, by its final cost against the limit (e.g.
-Achiam et al. 2017, Fig. 1-2; OmniSafe's and Safety-Gymnasium's benchmark tables)."""
+10% of a run's updates (at least one), divided by its limit; above 1, the policies of the run's last batches broke
+the constraint it was given (each row's batch is the one its update learned from). Safe-RL papers judge a
+constrained learner so, by its final cost against the limit (e.g. Achiam et al. 2017, Fig. 1-2; OmniSafe's and
+Safety-Gymnasium's benchmark tables)."""
 
 
-def final_cost_ratio(rows: list[dict[str, Any]]) -> float:
-    """The mean ``cost_discounted_mean / cost_limit`` over the last :data:`FINAL_COST_SHARE` of ``rows``.
+def final_cost_ratio(rows: list[dict[str, Any]]) -> float | None:
+    """The mean ``cost_discounted_mean / cost_limit`` over the last :data:`FINAL_COST_SHARE` of ``rows`` (``None``
+    where none of them ended an episode).
 
     >>> final_cost_ratio([{"cost_discounted_mean": c, "cost_limit": 0.5} for c in [9.0] * 18 + [0.5, 1.0]])
     1.5
     """
-    last = rows[-max(1, round(FINAL_COST_SHARE * len(rows))):]
-    return float(np.mean([r["cost_discounted_mean"] / r["cost_limit"] for r in last]))
+    last = [r for r in rows[-max(1, round(FINAL_COST_SHARE * len(rows))):] if r.get("cost_discounted_mean") is not None]
+    return float(np.mean([r["cost_discounted_mean"] / r["cost_limit"] for r in last])) if last else None
 
 
 SETPOINT_Z = 1.0

@@ -355,7 +355,7 @@ _TABLE_COLUMNS = (("final_pc", "final P_c"), ("final_cost_ratio", "final cost / 
 def _table(rows: list[dict[str, Any]]) -> str:
     head = "| variant | location | seeds | " + " | ".join(h for _, h in _TABLE_COLUMNS) + " |"
     sep = "|" + "---|" * (3 + len(_TABLE_COLUMNS))
-    body = [f"| {r['variant']} | {r['location']} | {r['seeds']} | " + " | ".join(fmt(r[k]) for k, _ in _TABLE_COLUMNS) + " |"
+    body = [f"| {r['variant']} | {r['location']} | {r['seeds']} | " + " | ".join(fmt(r.get(k)) for k, _ in _TABLE_COLUMNS) + " |"
             for r in rows]
     return "\n".join([head, sep, *body])
 
@@ -383,7 +383,7 @@ def compared_capo(results: dict[str, Any]) -> str:
 
 def capo_vs_cpo(results: dict[str, Any], capo: str | None = None) -> tuple[str, list[str]]:
     """The side-by-side table of ``capo`` (default :func:`compared_capo`) and CPO, and the sentences saying where CAPO
-    wins, where it loses, and where each ends within its constraint (final cost / limit at most 1)."""
+    wins, where it loses, and where each ends within its constraint (mean final cost / limit at most 1)."""
     rows = {(r["variant"], r["location"]): r for r in results["table"]}
     capo = compared_capo(results) if capo is None else capo
     keys = ("steps_above_limit", "final_pc", "final_cost_ratio", "iterations_to_95", "update_time_s")
@@ -412,7 +412,7 @@ def capo_vs_cpo(results: dict[str, Any], capo: str | None = None) -> tuple[str, 
             sentences.append(f"- {label}: CAPO at {', '.join(wins) or 'no location'}; "
                              f"CPO at {', '.join(losses) or 'no location'}.")
     if any((r.get("final_cost_ratio") or {}).get("mean") is not None for r in rows.values()):
-        sentences.append(f"- ends within its constraint (final cost / limit <= 1): CAPO at "
+        sentences.append(f"- ends within its constraint (final cost / limit <= 1, mean over seeds): CAPO at "
                          f"{', '.join(within['CAPO']) or 'no location'}; CPO at {', '.join(within['CPO']) or 'no location'}.")
     return "\n".join(lines), sentences
 

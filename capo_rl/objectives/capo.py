@@ -426,6 +426,12 @@ class FisherSpan:
         w = self.coords @ y.to(self.coords)
         return self.fisher.solve(w.to(self.vectors) @ self.vectors, u=self.uv @ w)
 
+    def undamped_form(self) -> torch.Tensor:
+        """``Q^T F Q`` without the damping (``[r, r]``, float64): the KL's own quadratic model in these coordinates,
+        ``M^T (V H^-1 F H^-1 V^T) M`` (:meth:`ExactGaussianFisher.solved_gram`)."""
+        form = self.coords.T @ self.fisher.solved_gram(self.vectors, self.uv) @ self.coords
+        return 0.5 * (form + form.T)
+
     def qp(self, eta: float, b: torch.Tensor) -> ReducedQP:
         """Eq. 20, ``min eta g^T D + 1/2 D^T F D s.t. P D <= b``, in these coordinates."""
         return ReducedQP(eta * self.reduced[0], self.reduced[1:], b.to(self.reduced), self.lift)
@@ -569,7 +575,7 @@ class CAPOLoss(PolicyGradientLoss):
         fisher = (None if self.metric == "fisher" and exact is not None and self.recovery != "scale"
                   else self.fisher_product(tensordict, mask, old))
 
-        basis = span = None
+        basis = span = kl_form = None  # kl_form: Q^T F Q in eq. 20's coordinates, for step_length="undamped"
         quadratic = getattr(fisher, "quadratic_form", None)  # v^T F v by one forward-mode pass, where the product has it
         if self.metric == "euclidean":
             gFg = quadratic(g) if quadratic is not None else float(g @ fisher(g))
@@ -581,19 +587,24 @@ class CAPOLoss(PolicyGradientLoss):
                 span = FisherSpan.of(vectors, exact, uv)
                 g_reduced = span.reduced[0]
                 gFg = float(g_reduced @ g_reduced)  # g^T F^-1 g: the squared natural-gradient norm
-                if self.step_length == "undamped":  # g^T H^-1 F H^-1 g from the Gram (uv's first column is U g)
-                    undamped = exact.solved_form(g, None if uv is None else uv[:, 0])
-                    gFg = undamped if undamped > FISHER_FLOOR else gFg  # F ~ 0 along H^-1 g: the damped length
+                if self.step_length == "undamped":
+                    kl_form = span.undamped_form()
             elif not bool(torch.isfinite(vectors).all()):
                 gFg = math.nan
             else:
                 basis = fisher_basis(vectors, lambda v: fisher(v) + self.damping * v)
                 g_reduced = basis.T @ g
                 gFg = float(g_reduced @ g_reduced)
-                if self.step_length == "undamped":  # g^T H^-1 g less the damping's share: g^T H^-1 F H^-1 g
-                    direction = basis @ g_reduced  # H^-1 g
-                    undamped = gFg - self.damping * float(direction @ direction)
-                    gFg = undamped if undamped > FISHER_FLOOR else gFg
+                if self.step_length == "undamped":  # Q^T F Q from one product per coordinate
+                    images = torch.stack([fisher(q) for q in basis.T])
+                    kl_form = (basis.T @ images.T).double()
+                    kl_form = 0.5 * (kl_form + kl_form.T)
+            if kl_form is not None and math.isfinite(gFg):  # the free step's undamped KL, STEP_LENGTHS
+                undamped = float(g_reduced.double() @ kl_form @ g_reduced.double())  # g^T H^-1 F H^-1 g
+                if math.isfinite(undamped) and undamped > FISHER_FLOOR:  # F ~ 0 along H^-1 g: the damped length
+                    gFg = undamped
+                else:
+                    kl_form = None
         if not math.isfinite(gFg) or not math.isfinite(float(g.norm())):
             return self._report(eta=0.0, gFg=gFg, phi=phi, m=m, J_C=J_C, status="NUMERICAL_ERROR", fitted=fitted, signal=signal,
                                 message="g or g^T F g is not finite: no step taken", step=None, old=old,
@@ -605,7 +616,7 @@ class CAPOLoss(PolicyGradientLoss):
         step, message, eta_taken = None, res.message, eta
         if usable and recovery and self.recovery == "kl_bound":
             res, scale, note = kl_bounded_step(qp, self._recovery_solver(), self.delta,
-                                               self._kl_model(qp, span, basis, fisher), first=res)
+                                               self._kl_model(qp, span, basis, fisher, kl_form), first=res)
             usable, eta_taken = _usable(res), scale * eta
             message = f"{res.message}; {note}" if note else res.message
         if usable:
@@ -649,9 +660,13 @@ class CAPOLoss(PolicyGradientLoss):
 
     @staticmethod
     def _kl_model(qp: ReducedQP, span: FisherSpan | None, basis: torch.Tensor | None,
-                  fisher: Callable[[torch.Tensor], torch.Tensor] | None) -> Callable[[torch.Tensor], float]:
-        """``y -> 1/2 D^T F D`` of the step ``D = qp.lift(y)``: ``1/2 ||y||^2`` in the Fisher metric's coordinates (with
-        its damping), else ``1/2 y^T (Q^T F Q) y`` from one Fisher-vector product per coordinate, made on first use."""
+                  fisher: Callable[[torch.Tensor], torch.Tensor] | None,
+                  kl_form: torch.Tensor | None = None) -> Callable[[torch.Tensor], float]:
+        """``y -> 1/2 D^T F D`` of the step ``D = qp.lift(y)``: ``1/2 y^T kl_form y`` where the undamped form is given
+        (``step_length="undamped"``), ``1/2 ||y||^2`` in the Fisher metric's coordinates (with its damping), else
+        ``1/2 y^T (Q^T F Q) y`` from one Fisher-vector product per coordinate, made on first use."""
+        if kl_form is not None:
+            return lambda y: 0.5 * float(y.double() @ kl_form @ y.double())
         if span is not None or basis is not None:
             return lambda y: 0.5 * float(y @ y)
         form: list[torch.Tensor] = []

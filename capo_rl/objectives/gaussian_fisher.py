@@ -247,19 +247,23 @@ class ExactGaussianFisher:
         mean = full - sigma - uv.T @ torch.cholesky_solve(uv, self._cholesky)
         return mean / self.damping + sigma / (2.0 + self.damping)
 
-    def solved_form(self, v: torch.Tensor, u: torch.Tensor | None = None) -> float:
-        """``v^T H^-1 F H^-1 v`` with ``H = F + damping I``: the undamped KL's quadratic form at the solved direction
-        ``H^-1 v``, without forming it.
+    def solved_gram(self, vectors: torch.Tensor, uv: torch.Tensor | None = None) -> torch.Tensor:
+        """``V H^-1 F H^-1 V^T`` (``[r, r]``, float64) with ``H = F + damping I``: the undamped KL's quadratic form
+        between the solved directions ``H^-1 v`` of the rows of ``vectors``, from ``U V^T`` alone.
 
-        On the mean's block ``U H^-1 v = (damping I + G)^{-1} U v`` (Woodbury; ``G = U U^T``), so the form is the
-        squared norm of that small solve; ``log sigma`` adds ``2 |v_sigma|^2 / (2 + damping)^2``. ``u``: ``U v`` when
-        the caller has it (a column of :meth:`u_rows`)."""
-        pieces = self._split(v)
-        u = self._u(pieces).double() if u is None else u.double()
-        w = torch.cholesky_solve(u.unsqueeze(-1), self._cholesky).squeeze(-1)
-        sigma = sum(float(piece.double().pow(2).sum()) for piece, slot in zip(pieces, self.slots, strict=True)
-                    if slot is None)
-        return float(w @ w) + 2.0 * sigma / (2.0 + self.damping) ** 2
+        On the mean's block ``U H^-1 v = (damping I + G)^{-1} U v`` (Woodbury; ``G = U U^T``), so its part is the Gram
+        of those small solves; ``log sigma`` adds ``2 V_sigma V_sigma^T / (2 + damping)^2``. ``uv``: ``U V^T`` when the
+        caller has it (:meth:`u_rows`)."""
+        uv = self.u_rows(vectors) if uv is None else uv.double()
+        w = torch.cholesky_solve(uv, self._cholesky)
+        out = w.T @ w
+        offset = 0
+        for size, slot in zip(self.sizes, self.slots, strict=True):
+            if slot is None:
+                block = vectors[:, offset:offset + size].double()
+                out += 2.0 * (block @ block.T) / (2.0 + self.damping) ** 2
+            offset += size
+        return out
 
     def quantile_rows(self, states: torch.Tensor, component: int, z: float,
                       out: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:

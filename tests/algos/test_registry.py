@@ -92,6 +92,13 @@ def test_make_loss_sets_what_it_is_given():
     assert make_loss(TrainConfig(algo="cpo", env=ENV), actor, (3,)).damping == 0.1  # TRPO's, unless set
 
 
+def test_an_undamped_step_length_beside_the_euclidean_metric_raises_one_line():
+    with pytest.raises(ValueError) as err:
+        config_for("capo", ENV, ["step_length=undamped"])
+    assert str(err.value) == "step_length='undamped' needs metric='fisher' (metric='euclidean' has no damping to leave out)"
+    assert TrainConfig(algo="capo", env=ENV, metric="fisher", step_length="undamped").step_length == "undamped"
+
+
 @pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf")])
 def test_a_damping_that_is_not_a_positive_number_raises_one_line(bad):
     with pytest.raises(ValueError) as err:
@@ -104,7 +111,8 @@ def test_a_damping_that_is_not_a_positive_number_raises_one_line(bad):
 @pytest.mark.parametrize("name", LOSS_FIELDS)
 def test_a_set_field_the_algorithm_ignores_raises_one_line(algo, name):
     if name not in unused_fields(algo):
-        assert getattr(TrainConfig(algo=algo, env=ENV, **{name: NOT_DEFAULT[name]}), name) == NOT_DEFAULT[name]
+        needs = {"metric": "fisher"} if name == "step_length" else {}  # the undamped length needs the Fisher metric
+        assert getattr(TrainConfig(algo=algo, env=ENV, **needs, **{name: NOT_DEFAULT[name]}), name) == NOT_DEFAULT[name]
         return
     uses = ", ".join(ALGORITHMS[algo].fields)
     message = f"{name}={NOT_DEFAULT[name]!r} is not used by algo {algo!r} (it uses: {uses})"

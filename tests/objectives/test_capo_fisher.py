@@ -141,6 +141,32 @@ def test_a_binding_row_projects_the_step_in_the_fisher_metric():
     assert float(info["lambda"][0]) > 0
 
 
+@pytest.mark.parametrize("exact", [True, False])
+def test_a_recovery_step_keeps_the_undamped_length(exact, monkeypatch):
+    """A start just past the limit (``phi > 0``): eq. 20's step at the undamped ``eta`` is the one-row projection in
+    ``H = F + 10 I`` (closed form, as above) and its KL, measured, is its ``1/2 D^T F D`` under delta, so the recovery
+    keeps that ``eta`` (no scaling into the bound in the damped model, which would have cut it to 0.62 of itself)."""
+    if not exact:
+        monkeypatch.setattr(ExactGaussianFisher, "of", classmethod(lambda cls, *a, **k: None))
+    _, _, _, _, _, J_C = setup(cost_limit=1e6)
+    limit = J_C - 1e-4
+    policy, loss, td, g, P, J_C = setup(cost_limit=limit, damping=10.0, step_length="undamped")
+    F = exact_fisher(td)
+    H = F + 10.0 * np.eye(3)
+    natural, Hp, p = np.linalg.solve(H, g), np.linalg.solve(H, P[0]), P[0]
+    eta = np.sqrt(2 * DELTA / (natural @ F @ natural))
+    b = limit - J_C
+    nu = max(0.0, (-eta * (p @ natural) - b) / (p @ Hp))
+    expected = -(eta * natural + nu * Hp)
+    theta = flat_params(loss.params_list).double().numpy()
+    info = loss.step(td)
+    step = flat_params(loss.params_list).double().numpy() - theta
+    assert bool(info["recovery"]) and nu > 0
+    np.testing.assert_allclose(step, expected, rtol=5e-3, atol=1e-6)
+    assert float(info["eta_step"]) == pytest.approx(float(info["eta"]), rel=1e-6)
+    assert float(info["kl"]) == pytest.approx(0.5 * expected @ F @ expected, rel=1e-2) and float(info["kl"]) < DELTA
+
+
 def test_an_unknown_metric_is_a_one_line_error():
     policy = GaussianPolicy(obs_dim=1, action_dim=1, hidden=())
     with pytest.raises(ValueError, match=r"metric='riemann' is not one of \('euclidean', 'fisher'\)"):

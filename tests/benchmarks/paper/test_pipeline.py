@@ -41,6 +41,8 @@ def test_presets_carry_the_paper_settings():
                and v.algo != "ppo_lag"}
     assert damping.pop("capo_fisher_setpoint") == rp.EXACT_FISHER_DAMPING == 10.0
     assert set(damping.values()) == {0.1}
+    lengths = {v.name: rp.run_config(paper, v, "lumbar_1", 0, "x").step_length for v in rp.VARIANTS if v.algo == "capo"}
+    assert lengths.pop("capo_fisher_setpoint") == "undamped" and set(lengths.values()) == {"damped"}
 
 
 def test_a_preset_moves_the_world_constants_for_training_and_names_only_what_moved():
@@ -210,7 +212,7 @@ def test_capo_vs_cpo_names_winners():
     text = "\n".join(sentences)
     assert "fewer violating steps: CAPO at lumbar_2" in text and "higher final P_c: CAPO at no location; CPO at lumbar_2" in text
     assert "| lumbar_2 | 0 ± 0 / 3 ± 0 | 0.7 ± 0 / 0.8 ± 0 | 0.4 ± 0 / 3.1 ± 0 |" in markdown
-    assert "ends within its constraint (final cost / limit <= 1): CAPO at lumbar_2; CPO at no location." in text
+    assert "ends within its constraint (final cost / limit <= 1, mean over seeds): CAPO at lumbar_2; CPO at no location." in text
     assert check_claims({"preset": {"force_limit": 10.0}, "runs": [], "scans": {"stages": {}}, "cobb": []}) == {}
 
 
