@@ -151,6 +151,18 @@ class ReducedQP:
         return solver.solve_qp(1.0, c, self.rows, self.b, x0=inner_start(c, self.rows, self.b) if x0 is None else x0)
 
 
+def fisher_gram(columns: torch.Tensor, fisher: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+    """``C F C^T`` (float64, symmetrized) for the rows of ``columns``: one Fisher-vector product per row.
+
+    >>> import torch
+    >>> fisher_gram(torch.eye(2), lambda v: torch.tensor([[2.0, 1.0], [1.0, 3.0]]) @ v).tolist()
+    [[2.0, 1.0], [1.0, 3.0]]
+    """
+    images = torch.stack([fisher(q) for q in columns])
+    gram = (columns @ images.T).double()
+    return 0.5 * (gram + gram.T)
+
+
 def span_qp(c: torch.Tensor, P: torch.Tensor, b: torch.Tensor, basis: torch.Tensor | None = None) -> ReducedQP:
     """Eq. 20 with ``H = I`` reduced to the span of ``c`` and ``P``'s rows (or to ``basis``'s columns, orthonormal in
     ``H``): see :func:`solve_in_span`.
@@ -595,10 +607,8 @@ class CAPOLoss(PolicyGradientLoss):
                 basis = fisher_basis(vectors, lambda v: fisher(v) + self.damping * v)
                 g_reduced = basis.T @ g
                 gFg = float(g_reduced @ g_reduced)
-                if self.step_length == "undamped":  # Q^T F Q from one product per coordinate
-                    images = torch.stack([fisher(q) for q in basis.T])
-                    kl_form = (basis.T @ images.T).double()
-                    kl_form = 0.5 * (kl_form + kl_form.T)
+                if self.step_length == "undamped":
+                    kl_form = fisher_gram(basis.T, fisher)
             if kl_form is not None and math.isfinite(gFg):  # the free step's undamped KL, STEP_LENGTHS
                 undamped = float(g_reduced.double() @ kl_form @ g_reduced.double())  # g^T H^-1 F H^-1 g
                 if math.isfinite(undamped) and undamped > FISHER_FLOOR:  # F ~ 0 along H^-1 g: the damped length
@@ -673,10 +683,7 @@ class CAPOLoss(PolicyGradientLoss):
 
         def model(y: torch.Tensor) -> float:
             if not form:
-                columns = qp.columns()
-                images = torch.stack([fisher(q) for q in columns])
-                gram = (columns @ images.T).double()
-                form.append(0.5 * (gram + gram.T))
+                form.append(fisher_gram(qp.columns(), fisher))
             return 0.5 * float(y @ form[0] @ y)
 
         return model

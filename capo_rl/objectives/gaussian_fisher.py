@@ -237,13 +237,7 @@ class ExactGaussianFisher:
         and ``r`` vectors of ``dim`` entries more."""
         uv = self.u_rows(vectors) if uv is None else uv
         full = gram64(vectors)
-        sigma = torch.zeros_like(full)
-        offset = 0
-        for size, slot in zip(self.sizes, self.slots, strict=True):
-            if slot is None:  # log_std's columns: a few numbers, in float64
-                block = vectors[:, offset:offset + size].double()
-                sigma += block @ block.T
-            offset += size
+        sigma = self._sigma_gram(vectors)
         mean = full - sigma - uv.T @ torch.cholesky_solve(uv, self._cholesky)
         return mean / self.damping + sigma / (2.0 + self.damping)
 
@@ -256,12 +250,16 @@ class ExactGaussianFisher:
         caller has it (:meth:`u_rows`)."""
         uv = self.u_rows(vectors) if uv is None else uv.double()
         w = torch.cholesky_solve(uv, self._cholesky)
-        out = w.T @ w
+        return w.T @ w + 2.0 * self._sigma_gram(vectors) / (2.0 + self.damping) ** 2
+
+    def _sigma_gram(self, vectors: torch.Tensor) -> torch.Tensor:
+        """``V_sigma V_sigma^T`` (float64): the rows' inner products over ``log_std``'s columns alone (zero without it)."""
+        out = torch.zeros(vectors.shape[0], vectors.shape[0], dtype=torch.float64)
         offset = 0
         for size, slot in zip(self.sizes, self.slots, strict=True):
-            if slot is None:
+            if slot is None:  # log_std's columns: a few numbers, in float64
                 block = vectors[:, offset:offset + size].double()
-                out += 2.0 * (block @ block.T) / (2.0 + self.damping) ** 2
+                out += block @ block.T
             offset += size
         return out
 
