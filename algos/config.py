@@ -60,6 +60,10 @@ LOGGERS = ("csv", "wandb", "tensorboard")
 GENERIC_COST_LIMIT = 0.5
 """Default ``d`` on the discounted episode cost ``J_C``: a placeholder for generic envs, not a
 paper value; set ``cost_limit=`` per environment (its scale depends on the env's cost)."""
+COST_BIAS_STEPS = ("all", "feasible")
+"""Which updates' prediction errors the bias correction (``cost_bias_window``) averages: ``all``, or only those whose
+batch was within the constraint (``feasible``: a recovery's shortfall is then :mod:`capo_rl.algos.recovery_fraction`'s
+to measure, and does not feed the correction that the next recovery is sized by)."""
 COST_MEASURES = ("discounted", "episode")
 """What ``cost_limit`` bounds: ``discounted`` = ``J_C``, the mean discounted episode cost (the paper's eq. 18);
 ``episode`` = the mean *undiscounted* episode cost (Safety-Gymnasium's and OmniSafe's convention)."""
@@ -122,6 +126,10 @@ class TrainConfig:
         cost_bias_window: CPO and CAPO get ``J_C`` plus the mean of their last ``cost_bias_window`` prediction errors
             (the measured cost of a batch minus the linearized cost the update before predicted for it), where that
             mean is positive (:mod:`capo_rl.algos.cost_bias`); ``0``: off.
+        cost_bias_steps: one of :data:`COST_BIAS_STEPS`: which updates' errors that mean takes, per constraint.
+        cost_pool_batches: CPO and CAPO get ``J_C`` (and the standard error ``cost_margin_se`` counts) over the ended
+            episodes of the last ``cost_pool_batches`` batches (:mod:`capo_rl.algos.cost_pool`); the rows keep the
+            batch's own beside it (``pooled_cost_mean``); ``1``: the batch alone.
         cost_signal_window: CPO and CAPO scale each constraint's cost gradient (the row they constrain the step
             with, and so its predicted change) by its split-half signal fraction pooled over their last
             ``cost_signal_window`` updates (:mod:`capo_rl.algos.cost_signal`): the linear model then predicts the
@@ -220,6 +228,8 @@ class TrainConfig:
     report_cost_keys: tuple[str, ...] = ()
     cost_margin_se: float = 0.0
     cost_bias_window: int = 0
+    cost_bias_steps: str = "all"
+    cost_pool_batches: int = 1
     cost_signal_window: int = 0
     adaptive_delta: bool = False
     recovery_window: int = 0
@@ -289,11 +299,18 @@ class TrainConfig:
             raise ValueError(f"cost_margin_se={self.cost_margin_se!r} must be a finite number >= 0 (standard errors)")
         if not (isinstance(self.cost_bias_window, int) and self.cost_bias_window >= 0):
             raise ValueError(f"cost_bias_window={self.cost_bias_window!r} must be an integer >= 0")
+        _check_choice("cost_bias_steps", self.cost_bias_steps, COST_BIAS_STEPS)
         if not isinstance(self.adaptive_delta, bool):
             raise ValueError(f"adaptive_delta={self.adaptive_delta!r} must be true or false")
         if self.adaptive_delta and self.algo not in PREDICTING_ALGOS:
             raise ValueError(f"adaptive_delta=True needs a loss that predicts its cost {PREDICTING_ALGOS}, not algo "
                              f"{self.algo!r}")
+        if not (isinstance(self.cost_pool_batches, int) and not isinstance(self.cost_pool_batches, bool)
+                and self.cost_pool_batches >= 1):
+            raise ValueError(f"cost_pool_batches={self.cost_pool_batches!r} must be an integer >= 1")
+        if self.cost_pool_batches > 1 and self.algo not in PREDICTING_ALGOS:
+            raise ValueError(f"cost_pool_batches={self.cost_pool_batches} needs a loss that constrains J_C "
+                             f"{PREDICTING_ALGOS}, not algo {self.algo!r}")
         for name in ("recovery_window", "cost_signal_window", "cost_bias_window"):  # the losses' predictions, windowed
             window = getattr(self, name)
             if name != "cost_bias_window" and not (isinstance(window, int) and not isinstance(window, bool)

@@ -69,9 +69,10 @@ class CostBiasCorrection(ConstraintWindow):
 
     def __init__(self, window: int, cost_keys: Sequence[str]):
         super().__init__(window, cost_keys)
-        self.errors: list[list[float]] = []
+        self.errors: list[list[float]] = [[] for _ in self.cost_keys]  # per constraint, its last counted errors
         self.last_measured: list[float] | None = None
         self.last_change: list[float] | None = None
+        self.last_counted: list[bool] = [True] * len(self.cost_keys)  # which errors of the last step count
         self.last_error: list[float] | None = None  # the error :meth:`observe` measured last (None: none)
 
     def observe(self, measured: Sequence[float] | None) -> dict[str, float]:
@@ -81,7 +82,8 @@ class CostBiasCorrection(ConstraintWindow):
         if measured is not None and self.last_measured is not None and self.last_change is not None:
             error = [m - (prev + change) for m, prev, change in zip(measured, self.last_measured, self.last_change,
                                                                      strict=True)]
-            self.errors = [*self.errors, error][-self.window:]
+            self.errors = [[*kept, e][-self.window:] if counted else kept
+                           for kept, e, counted in zip(self.errors, error, self.last_counted, strict=True)]
             self.last_error = error
             out = dict(zip(self.columns(ERROR_COLUMN), error, strict=True))
         self.last_measured = None if measured is None else [float(m) for m in measured]
@@ -90,14 +92,14 @@ class CostBiasCorrection(ConstraintWindow):
 
     def correction(self) -> list[float]:
         """What the losses' ``J_C`` is raised by: the mean of the last ``window`` errors where positive, else 0."""
-        if not self.errors:
-            return [0.0] * len(self.cost_keys)
-        means = [sum(column) / len(column) for column in zip(*self.errors, strict=True)]
-        return [max(mean, 0.0) for mean in means]
+        return [max(sum(kept) / len(kept), 0.0) if kept else 0.0 for kept in self.errors]
 
-    def record_step(self, diagnostics: Mapping[str, Any]) -> dict[str, float]:
+    def record_step(self, diagnostics: Mapping[str, Any], counted: Sequence[bool] | None = None) -> dict[str, float]:
         """Take the update's diagnostics (``predicted_cost`` and the ``cost_value`` it was given, each one number or
-        one per constraint); return the row's predicted-change columns (empty when the loss predicts nothing)."""
+        one per constraint) and which constraints' errors of this step the correction counts (``None``: all; the
+        trainer's ``cost_bias_steps="feasible"`` counts those the batch was within); return the row's
+        predicted-change columns (empty when the loss predicts nothing)."""
+        self.last_counted = [True] * len(self.cost_keys) if counted is None else [bool(c) for c in counted]
         if "predicted_cost" not in diagnostics or self.last_measured is None:
             self.last_change = None
             return {}
@@ -105,13 +107,22 @@ class CostBiasCorrection(ConstraintWindow):
         self.last_change = [p - g for p, g in zip(predicted, given, strict=True)]
         return dict(zip(self.columns(CHANGE_COLUMN), self.last_change, strict=True))
 
-    def load_rows(self, rows: Sequence[Mapping[str, Any]], measured: Sequence[float] | None) -> None:
-        """Continue from a resumed run's metric rows: the last ``window`` errors, and the last row's measured cost
-        (``measured``) and predicted change."""
+    def load_rows(self, rows: Sequence[Mapping[str, Any]], measured: Sequence[float] | None,
+                  counted: Sequence[Sequence[bool] | None] | None = None) -> None:
+        """Continue from a resumed run's metric rows: the last ``window`` counted errors, and the last row's measured
+        cost (``measured``) and predicted change. ``counted``: per row, what :meth:`record_step` was told of its
+        update (``None``: every error counts)."""
         error_columns, change_columns = self.columns(ERROR_COLUMN), self.columns(CHANGE_COLUMN)
-        self.errors = [[row[c] for c in error_columns] for row in rows
-                       if all(row.get(c) is not None for c in error_columns)][-self.window:]
+        flags = [None] * len(rows) if counted is None else list(counted)
+        self.errors = [[] for _ in self.cost_keys]
+        before = [None, *flags][:len(rows)]  # a row's error measures the update of the row before it
+        for previous, row in zip(before, rows, strict=True):
+            if all(row.get(c) is not None for c in error_columns):
+                for i, column in enumerate(error_columns):
+                    if previous is None or previous[i]:
+                        self.errors[i] = [*self.errors[i], float(row[column])][-self.window:]
         last = rows[-1] if rows else {}
+        self.last_counted = [True] * len(self.cost_keys) if not flags or flags[-1] is None else list(flags[-1])
         self.last_measured = None if measured is None else [float(m) for m in measured]
         changes = [last.get(c) for c in change_columns]
         self.last_change = None if any(c is None for c in changes) else [float(c) for c in changes]

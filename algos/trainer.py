@@ -67,6 +67,7 @@ from tqdm.auto import tqdm
 
 from capo_rl.algos.config import TrainConfig
 from capo_rl.algos.cost_bias import BIAS_COLUMN, CostBiasCorrection
+from capo_rl.algos.cost_pool import POOLED_PREFIX, CostPool, with_pooled
 from capo_rl.algos.cost_signal import FRACTION_COLUMN as SIGNAL_FRACTION_COLUMN
 from capo_rl.algos.cost_signal import CostSignalFraction
 from capo_rl.algos.env_factory import (
@@ -441,7 +442,7 @@ def episode_stats(batch: TensorDictBase, gamma: float, cost_keys: tuple[str, ...
     length = mask.sum(1)
     last = (length.long() - 1).clamp_min(0).unsqueeze(1)
     terminated = batch.get(("next", "terminated")).reshape(mask.shape).gather(1, last)
-    stats = {"return_mean": reward.sum(1).mean().item()}
+    stats = {"episodes": int(mask.shape[0]), "return_mean": reward.sum(1).mean().item()}
     names = {name: cost_columns(name, cost_keys, report_keys)
              for name in ("cost_mean", "cost_discounted_mean", "cost_sem", "cost_discounted_sem")}
     for i in range(columns):
@@ -488,10 +489,18 @@ def plain_sem(stats: Mapping[str, Any], cfg: TrainConfig) -> list[float] | None:
     return [math.nan if value is None else float(value) for value in _sem_values(stats, cfg)]
 
 
+def pooled_columns(cfg: TrainConfig) -> list[tuple[str, str]]:
+    """The rows' ``(mean, standard error)`` columns of :func:`measured_cost`, one pair per cost key."""
+    mean, sem = ("cost_discounted_mean", "cost_discounted_sem") if cfg.cost_measure == "discounted" else (
+        "cost_mean", "cost_sem")
+    return [(cost_column(mean, key, cfg.cost_keys), cost_column(sem, key, cfg.cost_keys)) for key in cfg.cost_keys]
+
+
 def given_cost(row: Mapping[str, Any], cfg: TrainConfig) -> list[float] | None:
-    """The cost the losses were given for a metric row's batch: :func:`measured_cost` (``upper``) plus the row's
-    bias correction (``cost_bias_window``); ``None`` where the batch ended no episode."""
-    upper = measured_cost(row, cfg, upper=True)
+    """The cost the losses were given for a metric row's batch: :func:`measured_cost` (``upper``, of the pooled
+    batches where ``cost_pool_batches`` pooled them) plus the row's bias correction (``cost_bias_window``); ``None``
+    where the batch ended no episode."""
+    upper = measured_cost(with_pooled(row), cfg, upper=True)
     if upper is None:
         return None
     shift = [row.get(cost_column(BIAS_COLUMN, key, cfg.cost_keys)) or 0.0 for key in cfg.cost_keys]
@@ -501,6 +510,14 @@ def given_cost(row: Mapping[str, Any], cfg: TrainConfig) -> list[float] | None:
 def room_under_limits(costs: Sequence[float] | None, cfg: TrainConfig) -> list[float] | None:
     """Each limit minus its cost (``None`` for an unmeasured batch)."""
     return None if costs is None else [d - c for c, d in zip(costs, cfg.cost_limits, strict=True)]
+
+
+def counted_errors(given: Sequence[float] | None, cfg: TrainConfig) -> list[bool] | None:
+    """Which constraints' prediction errors of an update given ``given`` the bias correction counts
+    (``cost_bias_steps``): ``None`` (all) unless ``feasible``, then those at or under their limit."""
+    if cfg.cost_bias_steps == "all" or given is None:
+        return None
+    return [c <= d for c, d in zip(given, cfg.cost_limits, strict=True)]
 
 
 def within_limits(costs: Sequence[float] | None, cfg: TrainConfig) -> bool:
@@ -781,7 +798,10 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     tracked = cfg.cost_bias_window or int(cfg.adaptive_delta or cfg.recovery_window > 0)
     bias = CostBiasCorrection(tracked, cfg.cost_keys) if tracked else None
     if bias is not None and rows:
-        bias.load_rows(rows, measured_cost(rows[-1], cfg))
+        bias.load_rows(rows, measured_cost(rows[-1], cfg), [counted_errors(given_cost(r, cfg), cfg) for r in rows])
+    pool = CostPool(cfg.cost_pool_batches, pooled_columns(cfg)) if cfg.cost_pool_batches > 1 else None
+    if pool is not None and rows:
+        pool.load_rows(rows)
     recovery = RecoveryFraction(cfg.recovery_window, cfg.cost_keys) if cfg.recovery_window else None
     if recovery is not None and rows:
         recovery.load_rows(rows, [given_cost(r, cfg) for r in rows], [measured_cost(r, cfg) for r in rows],
@@ -816,8 +836,10 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             stats.update(step_stats(batch, cfg.stat_keys))
             # steps mode: J_C always from whole episodes (the batch's pieces of episodes would each restart the
             # discount); whole-episode batches: the losses' own discounted estimate equals it (plus a margin or bias)
-            given = cfg.cost_measure == "episode" or steps_mode or cfg.cost_margin_se > 0 or bias is not None
-            measured = measured_cost(stats, cfg, upper=True) if given else None
+            given = (cfg.cost_measure == "episode" or steps_mode or cfg.cost_margin_se > 0 or bias is not None
+                     or pool is not None)
+            pooled = {} if pool is None else {POOLED_PREFIX + k: v for k, v in pool.observe(stats).items()}
+            measured = measured_cost(with_pooled({**stats, **pooled}), cfg, upper=True) if given else None
             plain, plain_se = measured_cost(stats, cfg), plain_sem(stats, cfg)  # what the prediction errors compare
             corrected: dict[str, float] = {}  # the linearization's bias, measured between updates (cost_bias_window)
             shift = [0.0] * len(cfg.cost_keys)
@@ -849,7 +871,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 normalizer.update(batch.get(cfg.observation_key)[batch.get(("collector", "mask"))])
             update_time = time.perf_counter() - update_start
             if bias is not None:
-                corrected.update(bias.record_step(diagnostics))
+                corrected.update(bias.record_step(diagnostics, counted_errors(unscaled, cfg)))
             if signal is not None:
                 corrected.update(signal.record(diagnostics))
             if radius is not None:
@@ -858,7 +880,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 recovery.record(unscaled, cfg.cost_limits, bias.last_change, shift, plain, plain_se)
 
             row = {"iteration": iteration, "frames": (iteration + 1) * frames_per_batch, **stats,
-                   **corrected, "cost_limit": cfg.cost_limit, "feasible": is_feasible(stats, cfg),
+                   **corrected, **pooled, "cost_limit": cfg.cost_limit, "feasible": is_feasible(stats, cfg),
                    "wall_time_s": time.perf_counter() - start, "collect_time_s": collect_time,
                    "update_time_s": update_time, **flatten_diagnostics(diagnostics)}
             writer.write(row)

@@ -414,6 +414,62 @@ def test_cost_bias_window_adds_the_mean_prediction_error_and_resumes(algo, tmp_p
         config_for("ppo_lag", PENDULUM, ["cost_bias_window=3"])
 
 
+@pytest.mark.parametrize("limit", [20.0, 40.0])
+def test_cost_bias_steps_feasible_averages_only_the_errors_of_feasible_updates_and_resumes(limit, tmp_path):
+    """``cost_bias_steps=feasible``: the correction is the positive mean of the last two errors of updates whose given
+    cost was at or under the limit, recomputed here from the rows (recoveries' errors are measured and logged, not
+    counted); a run resumed after three updates gives the same rows as one run straight through."""
+    options = ["trajectories_per_iteration=3", "max_episode_steps=20", "hidden=8", "cost_measure=episode",
+               f"cost_limit={limit}", COSTLY, "cost_bias_window=2", "cost_bias_steps=feasible", "resume=true"]
+    train(config_for("cpo", PENDULUM, ["iterations=3", *options, f"out={tmp_path / 'r'}"]))
+    train(config_for("cpo", PENDULUM, ["iterations=8", *options, f"out={tmp_path / 'r'}"]))
+    train(config_for("cpo", PENDULUM, ["iterations=8", *options, f"out={tmp_path / 'straight'}"]))
+    rows, straight = _rows(tmp_path / "r"), _rows(tmp_path / "straight")
+    assert [r["cost_bias"] for r in rows] == pytest.approx([r["cost_bias"] for r in straight], abs=1e-6)
+    counted, skipped = [], 0
+    for previous, row in zip(rows, rows[1:], strict=False):
+        if previous["algo/cost_value"] <= limit:
+            counted.append(row["cost_prediction_error"])
+        else:
+            skipped += 1
+        shift = max(0.0, sum(counted[-2:]) / len(counted[-2:])) if counted else 0.0
+        assert row["cost_bias"] == pytest.approx(shift, abs=1e-4)
+        assert row["algo/cost_value"] == pytest.approx(row["cost_mean"] + shift, abs=1e-4)
+    assert counted and skipped  # both kinds of update occurred, so the rule was exercised both ways
+    with pytest.raises(ValueError, match="cost_bias_steps='recovery'"):
+        config_for("cpo", PENDULUM, ["cost_bias_steps=recovery"])
+
+
+def test_cost_pool_batches_gives_the_losses_the_mean_over_the_last_batches_episodes_and_resumes(tmp_path):
+    """``cost_pool_batches=3``: the losses' ``J_C`` is the mean over the last three batches' ended episodes plus one
+    standard error of it, both recomputed here from the rows' own per-batch statistics (the pooled sample variance
+    from each batch's ``sem^2 n`` and the spread of the batch means); a run resumed after two updates gives the same
+    rows as one run straight through; other algorithms refuse the setting in one line."""
+    options = ["trajectories_per_iteration=3", "max_episode_steps=20", "hidden=8", "cost_measure=episode",
+               "cost_limit=5", COSTLY, "cost_pool_batches=3", "cost_margin_se=1", "resume=true"]
+    train(config_for("cpo", PENDULUM, ["iterations=2", *options, f"out={tmp_path / 'r'}"]))
+    train(config_for("cpo", PENDULUM, ["iterations=6", *options, f"out={tmp_path / 'r'}"]))
+    train(config_for("cpo", PENDULUM, ["iterations=6", *options, f"out={tmp_path / 'straight'}"]))
+    rows, straight = _rows(tmp_path / "r"), _rows(tmp_path / "straight")
+    assert [r["algo/cost_value"] for r in rows] == pytest.approx([r["algo/cost_value"] for r in straight], rel=1e-6)
+    for i, row in enumerate(rows):
+        window = rows[max(0, i - 2):i + 1]
+        n = np.array([r["episodes"] for r in window], dtype=float)
+        means = np.array([r["cost_mean"] for r in window])
+        variances = np.array([r["cost_sem"] ** 2 * r["episodes"] for r in window])  # each batch's s^2
+        mean = float((n * means).sum() / n.sum())
+        sum_sq = float(((n - 1) * variances).sum() + (n * (means - mean) ** 2).sum())
+        sem = math.sqrt(sum_sq / (n.sum() - 1) / n.sum())
+        assert row["pooled_cost_mean"] == pytest.approx(mean, rel=1e-9)
+        assert row["pooled_cost_sem"] == pytest.approx(sem, rel=1e-9)
+        assert row["algo/cost_value"] == pytest.approx(mean + sem, rel=1e-5)
+    assert rows[-1]["pooled_cost_mean"] != pytest.approx(rows[-1]["cost_mean"])  # the pool is not the batch
+    with pytest.raises(ValueError, match="cost_pool_batches=3 needs a loss that constrains J_C"):
+        config_for("ppo_lag", PENDULUM, ["cost_pool_batches=3"])
+    with pytest.raises(ValueError, match="cost_pool_batches=0 must be an integer >= 1"):
+        config_for("cpo", PENDULUM, ["cost_pool_batches=0"])
+
+
 # ---------------------------------------------------------------------------- 7. clip_actions
 HALF_CHEETAH_CTRL_WEIGHT = 0.1
 """Gymnasium's HalfCheetah-v5 ``ctrl_cost_weight`` default (``half_cheetah_v5.py``: ``0.1 * sum(a^2)``)."""
