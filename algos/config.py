@@ -300,6 +300,9 @@ class TrainConfig:
         if not (isinstance(self.cost_bias_window, int) and self.cost_bias_window >= 0):
             raise ValueError(f"cost_bias_window={self.cost_bias_window!r} must be an integer >= 0")
         _check_choice("cost_bias_steps", self.cost_bias_steps, COST_BIAS_STEPS)
+        if self.cost_bias_steps != "all" and not self.cost_bias_window:
+            raise ValueError(f"cost_bias_steps={self.cost_bias_steps!r} needs cost_bias_window >= 1 (the correction it "
+                             "chooses the errors of), not 0")
         if not isinstance(self.adaptive_delta, bool):
             raise ValueError(f"adaptive_delta={self.adaptive_delta!r} must be true or false")
         if self.adaptive_delta and self.algo not in PREDICTING_ALGOS:

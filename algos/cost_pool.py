@@ -57,10 +57,11 @@ class CostPool:
         self.batches, self.columns = batches, [tuple(pair) for pair in columns]
         self.kept: list[list[tuple[int, float, float | None]]] = [[] for _ in self.columns]
 
-    def observe(self, stats: Mapping[str, Any]) -> dict[str, float]:
-        """Take a batch's stats (``episodes`` and the column pairs; a mean of ``None``: no episode ended); return the
-        pooled mean and standard error under the same column names (none for a pair never measured)."""
-        out: dict[str, float] = {}
+    def observe(self, stats: Mapping[str, Any]) -> dict[str, float | None]:
+        """Take a batch's stats (``episodes`` and the column pairs; a mean of ``None``: no episode ended, and the
+        batch does not count towards ``batches``); return the pooled mean and standard error under the same column
+        names (none for a pair never measured)."""
+        out: dict[str, float | None] = {}
         episodes = int(stats.get("episodes") or 0)
         for kept, (mean_column, sem_column) in zip(self.kept, self.columns, strict=True):
             mean = stats.get(mean_column)
@@ -79,12 +80,15 @@ class CostPool:
             self.observe(row)
 
 
-def pooled(batches: Sequence[tuple[int, float, float | None]]) -> tuple[float, float]:
+def pooled(batches: Sequence[tuple[int, float, float | None]]) -> tuple[float, float | None]:
     """The mean and its standard error over the episodes of ``(episodes, mean, sem)`` batches (``sem`` ``None``: a
-    batch of one episode, no spread of its own). One batch of one episode: its mean and an error of ``NaN``.
+    batch of one episode, no spread of its own). One episode in all: its mean and no error (``None``, as
+    :func:`~capo_rl.algos.episodes.standard_error`, so that a margin adds nothing).
 
     >>> pooled([(4, 3.0, 1.0)])  # one batch: its own values
     (3.0, 1.0)
+    >>> pooled([(1, 7.0, None)])
+    (7.0, None)
     >>> m, e = pooled([(2, 0.0, 1.0), (2, 4.0, 1.0)])  # -1, 1, 3, 5: mean 2, s^2 = 20/3, se = sqrt(5/3)
     >>> m, round(e, 6) == round(math.sqrt(5 / 3), 6)
     (2.0, True)
@@ -92,7 +96,7 @@ def pooled(batches: Sequence[tuple[int, float, float | None]]) -> tuple[float, f
     total = sum(n for n, _, _ in batches)
     mean = sum(n * m for n, m, _ in batches) / total
     if total < 2:
-        return mean, math.nan
+        return mean, None
     within = sum((sem ** 2) * n * (n - 1) for n, _, sem in batches if sem is not None)  # (n - 1) s^2, s^2 = sem^2 n
     between = sum(n * (m - mean) ** 2 for n, m, _ in batches)
     return mean, math.sqrt((within + between) / (total - 1) / total)

@@ -499,7 +499,7 @@ def pooled_columns(cfg: TrainConfig) -> list[tuple[str, str]]:
 def given_cost(row: Mapping[str, Any], cfg: TrainConfig) -> list[float] | None:
     """The cost the losses were given for a metric row's batch: :func:`measured_cost` (``upper``, of the pooled
     batches where ``cost_pool_batches`` pooled them) plus the row's bias correction (``cost_bias_window``); ``None``
-    where the batch ended no episode."""
+    where no episode was measured (the batch ended none, and no pool held one)."""
     upper = measured_cost(with_pooled(row), cfg, upper=True)
     if upper is None:
         return None

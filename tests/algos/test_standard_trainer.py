@@ -438,6 +438,8 @@ def test_cost_bias_steps_feasible_averages_only_the_errors_of_feasible_updates_a
     assert counted and skipped  # both kinds of update occurred, so the rule was exercised both ways
     with pytest.raises(ValueError, match="cost_bias_steps='recovery'"):
         config_for("cpo", PENDULUM, ["cost_bias_steps=recovery"])
+    with pytest.raises(ValueError, match="cost_bias_steps='feasible' needs cost_bias_window >= 1"):
+        config_for("cpo", PENDULUM, ["cost_bias_steps=feasible"])
 
 
 def test_cost_pool_batches_gives_the_losses_the_mean_over_the_last_batches_episodes_and_resumes(tmp_path):
