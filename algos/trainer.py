@@ -797,14 +797,15 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     # the prediction errors: for the bias correction (cost_bias_window) and for the trust radius (adaptive_delta)
     tracked = cfg.cost_bias_window or int(cfg.adaptive_delta or cfg.recovery_window > 0)
     bias = CostBiasCorrection(tracked, cfg.cost_keys) if tracked else None
+    givens = [given_cost(r, cfg) for r in rows]  # what each resumed row's update was given (bias and recovery read it)
     if bias is not None and rows:
-        bias.load_rows(rows, measured_cost(rows[-1], cfg), [counted_errors(given_cost(r, cfg), cfg) for r in rows])
+        bias.load_rows(rows, measured_cost(rows[-1], cfg), [counted_errors(g, cfg) for g in givens])
     pool = CostPool(cfg.cost_pool_batches, pooled_columns(cfg)) if cfg.cost_pool_batches > 1 else None
     if pool is not None and rows:
         pool.load_rows(rows)
     recovery = RecoveryFraction(cfg.recovery_window, cfg.cost_keys) if cfg.recovery_window else None
     if recovery is not None and rows:
-        recovery.load_rows(rows, [given_cost(r, cfg) for r in rows], [measured_cost(r, cfg) for r in rows],
+        recovery.load_rows(rows, givens, [measured_cost(r, cfg) for r in rows],
                            [plain_sem(r, cfg) for r in rows], cfg.cost_limits)
     signal = CostSignalFraction(cfg.cost_signal_window, cfg.cost_keys) if cfg.cost_signal_window else None
     if signal is not None:
@@ -838,8 +839,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             # discount); whole-episode batches: the losses' own discounted estimate equals it (plus a margin or bias)
             given = (cfg.cost_measure == "episode" or steps_mode or cfg.cost_margin_se > 0 or bias is not None
                      or pool is not None)
-            pooled = {} if pool is None else {POOLED_PREFIX + k: v for k, v in pool.observe(stats).items()}
-            measured = measured_cost(with_pooled({**stats, **pooled}), cfg, upper=True) if given else None
+            pool_stats = {} if pool is None else pool.observe(stats)  # the pooled cost columns, for the losses
+            pooled = {POOLED_PREFIX + k: v for k, v in pool_stats.items()}  # ... and under their row names
+            measured = measured_cost({**stats, **pool_stats}, cfg, upper=True) if given else None
             plain, plain_se = measured_cost(stats, cfg), plain_sem(stats, cfg)  # what the prediction errors compare
             corrected: dict[str, float] = {}  # the linearization's bias, measured between updates (cost_bias_window)
             shift = [0.0] * len(cfg.cost_keys)
